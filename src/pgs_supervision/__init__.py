@@ -1,0 +1,47 @@
+"""pgs-supervision: perception-guided self-supervision for end-to-end driving planners.
+
+Implements "Prioritizing Perception-Guided Self-Supervision" (PGS, NeurIPS 2025): a
+planner's own perception outputs -- lane centerlines and other agents' predicted motion --
+supervise its ego trajectory (MTPS: target-lane classification, STPS: centerline-snapped
+regression target, NTPS: a hinge on future box overlaps found with the SAT).
+
+Glossary of shapes: B batch, L lanes, P points per polyline, T future steps, A agents,
+K modes. Frame: right-handed 2-D, metres, headings counter-clockwise from +x; a point is
+on the LEFT of the ego when ``(p - ego) x (cos h, sin h) < 0``.
+"""
+
+from .losses import MTPSLoss, STPSLoss, mtps_loss, stps_loss
+from .targets import (
+    IGNORE_INDEX,
+    LaneClassCounter,
+    LaneSlot,
+    RelevantLanes,
+    Snapped,
+    filter_relevant_lanes,
+    gather_lane_features,
+    inverse_frequency_weights,
+    label_target_lane,
+    snap_to_centerline,
+    stps_targets,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "IGNORE_INDEX",
+    "LaneClassCounter",
+    "LaneSlot",
+    "MTPSLoss",
+    "RelevantLanes",
+    "STPSLoss",
+    "Snapped",
+    "__version__",
+    "filter_relevant_lanes",
+    "gather_lane_features",
+    "inverse_frequency_weights",
+    "label_target_lane",
+    "mtps_loss",
+    "snap_to_centerline",
+    "stps_loss",
+    "stps_targets",
+]

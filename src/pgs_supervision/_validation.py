@@ -1,0 +1,151 @@
+"""Argument checks shared by every public function (private).
+
+All checks here read only static metadata (shapes, dtypes, devices), never tensor
+values, so they cost nothing, cause no host-device synchronisation and trace cleanly
+under ``torch.compile(fullgraph=True)``.
+
+Messages follow one template so users learn it once::
+
+    `centerlines` must have shape (B, L, P, 2), got (2, 5, 2)
+    `ego_xy` must have shape (B, 2) = (4, 2), got (3, 2)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+__all__ = [
+    "REDUCTIONS",
+    "Dims",
+    "check_bool",
+    "check_floating",
+    "check_index",
+    "check_reduction",
+    "check_same_device",
+    "compute_dtype",
+    "reduce_loss",
+]
+
+REDUCTIONS = ("none", "mean", "sum")
+
+
+def _fmt(shape: Sequence[object]) -> str:
+    items = [str(s) for s in shape]
+    return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
+
+
+class Dims:
+    """Binds symbolic dimension names across the arguments of one call.
+
+    ``dims.check("ego_xy", ego_xy, "B 2")`` checks the rank, the literal sizes and that
+    every symbol (``B``) has the size it had in the arguments checked before. A leading
+    ``...`` accepts any number of leading dimensions (used by broadcasting geometry).
+    """
+
+    def __init__(self) -> None:
+        self.sizes: dict[str, int] = {}
+
+    def check(self, name: str, x: object, spec: str) -> Tensor:
+        """Check ``x`` against ``spec`` and return it; raise naming ``name`` otherwise."""
+        if not isinstance(x, Tensor):
+            raise TypeError(f"`{name}` must be a torch.Tensor, got {type(x).__name__}")
+        tokens = spec.split()
+        shape = tuple(x.shape)
+        leading = bool(tokens) and tokens[0] == "..."
+        fixed = tokens[1:] if leading else tokens
+        expected = _fmt(tokens)
+        if (leading and len(shape) < len(fixed)) or (not leading and len(shape) != len(fixed)):
+            raise ValueError(f"`{name}` must have shape {expected}, got {_fmt(shape)}")
+        actual = shape[len(shape) - len(fixed) :]
+        bound: list[object] = []
+        ok = True
+        for token, size in zip(fixed, actual):
+            if token.isdigit():
+                ok = ok and size == int(token)
+                bound.append(int(token))
+            elif token in self.sizes:
+                ok = ok and size == self.sizes[token]
+                bound.append(self.sizes[token])
+            else:
+                bound.append(size)
+        if not ok:
+            prefix = ["..."] if leading else []
+            raise ValueError(
+                f"`{name}` must have shape {expected} = {_fmt(prefix + bound)}, got {_fmt(shape)}"
+            )
+        for token, size in zip(fixed, actual):
+            if not token.isdigit():
+                self.sizes.setdefault(token, size)
+        return x
+
+
+def check_floating(name: str, x: Tensor) -> None:
+    """Raise TypeError unless ``x`` has a floating-point dtype."""
+    if not x.is_floating_point():
+        raise TypeError(f"`{name}` must be a floating-point tensor, got dtype {x.dtype}")
+
+
+def check_bool(name: str, x: Tensor) -> None:
+    """Raise TypeError unless ``x`` is a boolean mask."""
+    if x.dtype != torch.bool:
+        raise TypeError(f"`{name}` must be a bool tensor (True = valid), got dtype {x.dtype}")
+
+
+def check_index(name: str, x: Tensor) -> None:
+    """Raise TypeError unless ``x`` has an integer dtype."""
+    if x.is_floating_point() or x.is_complex() or x.dtype == torch.bool:
+        raise TypeError(f"`{name}` must be an integer tensor, got dtype {x.dtype}")
+
+
+def check_same_device(ref_name: str, ref: Tensor, **others: Tensor | None) -> None:
+    """Raise ValueError naming both devices when an argument is not on ``ref``'s device."""
+    for name, x in others.items():
+        if x is not None and x.device != ref.device:
+            raise ValueError(
+                f"`{name}` is on device {x.device} but `{ref_name}` is on device {ref.device}"
+            )
+
+
+def compute_dtype(*tensors: Tensor | None) -> torch.dtype:
+    """Return float64 if any floating input is float64, otherwise float32.
+
+    Half-precision inputs are computed in float32: the geometry (distances of tens of
+    metres, cross products) loses centimetres in float16 and metres in bfloat16.
+    """
+    for t in tensors:
+        if t is not None and t.dtype == torch.float64:
+            return torch.float64
+    return torch.float32
+
+
+def check_reduction(reduction: str) -> str:
+    """Raise ValueError unless ``reduction`` is one of ``"none" | "mean" | "sum"``."""
+    if reduction not in REDUCTIONS:
+        raise ValueError(f"`reduction` must be one of {REDUCTIONS}, got {reduction!r}")
+    return reduction
+
+
+def reduce_loss(loss: Tensor, weight: Tensor, reduction: str) -> Tensor:
+    """Reduce ``loss`` with the empty-safe weighted mean used by every loss here.
+
+    Args:
+        loss: per-element losses, already zero where ``weight`` is zero.
+        weight: per-element weights of the mean (e.g. a validity mask as float), same
+            shape as ``loss``.
+        reduction: ``"none"`` returns ``loss``; ``"sum"`` its sum; ``"mean"`` the sum
+            divided by the sum of ``weight``, and exactly ``0.0`` (with a gradient path)
+            when the weights sum to zero.
+
+    Returns:
+        The reduced loss.
+    """
+    if reduction == "none":
+        return loss
+    total = loss.sum()
+    if reduction == "sum":
+        return total
+    denom = weight.sum()
+    return total / denom.clamp(min=torch.finfo(total.dtype).tiny)

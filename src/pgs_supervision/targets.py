@@ -1,0 +1,666 @@
+"""Perception-derived targets of PGS: lane filter, target-lane labels, STPS snapping.
+
+Everything here turns a planner's *perception outputs* (lane centerlines) and the expert
+trajectory into labels. Labels carry no gradient: every function runs under
+``torch.no_grad()``.
+
+Frame (right-handed, metres, headings counter-clockwise from +x)::
+
+          +y (left)
+           ^
+           |        LEFT lane    phi < 0
+      -----+-----------------------------
+           |   ego ---> (heading h = 0)      CURRENT lane  (d <= 0.5 W)
+      -----+-----------------------------
+           |        RIGHT lane   phi > 0
+           +---------------------------> +x (forward)
+
+With ego position ``e`` and heading ``h``, the signed side of a point ``p`` is the 2-D
+cross product ``phi = (p - e) x (cos h, sin h) = dx sin h - dy cos h``: negative on the
+left, positive on the right (the paper's ``phi_j``).
+
+Glossary: B batch, L lanes, P points per polyline, T future steps.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntEnum
+from typing import NamedTuple
+
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+
+from ._validation import (
+    Dims,
+    check_bool,
+    check_floating,
+    check_index,
+    check_same_device,
+    compute_dtype,
+)
+
+__all__ = [
+    "IGNORE_INDEX",
+    "LaneClassCounter",
+    "LaneSlot",
+    "RelevantLanes",
+    "Snapped",
+    "filter_relevant_lanes",
+    "gather_lane_features",
+    "inverse_frequency_weights",
+    "label_target_lane",
+    "snap_to_centerline",
+    "stps_targets",
+]
+
+IGNORE_INDEX = -100
+"""Label of samples without a usable target lane (the ``ignore_index`` of the losses)."""
+
+NUM_SLOTS = 3
+
+
+class LaneSlot(IntEnum):
+    """The three lane slots of the relevant-lane set, in the paper's class-weight order."""
+
+    CURRENT = 0
+    LEFT = 1
+    RIGHT = 2
+
+
+class RelevantLanes(NamedTuple):
+    """The relevant-lane set picked by :func:`filter_relevant_lanes`.
+
+    Slots are ordered ``(CURRENT, LEFT, RIGHT)``, see :class:`LaneSlot`.
+
+    Attributes:
+        index: (B, 3) long, index into the L input lanes; -1 where the slot is empty.
+        valid: (B, 3) bool, True where the slot holds a lane.
+        distance: (B, 3) float, the lane's distance ``d_j`` to the ego; +inf where empty.
+        points: (B, 3, P, 2) float, the lane's polyline; zeros where empty or padded.
+        point_mask: (B, 3, P) bool, valid points of each slot's polyline.
+    """
+
+    index: Tensor
+    valid: Tensor
+    distance: Tensor
+    points: Tensor
+    point_mask: Tensor
+
+
+class Snapped(NamedTuple):
+    """A trajectory snapped onto a centerline (:func:`snap_to_centerline`).
+
+    Attributes:
+        points: (B, T, 2) the snapped trajectory: a centerline location where
+            ``snapped``, the input point elsewhere.
+        snapped: (B, T) bool, True where the point was replaced.
+    """
+
+    points: Tensor
+    snapped: Tensor
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _point_validity(xy: Tensor, mask: Tensor | None) -> Tensor:
+    """Valid = given mask (if any) and finite coordinates."""
+    valid = torch.isfinite(xy).all(dim=-1)
+    return valid if mask is None else valid & mask
+
+
+def _as_batch_param(
+    name: str, value: float | Tensor, batch: int, like: Tensor, *, positive: bool
+) -> Tensor:
+    """A scalar or (B,) hyper-parameter as a (B,) tensor of ``like``'s dtype/device."""
+    if isinstance(value, Tensor):
+        check_floating(name, value)
+        check_same_device("centerlines", like, **{name: value})
+        if value.dim() == 0:
+            value = value.expand(batch)
+        if value.shape != (batch,):
+            raise ValueError(
+                f"`{name}` must be a float or have shape (B,) = ({batch},), "
+                f"got {tuple(value.shape)}"
+            )
+        return value.to(like.dtype)
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise TypeError(f"`{name}` must be a float or a tensor, got {type(value).__name__}")
+    if not math.isfinite(value) or (positive and value <= 0) or value < 0:
+        kind = "positive" if positive else "non-negative"
+        raise ValueError(f"`{name}` must be a finite {kind} number, got {value}")
+    return torch.full((batch,), float(value), dtype=like.dtype, device=like.device)
+
+
+def _masked_argmin(values: Tensor, valid: Tensor, dim: int) -> tuple[Tensor, Tensor]:
+    """Minimum and argmin of ``values`` over ``valid`` entries; +inf where none is valid."""
+    inf = torch.full_like(values, math.inf)
+    masked = torch.where(valid, values, inf)
+    if masked.shape[dim] == 0:
+        shape = list(masked.shape)
+        del shape[dim]
+        empty_min = torch.full(shape, math.inf, dtype=values.dtype, device=values.device)
+        return empty_min, torch.zeros(shape, dtype=torch.long, device=values.device)
+    return masked.min(dim=dim)
+
+
+def _segment_nearest(
+    query: Tensor, poly: Tensor, poly_mask: Tensor
+) -> tuple[Tensor, Tensor]:
+    """Nearest location on a masked polyline for every query point.
+
+    Segments join consecutive valid points; an isolated valid point is a degenerate
+    segment (its projection is the point itself).
+
+    Args:
+        query: (..., Q, 2) query points.
+        poly: (..., P, 2) polyline vertices, zeros where invalid.
+        poly_mask: (..., P) valid vertices.
+
+    Returns:
+        ``(distance (..., Q), location (..., Q, 2))``; +inf distance and the query point
+        itself where the polyline has no valid vertex.
+    """
+    # Segments (i, i+1) with both ends valid, plus every valid vertex as (i, i).
+    start = torch.cat([poly[..., :-1, :], poly], dim=-2)  # (..., 2P-1, 2)
+    end = torch.cat([poly[..., 1:, :], poly], dim=-2)
+    seg_valid = torch.cat([poly_mask[..., :-1] & poly_mask[..., 1:], poly_mask], dim=-1)
+    seg = end - start  # (..., S, 2)
+    rel = query.unsqueeze(-2) - start.unsqueeze(-3)  # (..., Q, S, 2)
+    seg_len2 = (seg * seg).sum(-1).unsqueeze(-2)  # (..., 1, S)
+    tproj = (rel * seg.unsqueeze(-3)).sum(-1) / seg_len2.clamp(min=1e-12)
+    tproj = tproj.clamp(0.0, 1.0)
+    loc = start.unsqueeze(-3) + tproj.unsqueeze(-1) * seg.unsqueeze(-3)  # (..., Q, S, 2)
+    dist = torch.linalg.vector_norm(query.unsqueeze(-2) - loc, dim=-1)
+    best, arg = _masked_argmin(dist, seg_valid.unsqueeze(-2).expand_as(dist), dim=-1)
+    if loc.shape[-2] == 0:
+        return best, query.clone()
+    nearest = loc.gather(-2, arg[..., None, None].expand(*arg.shape, 1, 2)).squeeze(-2)
+    return best, nearest
+
+
+# --------------------------------------------------------------------------- lane filter
+
+
+@torch.no_grad()
+def filter_relevant_lanes(
+    centerlines: Tensor,
+    ego_xy: Tensor | None = None,
+    ego_heading: Tensor | None = None,
+    *,
+    lane_width: float | Tensor = 3.5,
+    lane_mask: Tensor | None = None,
+    point_mask: Tensor | None = None,
+    max_heading_diff: float | None = None,
+) -> RelevantLanes:
+    """Pick the CURRENT, LEFT and RIGHT lane centerlines around the ego (paper Eq. 7).
+
+    For each lane ``j``, ``d_j = min_p ||p - ego||`` over its valid points, ``p*_j`` is the
+    argmin and ``phi_j = (p*_j - ego) x (cos h, sin h)``. With lane width ``W``:
+
+    * CURRENT: the lane with the smallest ``d_j`` among ``d_j <= 0.5 W``;
+    * LEFT: the smallest ``d_j`` among ``0.5 W < d_j <= 1.5 W`` with ``phi_j < 0``;
+    * RIGHT: the same with ``phi_j > 0``;
+    * a slot with no candidate is empty (index -1, the paper's ``(F, P) = (0, 0)``).
+
+    Points that are masked out or non-finite are ignored; a lane without a valid point is
+    never selected. Ties are broken towards the lower lane index.
+
+    Args:
+        centerlines: (B, L, P, 2) perceived lane centerlines, metres.
+        ego_xy: (B, 2) ego position; default the origin (an ego-centred frame).
+        ego_heading: (B,) ego heading in radians; default 0 (x forward).
+        lane_width: the standard lane width ``W`` in metres, a float or (B,).
+        lane_mask: (B, L) bool, True for real (unpadded) lanes.
+        point_mask: (B, L, P) bool, True for valid points.
+        max_heading_diff: opt-in, radians. Skip lanes whose direction at ``p*_j``
+            (central difference of the neighbouring valid points) differs from the ego
+            heading by more than this angle, so oncoming or crossing lanes at junctions
+            cannot be taken as LEFT/RIGHT. A lane with a single valid point has no
+            direction and is not rejected. ``None`` (paper): no check.
+
+    Returns:
+        :class:`RelevantLanes`, slots ``(CURRENT, LEFT, RIGHT)``; ``points`` in the
+        computation dtype (float32 for half-precision inputs).
+
+    Shape:
+        - centerlines: (B, L, P, 2); ego_xy: (B, 2); ego_heading: (B,)
+        - lane_mask: (B, L); point_mask: (B, L, P)
+        - output index/valid/distance: (B, 3); points: (B, 3, P, 2); point_mask: (B, 3, P)
+
+    Example:
+        >>> import torch
+        >>> xs = torch.linspace(-10.0, 40.0, 20)
+        >>> road = torch.stack([torch.stack([xs, torch.full_like(xs, y)], -1)
+        ...                     for y in (0.0, 3.5, -3.5)])[None]   # (1, 3, 20, 2)
+        >>> filter_relevant_lanes(road).index
+        tensor([[0, 1, 2]])
+    """
+    dims = Dims()
+    dims.check("centerlines", centerlines, "B L P 2")
+    check_floating("centerlines", centerlines)
+    batch, num_lanes, num_points, _ = centerlines.shape
+    dtype = compute_dtype(centerlines, ego_xy, ego_heading)
+    dev = centerlines.device
+    if ego_xy is not None:
+        dims.check("ego_xy", ego_xy, "B 2")
+        check_floating("ego_xy", ego_xy)
+    if ego_heading is not None:
+        dims.check("ego_heading", ego_heading, "B")
+        check_floating("ego_heading", ego_heading)
+    if lane_mask is not None:
+        dims.check("lane_mask", lane_mask, "B L")
+        check_bool("lane_mask", lane_mask)
+    if point_mask is not None:
+        dims.check("point_mask", point_mask, "B L P")
+        check_bool("point_mask", point_mask)
+    check_same_device(
+        "centerlines",
+        centerlines,
+        ego_xy=ego_xy,
+        ego_heading=ego_heading,
+        lane_mask=lane_mask,
+        point_mask=point_mask,
+    )
+    if max_heading_diff is not None and not (
+        isinstance(max_heading_diff, (int, float)) and max_heading_diff >= 0
+    ):
+        raise ValueError(f"`max_heading_diff` must be a non-negative angle, got {max_heading_diff}")
+
+    pts = centerlines.to(dtype)
+    valid = _point_validity(pts, point_mask)
+    if lane_mask is not None:
+        valid = valid & lane_mask.unsqueeze(-1)
+    pts = torch.where(valid.unsqueeze(-1), pts, torch.zeros((), dtype=dtype, device=dev))
+    width = _as_batch_param("lane_width", lane_width, batch, pts, positive=True)
+    if ego_xy is None:
+        ego = torch.zeros(batch, 2, dtype=dtype, device=dev)
+    else:
+        ego = torch.nan_to_num(ego_xy.to(dtype))
+    heading = (
+        torch.zeros(batch, dtype=dtype, device=dev)
+        if ego_heading is None
+        else torch.nan_to_num(ego_heading.to(dtype))
+    )
+
+    rel = pts - ego[:, None, None, :]  # (B, L, P, 2)
+    dist = torch.linalg.vector_norm(rel, dim=-1)  # (B, L, P)
+    d, arg = _masked_argmin(dist, valid, dim=-1)  # (B, L)
+    if num_points > 0:
+        nearest = rel.gather(2, arg[..., None, None].expand(batch, num_lanes, 1, 2)).squeeze(2)
+    else:
+        nearest = torch.zeros(batch, num_lanes, 2, dtype=dtype, device=dev)
+    cos_h, sin_h = torch.cos(heading)[:, None], torch.sin(heading)[:, None]
+    phi = nearest[..., 0] * sin_h - nearest[..., 1] * cos_h  # (B, L)
+
+    candidate = torch.isfinite(d)
+    if max_heading_diff is not None and num_points > 0:
+        candidate = candidate & _heading_ok(pts, valid, arg, heading, float(max_heading_diff))
+
+    half_w = 0.5 * width[:, None]
+    current = candidate & (d <= half_w)
+    side = candidate & (d > half_w) & (d <= 3.0 * half_w)
+    slot_masks = torch.stack([current, side & (phi < 0), side & (phi > 0)], dim=1)  # (B, 3, L)
+    slot_d, slot_idx = _masked_argmin(d.unsqueeze(1).expand(-1, NUM_SLOTS, -1), slot_masks, -1)
+    slot_valid = slot_masks.any(dim=-1)
+    index = torch.where(slot_valid, slot_idx, torch.full_like(slot_idx, -1))
+
+    gather_idx = slot_idx.clamp(min=0)
+    if num_lanes > 0:
+        slot_pts = pts.gather(
+            1, gather_idx[..., None, None].expand(batch, NUM_SLOTS, num_points, 2)
+        )
+        slot_pmask = valid.gather(1, gather_idx[..., None].expand(batch, NUM_SLOTS, num_points))
+    else:
+        slot_pts = torch.zeros(batch, NUM_SLOTS, num_points, 2, dtype=dtype, device=dev)
+        slot_pmask = torch.zeros(batch, NUM_SLOTS, num_points, dtype=torch.bool, device=dev)
+    slot_pmask = slot_pmask & slot_valid.unsqueeze(-1)
+    slot_pts = torch.where(slot_pmask.unsqueeze(-1), slot_pts, torch.zeros_like(slot_pts))
+    return RelevantLanes(index, slot_valid, slot_d, slot_pts, slot_pmask)
+
+
+def _heading_ok(
+    pts: Tensor, valid: Tensor, arg: Tensor, heading: Tensor, max_diff: float
+) -> Tensor:
+    """(B, L) True where the lane direction at its nearest point is within ``max_diff``."""
+    num_points = pts.shape[2]
+    idx = torch.arange(num_points, device=pts.device)
+    # Nearest valid neighbour before/after the argmin point (or the point itself).
+    big = num_points
+    after = torch.where(valid & (idx > arg.unsqueeze(-1)), idx, big).min(-1).values
+    before = torch.where(valid & (idx < arg.unsqueeze(-1)), idx, -1).max(-1).values
+    hi = torch.where(after < big, after, arg)
+    lo = torch.where(before >= 0, before, arg)
+    p_hi = pts.gather(2, hi[..., None, None].expand(*hi.shape, 1, 2)).squeeze(2)
+    p_lo = pts.gather(2, lo[..., None, None].expand(*lo.shape, 1, 2)).squeeze(2)
+    direction = p_hi - p_lo
+    has_dir = (hi != lo) & (torch.linalg.vector_norm(direction, dim=-1) > 0)
+    lane_heading = torch.atan2(direction[..., 1], direction[..., 0])
+    diff = torch.remainder(lane_heading - heading[:, None] + math.pi, 2 * math.pi) - math.pi
+    return ~has_dir | (diff.abs() <= max_diff)
+
+
+def gather_lane_features(features: Tensor, lanes: RelevantLanes) -> Tensor:
+    """Slot features from per-lane features: the paper's ``F`` of each relevant lane.
+
+    Differentiable with respect to ``features`` (the slot selection itself is a label).
+
+    Args:
+        features: (B, L, D) features of the perceived centerlines (e.g. map queries).
+        lanes: the :class:`RelevantLanes` of the same centerlines.
+
+    Returns:
+        (B, 3, D) features of the CURRENT, LEFT and RIGHT slots; zeros for empty slots.
+
+    Shape:
+        - features: (B, L, D)
+        - output: (B, 3, D)
+    """
+    dims = Dims()
+    dims.check("lanes.index", lanes.index, "B 3")
+    dims.check("features", features, "B L D")
+    check_same_device("features", features, **{"lanes.index": lanes.index})
+    batch, num_lanes, feat_dim = features.shape
+    if num_lanes == 0:
+        return features.new_zeros(batch, NUM_SLOTS, feat_dim) + 0.0 * features.sum()
+    idx = lanes.index.clamp(min=0)[..., None].expand(batch, NUM_SLOTS, feat_dim)
+    picked = features.gather(1, idx)
+    return torch.where(lanes.valid.unsqueeze(-1), picked, torch.zeros_like(picked))
+
+
+# --------------------------------------------------------------------------- labels
+
+
+@torch.no_grad()
+def label_target_lane(
+    lanes: RelevantLanes,
+    gt_traj: Tensor,
+    *,
+    gt_mask: Tensor | None = None,
+    horizon: int | None = None,
+    terminal: int = 1,
+) -> Tensor:
+    """Target-lane label: the slot nearest to the end of the expert trajectory.
+
+    The first ``horizon`` steps of ``gt_traj`` are kept; over the last ``terminal`` valid
+    points of what is kept, each point's distance to each valid slot's polyline (its
+    segments, so the label does not depend on the point spacing) is averaged, and the
+    slot with the smallest average is the label. The paper matches on the first 2 s: set
+    ``horizon`` to 2 s times the trajectory rate (4 at 2 Hz).
+
+    Args:
+        lanes: the :class:`RelevantLanes` of the sample.
+        gt_traj: (B, T, 2) expert trajectory in the frame of the centerlines.
+        gt_mask: (B, T) bool valid steps; non-finite steps are invalid too.
+        horizon: number of leading steps to keep (``None``: all).
+        terminal: how many of the last valid kept points are averaged (>= 1).
+
+    Returns:
+        (B,) long labels in ``{0, 1, 2}`` (:class:`LaneSlot`), ``IGNORE_INDEX`` where no
+        slot is valid or no kept step is valid.
+
+    Shape:
+        - gt_traj: (B, T, 2); gt_mask: (B, T)
+        - output: (B,)
+    """
+    dims = Dims()
+    dims.check("lanes.points", lanes.points, "B 3 P 2")
+    dims.check("gt_traj", gt_traj, "B T 2")
+    check_floating("gt_traj", gt_traj)
+    if gt_mask is not None:
+        dims.check("gt_mask", gt_mask, "B T")
+        check_bool("gt_mask", gt_mask)
+    check_same_device("gt_traj", gt_traj, **{"lanes.points": lanes.points, "gt_mask": gt_mask})
+    if horizon is not None and (not isinstance(horizon, int) or horizon < 1):
+        raise ValueError(f"`horizon` must be a positive int or None, got {horizon!r}")
+    if not isinstance(terminal, int) or terminal < 1:
+        raise ValueError(f"`terminal` must be a positive int, got {terminal!r}")
+
+    dtype = compute_dtype(gt_traj, lanes.points)
+    traj = gt_traj[:, :horizon].to(dtype)
+    valid = _point_validity(traj, None if gt_mask is None else gt_mask[:, :horizon])
+    traj = torch.where(valid.unsqueeze(-1), traj, torch.zeros_like(traj))
+    # Rank from the end among valid steps: 1 for the last valid step, 2 for the one before.
+    rank_from_end = valid.flip(-1).long().cumsum(-1).flip(-1)
+    selected = valid & (rank_from_end <= terminal)  # (B, T')
+
+    dist, _ = _segment_nearest(
+        traj.unsqueeze(1).expand(-1, NUM_SLOTS, -1, -1),
+        lanes.points.to(dtype),
+        lanes.point_mask,
+    )  # (B, 3, T')
+    sel = selected.unsqueeze(1)
+    count = sel.sum(-1)
+    mean = torch.where(sel, dist, torch.zeros_like(dist)).sum(-1) / count.clamp(min=1)
+    usable = lanes.valid & lanes.point_mask.any(-1) & (count > 0)
+    best, label = _masked_argmin(mean, usable, dim=-1)
+    return torch.where(torch.isfinite(best), label, torch.full_like(label, IGNORE_INDEX))
+
+
+def inverse_frequency_weights(counts: Tensor) -> Tensor:
+    """Inverse-frequency class weights ``counts.sum() / counts.clamp(min=1)``.
+
+    With frequencies 93.1 % / 3.08 % / 3.77 % (current / left / right) this gives the
+    paper's ``[1.074, 32.48, 26.5]``. A class never seen gets the weight of a class seen
+    once.
+
+    Args:
+        counts: (C,) non-negative class counts (integer or float).
+
+    Returns:
+        (C,) float32 weights (float64 for float64 counts).
+
+    Shape:
+        - counts: (C,)
+        - output: (C,)
+    """
+    Dims().check("counts", counts, "C")
+    dtype = torch.float64 if counts.dtype == torch.float64 else torch.float32
+    c = counts.to(dtype)
+    return c.sum() / c.clamp(min=1)
+
+
+class LaneClassCounter(nn.Module):
+    """Streaming target-lane class counts over a dataset, for inverse-frequency weights.
+
+    A ``Module`` so the counts are a buffer: they move with ``.to(device)`` and are saved
+    in ``state_dict()``. Use one pass over the training labels, ``all_reduce()`` once under
+    ``torch.distributed``, then ``weights()``::
+
+        counter = LaneClassCounter()
+        for batch in loader:
+            counter.update(label_target_lane(lanes, batch["gt"], horizon=4))
+        counter.all_reduce()
+        loss = MTPSLoss(class_weights=counter.weights())
+
+    Args:
+        num_classes: number of classes (3 lane slots).
+    """
+
+    counts: Tensor
+
+    def __init__(self, num_classes: int = NUM_SLOTS) -> None:
+        super().__init__()
+        if not isinstance(num_classes, int) or num_classes < 1:
+            raise ValueError(f"`num_classes` must be a positive int, got {num_classes!r}")
+        self.num_classes = num_classes
+        self.register_buffer("counts", torch.zeros(num_classes, dtype=torch.long))
+
+    @torch.no_grad()
+    def update(self, labels: Tensor) -> LaneClassCounter:
+        """Add a batch of labels; values outside ``[0, num_classes)`` (IGNORE_INDEX) are skipped.
+
+        Args:
+            labels: (N,) or any-shaped integer labels.
+
+        Returns:
+            ``self``, for chaining.
+        """
+        check_index("labels", labels)
+        flat = labels.reshape(-1).to(self.counts.device)
+        keep = (flat >= 0) & (flat < self.num_classes)
+        self.counts.scatter_add_(0, flat.clamp(0, self.num_classes - 1), keep.long())
+        return self
+
+    def weights(self) -> Tensor:
+        """(C,) inverse-frequency weights of the counts so far."""
+        return inverse_frequency_weights(self.counts)
+
+    def frequencies(self) -> Tensor:
+        """(C,) float32 class frequencies (zeros before any update)."""
+        c = self.counts.float()
+        return c / c.sum().clamp(min=1)
+
+    @torch.no_grad()
+    def all_reduce(self, group: dist.ProcessGroup | None = None) -> LaneClassCounter:
+        """Sum the counts over the ranks of ``group`` (no-op without torch.distributed).
+
+        Call it once, after the counting pass: every call adds the other ranks' counts
+        again. With the NCCL backend the counter must be on the rank's CUDA device.
+
+        Returns:
+            ``self``, for chaining.
+        """
+        if dist.is_available() and dist.is_initialized():
+            dist.all_reduce(self.counts, op=dist.ReduceOp.SUM, group=group)
+        return self
+
+    def reset(self) -> None:
+        """Zero the counts."""
+        self.counts.zero_()
+
+    def extra_repr(self) -> str:
+        return f"num_classes={self.num_classes}"
+
+
+# --------------------------------------------------------------------------- STPS targets
+
+
+@torch.no_grad()
+def snap_to_centerline(
+    traj: Tensor,
+    centerline: Tensor,
+    radius: float | Tensor,
+    *,
+    traj_mask: Tensor | None = None,
+    point_mask: Tensor | None = None,
+    mode: str = "point",
+) -> Snapped:
+    """Replace trajectory points near a centerline by the centerline (paper Eq. 9-10).
+
+    ``mode="point"`` (paper): the nearest valid centerline *point* replaces ``traj_t``
+    when it lies within ``radius``. ``mode="segment"`` (opt-in): the orthogonal
+    projection onto the nearest polyline *segment* replaces it, so targets are not
+    quantised to the centerline's point spacing (with 2.5 m spacing, point mode moves a
+    target up to 1.25 m along the lane, which the L1 loss then teaches as a speed error).
+
+    Points are replaced only where the trajectory step is valid (mask and finite) and the
+    centerline has a valid point; elsewhere ``traj`` is returned unchanged. Snapping is
+    idempotent: a snapped point lies on the centerline, at distance 0.
+
+    Args:
+        traj: (B, T, 2) trajectory, metres.
+        centerline: (B, P, 2) one centerline per sample, same frame.
+        radius: snapping radius ``w`` in metres, a float or (B,).
+        traj_mask: (B, T) bool valid steps.
+        point_mask: (B, P) bool valid centerline points; non-finite points are invalid.
+        mode: ``"point"`` or ``"segment"``.
+
+    Returns:
+        :class:`Snapped` with ``points`` (B, T, 2) in the computation dtype and
+        ``snapped`` (B, T) bool.
+
+    Shape:
+        - traj: (B, T, 2); centerline: (B, P, 2)
+        - traj_mask: (B, T); point_mask: (B, P)
+        - output points: (B, T, 2); snapped: (B, T)
+    """
+    dims = Dims()
+    dims.check("traj", traj, "B T 2")
+    dims.check("centerline", centerline, "B P 2")
+    check_floating("traj", traj)
+    check_floating("centerline", centerline)
+    if traj_mask is not None:
+        dims.check("traj_mask", traj_mask, "B T")
+        check_bool("traj_mask", traj_mask)
+    if point_mask is not None:
+        dims.check("point_mask", point_mask, "B P")
+        check_bool("point_mask", point_mask)
+    check_same_device(
+        "traj", traj, centerline=centerline, traj_mask=traj_mask, point_mask=point_mask
+    )
+    if mode not in ("point", "segment"):
+        raise ValueError(f"`mode` must be 'point' or 'segment', got {mode!r}")
+    dtype = compute_dtype(traj, centerline)
+    xy = traj.to(dtype)
+    batch = xy.shape[0]
+    rad = _as_batch_param("radius", radius, batch, xy, positive=False)
+
+    line = centerline.to(dtype)
+    line_valid = _point_validity(line, point_mask)
+    line = torch.where(line_valid.unsqueeze(-1), line, torch.zeros_like(line))
+    step_valid = _point_validity(xy, traj_mask)
+    query = torch.where(step_valid.unsqueeze(-1), xy, torch.zeros_like(xy))
+
+    if mode == "point":
+        dist = torch.linalg.vector_norm(query.unsqueeze(2) - line.unsqueeze(1), dim=-1)
+        best, arg = _masked_argmin(dist, line_valid.unsqueeze(1).expand_as(dist), dim=-1)
+        if line.shape[1] > 0:
+            nearest = line.gather(1, arg.unsqueeze(-1).expand(*arg.shape, 2))
+        else:
+            nearest = query
+    else:
+        best, nearest = _segment_nearest(query, line, line_valid)
+    snapped = step_valid & (best <= rad[:, None])
+    return Snapped(torch.where(snapped.unsqueeze(-1), nearest, xy), snapped)
+
+
+@torch.no_grad()
+def stps_targets(
+    lanes: RelevantLanes,
+    target_lane: Tensor,
+    gt_traj: Tensor,
+    radius: float | Tensor,
+    *,
+    gt_mask: Tensor | None = None,
+    mode: str = "point",
+) -> Snapped:
+    """STPS regression target: the expert trajectory snapped onto the target slot's lane.
+
+    Samples labelled ``IGNORE_INDEX`` (no usable lane) keep the expert trajectory.
+
+    Args:
+        lanes: the :class:`RelevantLanes` of the sample.
+        target_lane: (B,) long slot labels (:func:`label_target_lane`).
+        gt_traj: (B, T, 2) expert trajectory.
+        radius: snapping radius in metres, a float or (B,).
+        gt_mask: (B, T) bool valid steps.
+        mode: ``"point"`` (paper) or ``"segment"``, see :func:`snap_to_centerline`.
+
+    Returns:
+        :class:`Snapped` (B, T, 2) target and (B, T) snapped mask.
+
+    Shape:
+        - target_lane: (B,); gt_traj: (B, T, 2); gt_mask: (B, T)
+        - output points: (B, T, 2); snapped: (B, T)
+    """
+    dims = Dims()
+    dims.check("lanes.points", lanes.points, "B 3 P 2")
+    dims.check("target_lane", target_lane, "B")
+    check_index("target_lane", target_lane)
+    check_same_device("lanes.points", lanes.points, target_lane=target_lane)
+    batch, _, num_points, _ = lanes.points.shape
+    known = (target_lane >= 0) & (target_lane < NUM_SLOTS)
+    slot = target_lane.clamp(0, NUM_SLOTS - 1)
+    line = lanes.points.gather(1, slot[:, None, None, None].expand(batch, 1, num_points, 2))
+    line_mask = lanes.point_mask.gather(1, slot[:, None, None].expand(batch, 1, num_points))
+    return snap_to_centerline(
+        gt_traj,
+        line.squeeze(1),
+        radius,
+        traj_mask=gt_mask,
+        point_mask=line_mask.squeeze(1) & known.unsqueeze(-1),
+        mode=mode,
+    )
