@@ -10,7 +10,18 @@ K modes. Frame: right-handed 2-D, metres, headings counter-clockwise from +x; a 
 on the LEFT of the ego when ``(p - ego) x (cos h, sin h) < 0``.
 """
 
-from .losses import MTPSLoss, STPSLoss, mtps_loss, stps_loss
+from .losses import (
+    BENCH2DRIVE_EGO_SIZE,
+    MTPSLoss,
+    NTPSLoss,
+    PGSLoss,
+    PGSLossOutput,
+    STPSLoss,
+    mtps_loss,
+    ntps_loss,
+    pgs_loss,
+    stps_loss,
+)
 from .targets import (
     IGNORE_INDEX,
     LaneClassCounter,
@@ -28,10 +39,14 @@ from .targets import (
 __version__ = "0.1.0"
 
 __all__ = [
+    "BENCH2DRIVE_EGO_SIZE",
     "IGNORE_INDEX",
     "LaneClassCounter",
     "LaneSlot",
     "MTPSLoss",
+    "NTPSLoss",
+    "PGSLoss",
+    "PGSLossOutput",
     "RelevantLanes",
     "STPSLoss",
     "Snapped",
@@ -41,6 +56,8 @@ __all__ = [
     "inverse_frequency_weights",
     "label_target_lane",
     "mtps_loss",
+    "ntps_loss",
+    "pgs_loss",
     "snap_to_centerline",
     "stps_loss",
     "stps_targets",

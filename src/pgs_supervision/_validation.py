@@ -62,7 +62,7 @@ class Dims:
         actual = shape[len(shape) - len(fixed) :]
         bound: list[object] = []
         ok = True
-        for token, size in zip(fixed, actual):
+        for token, size in zip(fixed, actual, strict=True):
             if token.isdigit():
                 ok = ok and size == int(token)
                 bound.append(int(token))
@@ -70,13 +70,13 @@ class Dims:
                 ok = ok and size == self.sizes[token]
                 bound.append(self.sizes[token])
             else:
-                bound.append(size)
+                bound.append(token)
         if not ok:
             prefix = ["..."] if leading else []
             raise ValueError(
                 f"`{name}` must have shape {expected} = {_fmt(prefix + bound)}, got {_fmt(shape)}"
             )
-        for token, size in zip(fixed, actual):
+        for token, size in zip(fixed, actual, strict=True):
             if not token.isdigit():
                 self.sizes.setdefault(token, size)
         return x

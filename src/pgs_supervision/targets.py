@@ -82,7 +82,8 @@ class RelevantLanes(NamedTuple):
         point_mask: (B, 3, P) bool, valid points of each slot's polyline.
     """
 
-    index: Tensor
+    # The contract names this field ``index``; it shadows ``tuple.index`` by design.
+    index: Tensor  # type: ignore[assignment]
     valid: Tensor
     distance: Tensor
     points: Tensor
@@ -146,9 +147,7 @@ def _masked_argmin(values: Tensor, valid: Tensor, dim: int) -> tuple[Tensor, Ten
     return masked.min(dim=dim)
 
 
-def _segment_nearest(
-    query: Tensor, poly: Tensor, poly_mask: Tensor
-) -> tuple[Tensor, Tensor]:
+def _segment_nearest(query: Tensor, poly: Tensor, poly_mask: Tensor) -> tuple[Tensor, Tensor]:
     """Nearest location on a masked polyline for every query point.
 
     Segments join consecutive valid points; an isolated valid point is a degenerate
@@ -532,6 +531,7 @@ class LaneClassCounter(nn.Module):
         self.counts.zero_()
 
     def extra_repr(self) -> str:
+        """Hyper-parameters shown in ``repr``."""
         return f"num_classes={self.num_classes}"
 
 
