@@ -1,0 +1,1 @@
+"""Examples built on pgs-supervision (run as ``python -m examples.vad_like.<module>``)."""

@@ -1,0 +1,1 @@
+"""Reference VAD-like planner on highway-env: data, model, training, closed-loop evaluation."""

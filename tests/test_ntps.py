@@ -1,0 +1,288 @@
+"""Tests of the NTPS loss (hinge on SAT-overlapping future boxes)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from pgs_supervision import BENCH2DRIVE_EGO_SIZE, NTPSLoss, ntps_loss
+
+CAR = (4.5, 1.8)
+
+
+def line(x0: float, x1: float, y: float = 0.0, steps: int = 6) -> torch.Tensor:
+    return torch.stack([torch.linspace(x0, x1, steps), torch.full((steps,), y)], -1)
+
+
+def head_on() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Ego driving +x at 2 m/step, an oncoming car at -2 m/step, 0.5 m to the left."""
+    ego = line(1, 6)[None]
+    agent = line(12, 2, 0.5)[None, None]
+    return ego, agent, torch.tensor([[CAR]])
+
+
+def circumradius(size: tuple[float, float]) -> float:
+    return 0.5 * math.hypot(*size)
+
+
+class TestNTPSValues:
+    def test_head_on_hand_computed(self) -> None:
+        ego, agent, size = head_on()
+        # Boxes overlap at t = 3, 4, 5 (|dx| = 2, 1, 4 < (4.892 + 4.5) / 2).
+        beta = circumradius(BENCH2DRIVE_EGO_SIZE) + circumradius(CAR)
+        gaps = [math.hypot(2, 0.5), math.hypot(1, 0.5), math.hypot(4, 0.5)]
+        expect = sum(beta - g for g in gaps)
+        loss = ntps_loss(ego, agent, size, reduction="none")
+        assert loss.shape == (1,)
+        assert loss.item() == pytest.approx(expect, rel=1e-5)
+        # A fixed margin of 3 m drops the t = 5 step (gap 4.03 m > 3 m).
+        fixed = ntps_loss(ego, agent, size, margin=3.0)
+        assert fixed.item() == pytest.approx((3 - gaps[0]) + (3 - gaps[1]), rel=1e-5)
+
+    def test_zero_when_no_box_overlaps(self) -> None:
+        ego = line(0, 10)[None].requires_grad_()
+        agent = line(0, 10, 4.0)[None, None]  # parallel lane, 4 m to the left
+        loss = ntps_loss(ego, agent, torch.tensor([[CAR]]))
+        assert loss.item() == 0.0
+        loss.backward()
+        assert ego.grad is not None and (ego.grad == 0).all()
+
+    def test_gradient_step_increases_distance(self) -> None:
+        ego, agent, size = head_on()
+        ego = ego.clone().requires_grad_()
+        ntps_loss(ego, agent, size).backward()
+        assert ego.grad is not None
+        moved = ego.detach() - 0.1 * ego.grad
+        before = torch.linalg.vector_norm(ego.detach() - agent[:, 0], dim=-1)
+        after = torch.linalg.vector_norm(moved - agent[:, 0], dim=-1)
+        overl = ego.grad.abs().sum(-1) > 0
+        assert overl.sum() == 3
+        assert (after[overl] > before[overl]).all()
+
+    def test_no_gradient_to_agents_when_detached(self) -> None:
+        ego, agent, size = head_on()
+        ego = ego.clone().requires_grad_()
+        agent = agent.clone().requires_grad_()
+        ntps_loss(ego, agent, size).backward()
+        assert agent.grad is None
+        agent.grad = None
+        ntps_loss(ego, agent, size, detach_agents=False).backward()
+        assert agent.grad is not None and agent.grad.abs().sum() > 0
+
+    def test_coinciding_centres_give_finite_gradient(self) -> None:
+        ego = line(0, 5)[None].requires_grad_()
+        loss = ntps_loss(ego, ego.detach()[:, None].clone(), torch.tensor([[CAR]]))
+        loss.backward()
+        assert ego.grad is not None and torch.isfinite(ego.grad).all()
+        assert loss.item() > 0
+
+    def test_agent_mask_and_non_finite_agents(self) -> None:
+        ego, agent, size = head_on()
+        both = torch.cat([agent, agent], 1)
+        sizes = torch.cat([size, size], 1)
+        one = ntps_loss(ego, agent, size)
+        masked = ntps_loss(ego, both, sizes, agent_mask=torch.tensor([[True, False]]))
+        torch.testing.assert_close(masked, one)
+        nan_agent = both.clone()
+        nan_agent[0, 1] = float("nan")
+        torch.testing.assert_close(ntps_loss(ego, nan_agent, sizes), one)
+
+    def test_stationary_agent_keeps_start_heading(self) -> None:
+        # A car parked across the road (yaw pi/2) 3 m ahead of the ego's path, 2.5 m left.
+        ego = line(0, 10)[None]
+        parked = torch.tensor([[3.0, 2.5]]).expand(6, 2)[None, None].clone()
+        size = torch.tensor([[CAR]])
+        across = ntps_loss(
+            ego,
+            parked,
+            size,
+            agent_start_xy=torch.tensor([[[3.0, 2.5]]]),
+            agent_start_heading=torch.tensor([[math.pi / 2]]),
+        )
+        along = ntps_loss(
+            ego,
+            parked,
+            size,
+            agent_start_xy=torch.tensor([[[3.0, 2.5]]]),
+            agent_start_heading=torch.tensor([[0.0]]),
+        )
+        assert across.item() > 0  # the transverse car reaches into the ego's path
+        assert along.item() == 0.0  # aligned it stays 2.5 m to the left, clear
+
+    @pytest.mark.parametrize("reduction", ["none", "mean", "sum"])
+    def test_empty_agents(self, reduction: str) -> None:
+        ego = line(0, 5)[None].expand(2, -1, -1).clone().requires_grad_()
+        loss = ntps_loss(ego, torch.zeros(2, 0, 6, 2), torch.zeros(2, 0, 2), reduction=reduction)
+        assert not torch.isnan(loss).any()
+        assert (loss == 0).all()
+        loss.sum().backward()
+
+    def test_empty_batch(self) -> None:
+        loss = ntps_loss(torch.zeros(0, 6, 2), torch.zeros(0, 3, 6, 2), torch.zeros(0, 3, 2))
+        assert loss.item() == 0.0
+
+    def test_gradcheck(self) -> None:
+        ego, agent, size = head_on()
+        ego = ego.double().requires_grad_()
+        assert torch.autograd.gradcheck(
+            lambda e: ntps_loss(e, agent.double(), size.double()), (ego,)
+        )
+
+    @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+    def test_half_precision(self, dtype: torch.dtype) -> None:
+        ego, agent, size = head_on()
+        loss = ntps_loss(ego.to(dtype), agent.to(dtype), size.to(dtype))
+        assert loss.dtype == torch.float32
+        torch.testing.assert_close(loss, ntps_loss(ego, agent, size), atol=5e-2, rtol=2e-2)
+
+
+class TestModes:
+    def modes(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        ego, agent, size = head_on()
+        clear = line(12, 2, 6.0)[None, None]  # same motion, 6 m to the left: no overlap
+        traj = torch.stack([agent[:, 0], clear[:, 0]], 1)[:, None]  # (1, 1, K=2, T, 2)
+        return ego, traj, size, torch.tensor([[[0.0, math.log(3.0)]]])  # p = 1/4, 3/4
+
+    def test_top1_all_weighted(self) -> None:
+        ego, traj, size, scores = self.modes()
+        colliding = ntps_loss(ego, traj[:, :, 0], size).item()
+        assert colliding > 0
+        top1 = ntps_loss(ego, traj, size, agent_scores=scores)
+        assert top1.item() == 0.0  # the likely mode is clear
+        flipped = ntps_loss(ego, traj, size, agent_scores=scores.flip(-1))
+        assert flipped.item() == pytest.approx(colliding)
+        every = ntps_loss(ego, traj, size, agent_modes="all")
+        assert every.item() == pytest.approx(colliding)
+        weighted = ntps_loss(ego, traj, size, agent_scores=scores, agent_modes="weighted")
+        assert weighted.item() == pytest.approx(0.25 * colliding, rel=1e-5)
+
+    def test_scores_required(self) -> None:
+        ego, traj, size, _ = self.modes()
+        with pytest.raises(ValueError, match="needs `agent_scores`"):
+            ntps_loss(ego, traj, size)
+        with pytest.raises(ValueError, match="`agent_modes`"):
+            ntps_loss(ego, traj, size, agent_modes="best")
+
+    def test_module_equals_function(self) -> None:
+        ego, traj, size, scores = self.modes()
+        for mode in ("top1", "all", "weighted"):
+            mod = NTPSLoss(2.5, CAR, agent_modes=mode, reduction="sum")
+            torch.testing.assert_close(
+                mod(ego, traj, size, agent_scores=scores),
+                ntps_loss(
+                    ego,
+                    traj,
+                    size,
+                    margin=2.5,
+                    ego_size=CAR,
+                    agent_modes=mode,
+                    agent_scores=scores,
+                    reduction="sum",
+                ),
+            )
+        assert "agent_modes='top1'" in repr(NTPSLoss())
+
+
+class TestNTPSProperties:
+    @given(
+        st.floats(-math.pi, math.pi),
+        st.floats(-1e4, 1e4),
+        st.floats(-1e4, 1e4),
+        st.integers(0, 2**31 - 1),
+    )
+    def test_rigid_motion_invariance(self, theta: float, tx: float, ty: float, seed: int) -> None:
+        g = torch.Generator().manual_seed(seed)
+        ego = torch.cumsum(torch.rand(1, 6, 2, generator=g, dtype=torch.float64) * 2, 1)
+        agents = ego[:, None] + torch.randn(1, 4, 6, 2, generator=g, dtype=torch.float64) * 2.5
+        size = torch.rand(1, 4, 2, generator=g, dtype=torch.float64) * 3 + 1
+        c, s = math.cos(theta), math.sin(theta)
+        rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+        shift = torch.tensor([tx, ty], dtype=torch.float64)
+
+        def move(x: torch.Tensor) -> torch.Tensor:
+            return x @ rot.T + shift
+
+        kw = {
+            "agent_start_xy": agents[:, :, 0] - 0.5,
+            "agent_start_heading": torch.zeros(1, 4).double(),
+        }
+        base = ntps_loss(
+            ego,
+            agents,
+            size,
+            ego_start_xy=torch.zeros(1, 2).double(),
+            ego_start_heading=torch.zeros(1).double(),
+            **kw,
+            reduction="none",
+        )
+        moved = ntps_loss(
+            move(ego),
+            move(agents),
+            size,
+            ego_start_xy=shift[None],
+            ego_start_heading=torch.tensor([theta]).double(),
+            agent_start_xy=move(kw["agent_start_xy"]),
+            agent_start_heading=kw["agent_start_heading"] + theta,
+            reduction="none",
+        )
+        torch.testing.assert_close(moved, base, atol=1e-6, rtol=1e-6)
+
+    @given(st.integers(0, 2**31 - 1), st.integers(0, 3))
+    def test_padding_agents_do_not_change_result(self, seed: int, pad: int) -> None:
+        g = torch.Generator().manual_seed(seed)
+        ego = torch.cumsum(torch.rand(2, 6, 2, generator=g) * 2, 1)
+        agents = ego[:, None] + torch.randn(2, 3, 6, 2, generator=g) * 3
+        size = torch.rand(2, 3, 2, generator=g) * 3 + 1
+        ref = ntps_loss(ego, agents, size, reduction="none")
+        junk = torch.randn(2, pad, 6, 2, generator=g)
+        padded = ntps_loss(
+            ego,
+            torch.cat([agents, ego[:, None].expand(-1, pad, -1, -1) + junk], 1),
+            torch.cat([size, torch.ones(2, pad, 2)], 1),
+            agent_mask=torch.cat([torch.ones(2, 3), torch.zeros(2, pad)], 1).bool(),
+            reduction="none",
+        )
+        torch.testing.assert_close(padded, ref)
+
+
+class TestNTPSBadInput:
+    def test_shapes(self) -> None:
+        ego, agent, size = head_on()
+        with pytest.raises(
+            ValueError,
+            match=r"`agent_traj` must have shape \(B, A, T, 2\) = \(1, A, 6, 2\), "
+            r"got \(1, 1, 5, 2\)",
+        ):
+            ntps_loss(ego, agent[:, :, :5], size)
+        with pytest.raises(ValueError, match="`agent_size`"):
+            ntps_loss(ego, agent, torch.zeros(1, 2, 2))
+        with pytest.raises(ValueError, match="`ego_traj`"):
+            ntps_loss(ego[..., :1], agent, size)
+        with pytest.raises(ValueError, match="`agent_scores`"):
+            ntps_loss(ego, agent, size, agent_scores=torch.zeros(1, 1, 6))
+        with pytest.raises(TypeError, match="`agent_mask` must be a bool tensor"):
+            ntps_loss(ego, agent, size, agent_mask=torch.ones(1, 1))
+        with pytest.raises(TypeError, match="`agent_traj` must be a floating-point tensor"):
+            ntps_loss(ego, agent.long(), size)
+        with pytest.raises(ValueError, match="`margin`"):
+            NTPSLoss(margin=-1.0)
+        with pytest.raises(ValueError, match="`ego_size`"):
+            ntps_loss(ego, agent, size, ego_size=(1.0,))  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_compile_fullgraph_matches_eager() -> None:
+    torch._dynamo.reset()
+    g = torch.Generator().manual_seed(0)
+    ego = torch.cumsum(torch.rand(4, 6, 2, generator=g) * 2, 1)
+    agents = ego[:, None, None] + torch.randn(4, 5, 3, 6, 2, generator=g) * 3
+    size = torch.rand(4, 5, 2, generator=g) * 3 + 1
+    scores = torch.randn(4, 5, 3, generator=g)
+    loss = NTPSLoss(agent_modes="weighted")
+    eager = loss(ego, agents, size, agent_scores=scores)
+    compiled = torch.compile(loss, fullgraph=True)(ego, agents, size, agent_scores=scores)
+    torch.testing.assert_close(compiled, eager)
