@@ -1,0 +1,65 @@
+"""The public API: exports, docstrings, the README quickstart and the examples run."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import pgs_supervision
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_all_is_sorted_unique_and_importable() -> None:
+    names = pgs_supervision.__all__
+    assert names == sorted(names)
+    assert len(set(names)) == len(names)
+    for name in names:
+        obj = getattr(pgs_supervision, name)
+        if callable(obj):
+            assert obj.__doc__, f"{name} has no docstring"
+
+
+def test_version() -> None:
+    assert pgs_supervision.__version__ == "0.1.0"
+
+
+@pytest.mark.parametrize("module", ["targets", "losses", "sat"])
+def test_submodule_all_is_sorted(module: str) -> None:
+    mod = __import__(f"pgs_supervision.{module}", fromlist=["__all__"])
+    assert mod.__all__ == sorted(mod.__all__)
+    for name in mod.__all__:
+        assert getattr(mod, name) is getattr(pgs_supervision, name, getattr(mod, name))
+
+
+def test_readme_quickstart_runs() -> None:
+    text = (ROOT / "README.md").read_text()
+    block = re.findall(r"```python\n(.*?)```", text, re.S)[0]
+    scope: dict[str, object] = {}
+    exec(compile(block, "README.md", "exec"), scope)
+    assert scope["label"].tolist() == [1]  # type: ignore[attr-defined]
+
+
+def test_quickstart_example_runs() -> None:
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "examples" / "quickstart.py")],
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=120,
+    )
+    assert "target lane: LEFT" in out.stdout
+
+
+def test_docstring_examples() -> None:
+    import doctest
+
+    for module in ("targets", "losses"):
+        mod = __import__(f"pgs_supervision.{module}", fromlist=["x"])
+        result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
+        assert result.failed == 0, module
+        assert result.attempted > 0, module
