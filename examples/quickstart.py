@@ -37,9 +37,8 @@ def main() -> None:
     names = [s.name for s in LaneSlot]
     print("relevant lanes (slot -> input lane, distance m):")
     for slot, name in enumerate(names):
-        print(
-            f"  {name:<8} lane {int(lanes.index[0, slot]):>2}  d = {float(lanes.distance[0, slot]):.2f}"
-        )
+        lane, dist = int(lanes.index[0, slot]), float(lanes.distance[0, slot])
+        print(f"  {name:<8} lane {lane:>2}  d = {dist:.2f}")
 
     # A planner with one trajectory per slot; here it copies the expert for every slot.
     plan = scene["expert"][:, None].repeat(1, 3, 1, 1).requires_grad_()
@@ -60,9 +59,8 @@ def main() -> None:
         e, s = scene["expert"][0, t].tolist(), out.stps_target[0, t].tolist()
         flag = "snapped" if out.stps_snapped[0, t] else ""
         print(f"  t={t}: ({e[0]:5.1f}, {e[1]:5.2f}) -> ({s[0]:5.1f}, {s[1]:5.2f}) {flag}")
-    print(
-        f"collisions with the oncoming car at steps: {out.collisions[0, 0].nonzero().flatten().tolist()}"
-    )
+    steps = out.collisions[0, 0].nonzero().flatten().tolist()
+    print(f"collisions with the oncoming car at steps: {steps}")
     print(
         f"losses: total {out.total.item():.3f} = MTPS {out.mtps.item():.3f} + 0.3 x STPS "
         f"{out.stps.item():.3f} + NTPS {out.ntps.item():.3f} + imitation {out.imitation.item():.3f}"
