@@ -1,0 +1,628 @@
+"""highway-env glue: building scenario environments and reading perception from them.
+
+Frames. highway-env draws its world with y pointing *down* (a positive lateral offset is
+to the right of travel, headings turn clockwise on screen). Everything this example hands
+to the model and to :mod:`pgs_supervision` is in the library's right-handed **ego frame**,
+and exactly one function converts, :func:`world_to_ego`::
+
+        y (left)
+        ^
+        |      ego at the origin, heading 0 along +x
+        +-----> x (forward)
+
+Typical use::
+
+    env = make_env(scenario_by_name("highway"), seed=0)      # IDM expert ego
+    sample = observe(env)                                    # model inputs, no futures
+    env.unwrapped.step(None)                                 # +0.5 s (2 Hz frames)
+
+``make_env(..., for_control=True)`` keeps the environment's own ego under a
+``ContinuousAction`` (normalised [acceleration, steering]) for a closed-loop runner; the
+same :func:`observe` builds its model inputs.
+
+Note: creating ``intersection-v0`` rewrites class attributes of ``IDMVehicle`` for the
+whole process; :func:`make_env` restores the defaults before building any environment, so
+environments made one after another behave as if each had its own process (do not step
+two environments of different kinds in an interleaved way in one process).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+
+import gymnasium as gym
+import highway_env  # noqa: F401  (registers the environments)
+import numpy as np
+from highway_env.road.lane import AbstractLane
+from highway_env.road.road import RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+from .dataset import COMMANDS, MAX_AGENTS, MAX_LANES, POINTS
+from .scenarios import Scenario
+
+__all__ = [
+    "COMMANDS",
+    "GOAL_DISTANCE",
+    "MAX_AGENTS",
+    "MAX_LANES",
+    "POINTS",
+    "PerceivedLanes",
+    "Perception",
+    "ego_vehicle",
+    "heading_to_ego",
+    "lane_chains",
+    "make_env",
+    "observe",
+    "perceive_lanes",
+    "restore_idm_defaults",
+    "route_goal",
+    "vector_to_ego",
+    "world_to_ego",
+]
+
+GOAL_DISTANCE = 40.0
+"""Goal point distance along the route ahead of the ego, metres."""
+
+LaneIndex = tuple[str, str, int]
+
+# Snapshot of IDMVehicle's class-level parameters before any environment rewrites them.
+_IDM_DEFAULTS = {k: v for k, v in vars(IDMVehicle).items() if k.isupper()}
+
+
+def restore_idm_defaults() -> None:
+    """Resets ``IDMVehicle``'s class attributes to their import-time values."""
+    for key, value in _IDM_DEFAULTS.items():
+        setattr(IDMVehicle, key, value)
+
+
+# ----------------------------------------------------------------------------- frames
+def world_to_ego(xy: np.ndarray, ego_xy: np.ndarray, ego_heading: float) -> np.ndarray:
+    """Converts highway-env world points to the right-handed ego frame.
+
+    Flips y (highway-env is y-down), then translates to the ego centre and rotates so the
+    ego heading is 0: x forward, y left.
+
+    Args:
+        xy: (..., 2) world points (highway-env frame), metres.
+        ego_xy: (2,) ego centre in the world frame.
+        ego_heading: ego heading in highway-env's convention (clockwise on screen), rad.
+
+    Returns:
+        (..., 2) float64 points in the ego frame.
+    """
+    d = np.asarray(xy, dtype=np.float64) - np.asarray(ego_xy, dtype=np.float64)
+    return vector_to_ego(d, ego_heading)
+
+
+def vector_to_ego(v: np.ndarray, ego_heading: float) -> np.ndarray:
+    """Converts world vectors (offsets, velocities) to the ego frame (no translation).
+
+    Shape:
+        v (..., 2) -> (..., 2).
+    """
+    v = np.asarray(v, dtype=np.float64)
+    h = -ego_heading  # right-handed heading of the ego
+    c, s = math.cos(h), math.sin(h)
+    x, y = v[..., 0], -v[..., 1]
+    return np.stack([c * x + s * y, -s * x + c * y], axis=-1)
+
+
+def heading_to_ego(heading: np.ndarray | float, ego_heading: float) -> np.ndarray:
+    """World headings (highway-env convention) to ego-frame headings, wrapped to [-pi, pi)."""
+    h = -(np.asarray(heading, dtype=np.float64) - ego_heading)
+    return (h + math.pi) % (2.0 * math.pi) - math.pi
+
+
+# ------------------------------------------------------------------------ environments
+def ego_vehicle(env: gym.Env) -> Vehicle:
+    """The ego (first controlled) vehicle of ``env``."""
+    u: Any = env.unwrapped
+    return u.vehicle
+
+
+def _base_config(scenario: Scenario, for_control: bool) -> dict[str, Any]:
+    config: dict[str, Any] = {
+        "simulation_frequency": scenario.sim_hz,
+        "policy_frequency": 2,
+        "observation": {"type": "Kinematics", "vehicles_count": 5},
+        "duration": 1e6,  # episode length is the caller's business
+        "offscreen_rendering": True,
+    }
+    if for_control:
+        config["action"] = {"type": "ContinuousAction"}
+    config.update(scenario.config)
+    if scenario.destinations:
+        config.pop("destination", None)
+    return config
+
+
+def _seeded_choices(scenario: Scenario, seed: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), 0xE60])
+
+
+def make_env(
+    scenario: Scenario,
+    seed: int,
+    *,
+    for_control: bool = False,
+    config: Mapping[str, Any] | None = None,
+) -> gym.Env:
+    """Builds and resets the environment of ``scenario`` for episode ``seed``.
+
+    The episode is a deterministic function of ``(scenario, seed)``. By default the ego is
+    replaced right after ``reset`` by an ``IDMVehicle`` (IDM + MOBIL) expert that follows
+    the scenario's route. With ``for_control=True`` the ego is the environment's own
+    vehicle under a ``ContinuousAction``, started in the same place, for a closed-loop
+    runner to drive. Either way ``env.unwrapped`` carries ``pgs_route`` (the planned lane
+    route, or None to follow the road), ``pgs_command`` (index into :data:`COMMANDS`) and
+    ``pgs_scenario``; step it with ``env.unwrapped.step(action)`` (``None`` for the expert),
+    one call = 0.5 s.
+
+    Args:
+        scenario: the scenario.
+        seed: episode seed (``reset(seed=seed)``; the obstacle, ramp start and exit are
+            drawn from it too).
+        for_control: leave the ego to an external ``ContinuousAction`` controller.
+        config: further highway-env configuration overrides.
+    """
+    restore_idm_defaults()
+    cfg = _base_config(scenario, for_control)
+    rng = _seeded_choices(scenario, seed)
+    destination = None
+    if scenario.destinations:
+        destination = scenario.destinations[int(rng.integers(len(scenario.destinations)))]
+        if scenario.env_id.startswith("intersection"):
+            cfg["destination"] = destination
+    if config:
+        cfg.update(config)
+    env = (
+        _control_class(scenario.env_id)(config=cfg)
+        if for_control
+        else gym.make(scenario.env_id, config=cfg)
+    )
+    env.reset(seed=int(seed))
+    u: Any = env.unwrapped
+    road = u.road
+    old = u.vehicle
+
+    if scenario.ego_lane is not None:
+        lane = road.network.get_lane(scenario.ego_lane)
+        lo, hi = scenario.ego_longitudinal
+        s = float(rng.uniform(lo, hi))
+        position, heading, speed = lane.position(s, 0.0), lane.heading_at(s), scenario.ego_speed
+        lane_index: LaneIndex | None = scenario.ego_lane
+        # The environment's own ego becomes ordinary traffic; vehicles too close go.
+        traffic = IDMVehicle(road, old.position.copy(), old.heading, old.speed)
+        road.vehicles[road.vehicles.index(old)] = traffic
+        road.vehicles = [
+            v for v in road.vehicles if v is old or np.linalg.norm(v.position - position) > 15.0
+        ]
+    else:
+        position, heading, speed = old.position.copy(), old.heading, old.speed
+        lane_index = old.lane_index
+
+    if scenario.extra_vehicles and scenario.extra_lanes:
+        _add_traffic(road, scenario, rng, position)
+
+    if for_control:
+        ego = (
+            old
+            if scenario.ego_lane is None
+            else u.action_type.vehicle_class(road, np.array(position, dtype=float), heading, speed)
+        )
+    else:
+        ego = IDMVehicle(
+            road,
+            np.array(position, dtype=float),
+            heading,
+            speed,
+            target_lane_index=lane_index,
+            target_speed=speed,
+        )
+    if ego is not old:
+        if old in road.vehicles:
+            road.vehicles[road.vehicles.index(old)] = ego
+        else:
+            road.vehicles.append(ego)
+        u.controlled_vehicles = [ego]
+
+    start_lane = road.network.get_closest_lane_index(ego.position, ego.heading)
+    route: list[tuple[str, str, int | None]] | None = None
+    if destination is not None:
+        path = road.network.shortest_path(start_lane[1], destination)
+        route = [start_lane] + [(path[i], path[i + 1], None) for i in range(len(path) - 1)]
+        if isinstance(ego, IDMVehicle):
+            ego.route = list(route)
+    if scenario.obstacle is not None:
+        _add_obstacle(road, scenario, rng, ego, start_lane)
+    if isinstance(ego, IDMVehicle):
+        ego.target_lane_index = start_lane
+    u.pgs_route = route
+    u.pgs_command = _route_command(road.network, start_lane, route)
+    u.pgs_scenario = scenario
+    return env
+
+
+_CONTROL_CLASSES: dict[str, type] = {}
+
+
+def _control_class(env_id: str) -> type:
+    """The environment class of ``env_id`` with rewards that accept continuous actions.
+
+    merge-v0 and roundabout-v0 compute a lane-change reward with ``action in [0, 2]``,
+    which fails for a ``ContinuousAction`` array; rewards are not used here, so the
+    subclass hands them a discrete no-op instead.
+    """
+    if env_id not in _CONTROL_CLASSES:
+        from gymnasium.envs.registration import load_env_creator
+
+        base: Any = load_env_creator(str(gym.spec(env_id).entry_point))
+
+        def _rewards(self: Any, action: Any) -> Any:
+            return base._rewards(self, 1 if isinstance(action, np.ndarray) else action)
+
+        _CONTROL_CLASSES[env_id] = type(f"{base.__name__}Control", (base,), {"_rewards": _rewards})
+    return _CONTROL_CLASSES[env_id]
+
+
+def _add_traffic(road: Any, scenario: Scenario, rng: np.random.Generator, ego_xy: Any) -> None:
+    occupied = [np.asarray(ego_xy, dtype=float)] + [v.position for v in road.vehicles]
+    for _ in range(scenario.extra_vehicles):
+        for _try in range(10):
+            lane_index = scenario.extra_lanes[int(rng.integers(len(scenario.extra_lanes)))]
+            lane = road.network.get_lane(lane_index)
+            s = float(rng.uniform(0.0, lane.length * 0.8))
+            xy = lane.position(s, 0.0)
+            if all(np.linalg.norm(xy - p) > 15.0 for p in occupied):
+                v = IDMVehicle(
+                    road,
+                    xy,
+                    lane.heading_at(s),
+                    float(rng.uniform(23.0, 29.0)),
+                    target_lane_index=lane_index,
+                )
+                v.randomize_behavior()
+                road.vehicles.append(v)
+                occupied.append(xy)
+                break
+
+
+def _add_obstacle(
+    road: Any, scenario: Scenario, rng: np.random.Generator, ego: Vehicle, lane_index: LaneIndex
+) -> None:
+    spec = scenario.obstacle
+    assert spec is not None
+    lane = road.network.get_lane(lane_index)
+    s0 = lane.local_coordinates(ego.position)[0]
+    s = s0 + float(rng.uniform(*spec.distance))
+    stopped = bool(rng.uniform() < spec.stopped_prob)
+    speed = 0.0 if stopped else float(rng.uniform(*spec.speed))
+    xy = lane.position(s, 0.0)
+    road.vehicles = [v for v in road.vehicles if v is ego or np.linalg.norm(v.position - xy) > 12.0]
+    road.vehicles.append(Vehicle(road, xy, lane.heading_at(s), speed))
+
+
+def _route_command(
+    network: RoadNetwork,
+    start: LaneIndex,
+    route: Sequence[tuple[str, str, int | None]] | None,
+) -> int:
+    """Left / right / straight from the route's net heading change; follow without route."""
+    if not route:
+        return COMMANDS.index("follow")
+    last = route[-1]
+    end_lane = network.get_lane((last[0], last[1], last[2] if last[2] is not None else 0))
+    start_lane = network.get_lane(start)
+    h0 = start_lane.heading_at(start_lane.length)
+    h1 = end_lane.heading_at(end_lane.length)
+    turn = float(heading_to_ego(h1, h0))  # counter-clockwise positive = left
+    if turn > math.radians(45):
+        return COMMANDS.index("left")
+    if turn < -math.radians(45):
+        return COMMANDS.index("right")
+    return COMMANDS.index("straight")
+
+
+def route_goal(env: gym.Env, distance: float = GOAL_DISTANCE) -> np.ndarray:
+    """The point ``distance`` metres ahead along the ego's route, in the ego frame.
+
+    Walks from the ego's projection on the nearest lane of ``pgs_route`` (the nearest lane
+    of the network when there is no route) through the following lanes of the route (the
+    road's own continuation without route); stops at the end of the last lane.
+
+    Returns:
+        (2,) float64 goal point in the ego frame.
+    """
+    u: Any = env.unwrapped
+    network: RoadNetwork = u.road.network
+    ego = u.vehicle
+    route = getattr(u, "pgs_route", None)
+    if route:
+        candidates = []
+        for step in route:
+            ids = [step[2]] if step[2] is not None else range(len(network.graph[step[0]][step[1]]))
+            candidates += [(step[0], step[1], i) for i in ids]
+        current = min(candidates, key=lambda li: network.get_lane(li).distance(ego.position))
+        pos = next(i for i, st in enumerate(route) if st[:2] == current[:2])
+        remaining_route = list(route[pos + 1 :])
+    else:
+        current = network.get_closest_lane_index(ego.position, ego.heading)
+        remaining_route = []
+    lane = network.get_lane(current)
+    s = float(np.clip(lane.local_coordinates(ego.position)[0], 0.0, lane.length))
+    left = float(distance)
+    for _ in range(64):
+        if s + left <= lane.length:
+            break
+        left -= lane.length - s
+        end = lane.position(lane.length, 0.0)
+        nxt = network.next_lane(current, route=remaining_route, position=end)
+        if nxt == current or nxt[:2] == current[:2]:
+            left = 0.0
+            s = lane.length
+            break
+        current, lane, s = nxt, network.get_lane(nxt), 0.0
+    return world_to_ego(lane.position(s + left, 0.0), ego.position, ego.heading)
+
+
+# -------------------------------------------------------------------------- perception
+@dataclass(frozen=True)
+class Perception:
+    """What the simulated perception sees and how it errs.
+
+    Attributes:
+        point_std: Gaussian jitter of every centerline point, metres.
+        drop_prob: probability that a lane is not perceived.
+        spurious_rate: mean number (Poisson) of spurious lanes per frame: copies of a
+            perceived lane shifted sideways by 0.6-1.5 lane widths.
+        lane_back: centerline crop behind the ego's projection, metres.
+        lane_ahead: centerline crop ahead of the ego's projection, metres.
+        lane_range: centerline points farther than this from the ego are masked, metres.
+        agent_range: agents farther than this are not perceived, metres.
+    """
+
+    point_std: float = 0.1
+    drop_prob: float = 0.05
+    spurious_rate: float = 0.2
+    lane_back: float = 10.0
+    lane_ahead: float = 60.0
+    lane_range: float = 70.0
+    agent_range: float = 60.0
+
+    @classmethod
+    def exact(cls) -> Perception:
+        """Perception without errors (same crops and ranges)."""
+        return cls(point_std=0.0, drop_prob=0.0, spurious_rate=0.0)
+
+
+def _close(a: np.ndarray, b: np.ndarray, tol: float = 0.5) -> bool:
+    return bool(np.linalg.norm(a - b) < tol)
+
+
+def lane_chains(network: RoadNetwork) -> list[list[LaneIndex]]:
+    """Groups lane segments into continuous lanes.
+
+    Segment A continues into B when B starts where A ends with the same direction, B is
+    A's only such successor and A is B's only such predecessor. Every segment belongs to
+    exactly one chain. Cached on the network object.
+
+    Returns:
+        Chains of lane indices, each in driving order.
+    """
+    cached = getattr(network, "_pgs_chains", None)
+    if cached is not None:
+        return cached
+    lanes = network.lanes_dict()
+    ends = {k: (ln.position(ln.length, 0.0), ln.heading_at(ln.length)) for k, ln in lanes.items()}
+    starts = {k: (ln.position(0.0, 0.0), ln.heading_at(0.0)) for k, ln in lanes.items()}
+
+    def joins(a: LaneIndex, b: LaneIndex) -> bool:
+        (pa, ha), (pb, hb) = ends[a], starts[b]
+        return _close(pa, pb) and abs(float(heading_to_ego(hb, ha))) < math.radians(30)
+
+    succ: dict[LaneIndex, list[LaneIndex]] = {k: [] for k in lanes}
+    pred: dict[LaneIndex, list[LaneIndex]] = {k: [] for k in lanes}
+    for a in lanes:
+        for to, group in network.graph.get(a[1], {}).items():
+            for i in range(len(group)):
+                b = (a[1], to, i)
+                if b != a and joins(a, b):
+                    succ[a].append(b)
+                    pred[b].append(a)
+    link = {a: s[0] for a, s in succ.items() if len(s) == 1 and len(pred[s[0]]) == 1}
+    linked_to = set(link.values())
+    chains: list[list[LaneIndex]] = []
+    seen: set[LaneIndex] = set()
+    heads = [k for k in lanes if k not in linked_to] + list(lanes)  # then cycles
+    for head in heads:
+        if head in seen:
+            continue
+        chain = [head]
+        seen.add(head)
+        while chain[-1] in link and link[chain[-1]] not in seen:
+            chain.append(link[chain[-1]])
+            seen.add(chain[-1])
+        chains.append(chain)
+    network._pgs_chains = chains  # per-network cache (highway-env objects are untyped)
+    return chains
+
+
+def _crop_chain(
+    network: RoadNetwork, chain: list[LaneIndex], xy: np.ndarray, back: float, ahead: float
+) -> tuple[np.ndarray, float]:
+    """POINTS world points of ``chain`` around the projection of ``xy``.
+
+    From ``back`` metres behind to ``ahead`` metres past it, clipped to the chain; also the
+    distance of ``xy`` to the chain (``lane.distance``).
+    """
+    segs = [network.get_lane(k) for k in chain]
+    lengths = np.array([ln.length for ln in segs])
+    offsets = np.concatenate([[0.0], np.cumsum(lengths)])
+    dists = [ln.distance(xy) for ln in segs]
+    j = int(np.argmin(dists))
+    s_local = float(np.clip(segs[j].local_coordinates(xy)[0], 0.0, lengths[j]))
+    s = offsets[j] + s_local
+    total = offsets[-1]
+    grid = np.linspace(max(0.0, s - back), min(total, s + ahead), POINTS)
+    seg_of = np.clip(np.searchsorted(offsets, grid, side="right") - 1, 0, len(segs) - 1)
+    pts = np.array(
+        [segs[i].position(float(g - offsets[i]), 0.0) for i, g in zip(seg_of, grid, strict=True)]
+    )
+    return pts, float(dists[j])
+
+
+@dataclass
+class PerceivedLanes:
+    """Centerlines of one frame in the ego frame, before padding.
+
+    Attributes:
+        points: (N, POINTS, 2) centerlines, ego frame.
+        point_mask: (N, POINTS) points within the perception range.
+        chains: (N,) the lane chain of each polyline (its segments' lane indices), None for
+            a spurious lane.
+    """
+
+    points: np.ndarray
+    point_mask: np.ndarray
+    chains: list[list[LaneIndex] | None]
+
+
+def perceive_lanes(
+    env: gym.Env, perception: Perception, rng: np.random.Generator | None = None
+) -> PerceivedLanes:
+    """The (noisy) centerlines around the ego, nearest first, at most :data:`MAX_LANES`."""
+    u: Any = env.unwrapped
+    network: RoadNetwork = u.road.network
+    ego = u.vehicle
+    rng = rng if rng is not None else np.random.default_rng(0)
+    items: list[tuple[float, np.ndarray, np.ndarray, list[LaneIndex] | None]] = []
+    reach = perception.lane_range + perception.lane_back + perception.lane_ahead
+    for chain in lane_chains(network):
+        world, dist = _crop_chain(
+            network, chain, ego.position, perception.lane_back, perception.lane_ahead
+        )
+        if dist > reach:
+            continue
+        pts = world_to_ego(world, ego.position, ego.heading)
+        norm = np.linalg.norm(pts, axis=-1)
+        mask = norm <= perception.lane_range
+        if not mask.any():
+            continue
+        items.append((float(norm[mask].min()), pts, mask, chain))
+    if perception.drop_prob > 0:
+        items = [it for it in items if rng.uniform() >= perception.drop_prob]
+    n_spurious = int(rng.poisson(perception.spurious_rate)) if perception.spurious_rate > 0 else 0
+    for _ in range(n_spurious):
+        if not items:
+            break
+        _, pts, mask, _ = items[int(rng.integers(len(items)))]
+        direction = np.gradient(pts, axis=0)
+        normal = np.stack([-direction[:, 1], direction[:, 0]], axis=-1)
+        normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
+        shift = rng.choice([-1.0, 1.0]) * rng.uniform(0.6, 1.5) * AbstractLane.DEFAULT_WIDTH
+        ghost = pts + shift * normal
+        gmask = mask & (np.linalg.norm(ghost, axis=-1) <= perception.lane_range)
+        if gmask.any():
+            dmin = float(np.linalg.norm(ghost[gmask], axis=-1).min())
+            items.append((dmin, ghost, gmask, None))
+    items.sort(key=lambda it: it[0])
+    items = items[:MAX_LANES]
+    if items:
+        points = np.stack([it[1] for it in items])
+        point_mask = np.stack([it[2] for it in items])
+    else:
+        points = np.zeros((0, POINTS, 2))
+        point_mask = np.zeros((0, POINTS), dtype=bool)
+    if perception.point_std > 0 and len(items):
+        points = points + rng.normal(0.0, perception.point_std, size=points.shape)
+    return PerceivedLanes(points, point_mask, [it[3] for it in items])
+
+
+def _ego_kinematics(vehicle: Vehicle) -> tuple[float, float, float]:
+    """(speed, yaw rate counter-clockwise, acceleration) from the bicycle model's action."""
+    action = getattr(vehicle, "action", None) or {}
+    steering = float(action.get("steering", 0.0))
+    beta = math.atan(0.5 * math.tan(steering))
+    yaw_rate_world = vehicle.speed * math.sin(beta) / (vehicle.LENGTH / 2)
+    return float(vehicle.speed), -yaw_rate_world, float(action.get("acceleration", 0.0))
+
+
+def _observe(
+    env: gym.Env, perception: Perception, rng: np.random.Generator | None
+) -> tuple[dict[str, np.ndarray], list[int], PerceivedLanes]:
+    u: Any = env.unwrapped
+    ego = u.vehicle
+    lanes = perceive_lanes(env, perception, rng)
+    n = len(lanes.chains)
+    centerlines = np.zeros((MAX_LANES, POINTS, 2), dtype=np.float32)
+    point_mask = np.zeros((MAX_LANES, POINTS), dtype=bool)
+    centerlines[:n] = lanes.points
+    point_mask[:n] = lanes.point_mask
+    centerlines[~point_mask] = 0.0
+
+    others = [v for v in u.road.vehicles if v is not ego]
+    dist = np.array([np.linalg.norm(v.position - ego.position) for v in others])
+    order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= perception.agent_range]
+    order = order[:MAX_AGENTS]
+    agent_states = np.zeros((MAX_AGENTS, 7), dtype=np.float32)
+    agent_mask = np.zeros((MAX_AGENTS,), dtype=bool)
+    ids: list[int] = []
+    for slot, i in enumerate(order):
+        v = others[i]
+        xy = world_to_ego(v.position, ego.position, ego.heading)
+        vel = vector_to_ego(v.velocity, ego.heading)
+        h = heading_to_ego(v.heading, ego.heading)
+        agent_states[slot] = (xy[0], xy[1], h, v.LENGTH, v.WIDTH, vel[0], vel[1])
+        agent_mask[slot] = True
+        ids.append(id(v))
+
+    speed, yaw_rate, acc = _ego_kinematics(ego)
+    lane = ego.lane
+    s = lane.local_coordinates(ego.position)[0] if lane is not None else 0.0
+    width = float(lane.width_at(s)) if lane is not None else AbstractLane.DEFAULT_WIDTH
+    sample: dict[str, np.ndarray] = {
+        "centerlines": centerlines,
+        "lane_mask": np.asarray(point_mask.any(axis=1)),
+        "point_mask": point_mask,
+        "agent_states": agent_states,
+        "agent_mask": agent_mask,
+        "ego_state": np.array([speed, yaw_rate, acc, width], dtype=np.float32),
+        "ego_size": np.array([ego.LENGTH, ego.WIDTH], dtype=np.float32),
+        "command": np.array(getattr(u, "pgs_command", 0), dtype=np.int64),
+        "goal": route_goal(env).astype(np.float32),
+    }
+    return sample, ids, lanes
+
+
+def observe(
+    env: gym.Env,
+    perception: Perception | None = None,
+    rng: np.random.Generator | None = None,
+) -> dict[str, np.ndarray]:
+    """The model inputs of the current frame of a live environment (no futures).
+
+    Exactly what :func:`examples.vad_like.dataset.generate` stores for a frame, minus the
+    future labels and bookkeeping (``ego_future*``, ``agent_future*``, ``scenario``,
+    ``seed``, ``frame``). numpy arrays; :func:`examples.vad_like.dataset.to_tensors` makes
+    tensors.
+
+    Args:
+        env: an environment from :func:`make_env`.
+        perception: perception errors and ranges (default: :class:`Perception` ()).
+        rng: randomness of the perception errors (default: a fixed generator).
+
+    Returns:
+        dict with ``centerlines`` (MAX_LANES, POINTS, 2), ``lane_mask`` (MAX_LANES,),
+        ``point_mask`` (MAX_LANES, POINTS), ``agent_states`` (MAX_AGENTS, 7),
+        ``agent_mask`` (MAX_AGENTS,), ``ego_state`` (4,), ``ego_size`` (2,),
+        ``command`` (), ``goal`` (2,).
+    """
+    return _observe(env, perception if perception is not None else Perception(), rng)[0]

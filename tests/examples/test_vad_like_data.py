@@ -1,0 +1,223 @@
+"""Driving data of the VAD-like example: scenarios, frame conversion, labels, cache."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("highway_env")
+warnings.filterwarnings("ignore", category=DeprecationWarning, module="gymnasium.*")
+
+from examples.vad_like import dataset, sim  # noqa: E402
+from examples.vad_like.scenarios import (  # noqa: E402
+    SCENARIOS,
+    SPLITS,
+    ExpertNoise,
+    apply_expert_noise,
+    scenario_by_name,
+    split_seeds,
+)
+
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+def short(name: str, duration: float = 2.0):
+    return dataclasses.replace(scenario_by_name(name), duration=duration)
+
+
+# ------------------------------------------------------------------------------ frames
+def test_world_to_ego_known_points() -> None:
+    # Ego at (10, 5) facing +y of highway-env (down on screen): in the flipped world it
+    # faces -y, so the point 3 m further down is ahead and x - 1 is on its right.
+    ego_xy, heading = np.array([10.0, 5.0]), math.pi / 2
+    pts = np.array([[10.0, 8.0], [9.0, 5.0], [11.0, 5.0], [10.0, 5.0]])
+    out = sim.world_to_ego(pts, ego_xy, heading)
+    np.testing.assert_allclose(out, [[3.0, 0.0], [0.0, -1.0], [0.0, 1.0], [0.0, 0.0]], atol=1e-12)
+    np.testing.assert_allclose(
+        sim.vector_to_ego(np.array([0.0, 2.0]), heading), [2.0, 0.0], atol=1e-12
+    )
+    assert sim.heading_to_ego(math.pi / 2 + 0.3, heading) == pytest.approx(-0.3)
+
+
+@pytest.mark.parametrize("angle", [0.0, 0.7, -2.0, 3.0])
+def test_world_to_ego_lane_geometry(angle: float) -> None:
+    from highway_env.road.lane import StraightLane
+
+    start = np.array([3.0, -4.0])
+    lane = StraightLane(start, start + 100.0 * np.array([math.cos(angle), math.sin(angle)]))
+    s = 30.0
+    ego_xy, ego_h = lane.position(s, 0.0), lane.heading_at(s)
+    # highway-env's positive lateral offset is right of travel: negative y in the ego frame.
+    np.testing.assert_allclose(
+        sim.world_to_ego(lane.position(s, 2.0), ego_xy, ego_h), [0.0, -2.0], atol=1e-9
+    )
+    np.testing.assert_allclose(
+        sim.world_to_ego(lane.position(s + 5.0, -1.0), ego_xy, ego_h), [5.0, 1.0], atol=1e-9
+    )
+
+
+# --------------------------------------------------------------------------- episodes
+def test_splits_disjoint() -> None:
+    ranges = list(SPLITS.values())
+    for i, a in enumerate(ranges):
+        for b in ranges[i + 1 :]:
+            assert not set(a) & set(b)
+    assert split_seeds("val", 3) == [SPLITS["val"][0], SPLITS["val"][1], SPLITS["val"][2]]
+    with pytest.raises(ValueError, match="split"):
+        split_seeds("nope", 1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [s.name for s in SCENARIOS])
+def test_episode_format(name: str) -> None:
+    scenario = short(name)
+    data = dataset.generate_episode(scenario, 1)
+    n = len(data["frame"])
+    assert n == 4
+    for key, (shape, dtype) in dataset._SHAPES.items():
+        assert data[key].shape == (n, *shape), key
+        assert data[key].dtype == np.dtype(dtype), key
+        if data[key].dtype.kind == "f":
+            assert np.isfinite(data[key]).all(), key
+    assert (data["lane_mask"] == data["point_mask"].any(-1)).all()
+    assert (data["centerlines"][~data["point_mask"]] == 0).all()
+    assert data["lane_mask"].sum(-1).min() >= 1
+    # masks are prefixes: nearest-first packing
+    for mask in (data["lane_mask"], data["agent_mask"]):
+        assert (np.diff(mask.astype(int), axis=-1) <= 0).all()
+    assert not data["agent_future_mask"][~data["agent_mask"]].any()
+    assert data["ego_future_mask"].all()
+    # the expert moves forward, the goal lies ahead, the lane width is highway-env's
+    assert (data["ego_future_clean"][:, -1, 0] > 0).all()
+    assert (data["goal"][:, 0] > 0).all()
+    np.testing.assert_allclose(data["ego_state"][:, 3], 4.0)
+    np.testing.assert_allclose(data["ego_size"], np.tile([5.0, 2.0], (n, 1)))
+    # agent 0's first future step is near its current position plus velocity * DT
+    if data["agent_future_mask"][:, 0, 0].any():
+        k = int(np.flatnonzero(data["agent_future_mask"][:, 0, 0])[0])
+        st = data["agent_states"][k, 0]
+        moved = data["agent_future"][k, 0, 0] - st[:2]
+        assert np.linalg.norm(moved - st[5:7] * dataset.DT) < 0.5 * np.linalg.norm(st[5:7]) + 1.0
+    expected = {"roundabout", "intersection"}
+    assert (data["command"] > 0).all() == (name in expected)
+    assert (data["scenario"] == SCENARIOS.index(scenario_by_name(name))).all()
+
+
+# ---------------------------------------------------------------- lane filter vs sim
+def test_filter_agrees_with_side_lanes() -> None:
+    targets = pytest.importorskip("pgs_supervision.targets")
+    checked = 0
+    for seed in (0, 3, 5):
+        env = sim.make_env(scenario_by_name("highway"), seed)
+        u = env.unwrapped
+        for _ in range(12):
+            ego = u.vehicle
+            network = u.road.network
+            index = network.get_closest_lane_index(ego.position, ego.heading)
+            lat = network.get_lane(index).local_coordinates(ego.position)[1]
+            if abs(lat) < 0.5 and abs(ego.heading) < 0.05:
+                lanes = sim.perceive_lanes(env, sim.Perception.exact())
+                pts = torch.from_numpy(lanes.points).float()[None]
+                pmask = torch.from_numpy(lanes.point_mask)[None]
+                rel = targets.filter_relevant_lanes(pts, lane_width=4.0, point_mask=pmask)
+                got = [
+                    None if int(i) < 0 else lanes.chains[int(i)][0] for i in rel.index[0].tolist()
+                ]
+                sides = network.side_lanes(index)
+                left = (index[0], index[1], index[2] - 1)
+                right = (index[0], index[1], index[2] + 1)
+                assert got[0] == index
+                assert got[1] == (left if left in sides else None)
+                assert got[2] == (right if right in sides else None)
+                checked += 1
+            u.step(None)
+        env.close()
+    assert checked >= 10
+
+
+# ------------------------------------------------------------------------------ noise
+def test_noise_function() -> None:
+    fut = np.stack([np.arange(1, 7) * 5.0, np.zeros(6)], -1).astype(np.float32)
+    dh = np.zeros(6)
+    t = np.arange(1, 7) * 0.5
+    assert apply_expert_noise(fut, dh, t, ExpertNoise(), 1.0) is fut
+    out = apply_expert_noise(fut, dh, t, ExpertNoise(amplitude=0.5, period=3.0), 0.0)
+    np.testing.assert_allclose(out[:, 0], fut[:, 0])
+    np.testing.assert_allclose(out[:, 1], 0.5 * np.sin(2 * np.pi * t / 3.0), atol=1e-6)
+    # a left turn drifts outwards (to the right) by turn_drift * heading change
+    turn = apply_expert_noise(fut, np.full(6, 0.5), t, ExpertNoise(turn_drift=2.0), 0.0)
+    np.testing.assert_allclose(
+        turn - fut, np.tile([math.sin(0.5), -math.cos(0.5)], (6, 1)), atol=1e-6
+    )
+
+
+@pytest.mark.slow
+def test_noise_on_labels_deterministic() -> None:
+    scenario = short("merge")
+    clean = dataset.generate_episode(scenario, 2, noise=ExpertNoise())
+    np.testing.assert_array_equal(clean["ego_future"], clean["ego_future_clean"])
+    noise = ExpertNoise(amplitude=0.3, period=2.0, turn_drift=1.0)
+    a = dataset.generate_episode(scenario, 2, noise=noise)
+    b = dataset.generate_episode(scenario, 2, noise=noise)
+    np.testing.assert_array_equal(a["ego_future"], b["ego_future"])
+    np.testing.assert_array_equal(a["ego_future_clean"], clean["ego_future_clean"])
+    offset = np.linalg.norm(a["ego_future"] - a["ego_future_clean"], axis=-1)
+    assert offset.max() > 0.05
+    assert offset.max() <= 0.3 + 1.0 * np.pi + 1e-4
+    other = dataset.generate_episode(scenario, 3, noise=noise)
+    off_other = other["ego_future"] - other["ego_future_clean"]
+    assert not np.allclose(off_other, a["ego_future"] - a["ego_future_clean"])
+
+
+# ------------------------------------------------------------------------------ cache
+@pytest.mark.slow
+def test_cache_round_trip(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
+    scenario = short("merge", 1.0)
+    kwargs = {"workers": 0, "progress": False, "directory": tmp_path}
+    first = dataset.generate([scenario], [0, 1], **kwargs)
+    path = dataset.cache_path([scenario], [0, 1], directory=tmp_path)
+    assert path.exists()
+    assert first["frame"].shape == (4,)
+
+    def fail(*args, **kw):
+        raise AssertionError("regenerated instead of reading the cache")
+
+    monkeypatch.setattr(dataset, "generate_episode", fail)
+    second = dataset.generate([scenario], [0, 1], **kwargs)
+    assert second.keys() == first.keys()
+    for key in first:
+        assert torch.equal(first[key], second[key]), key
+    assert dataset.cache_path([scenario], [0, 2], directory=tmp_path) != path
+    with pytest.raises(AssertionError, match="regenerated"):
+        dataset.generate([scenario], [0, 1], noise=ExpertNoise(), **kwargs)
+
+    ds = dataset.DrivingDataset(first)
+    assert len(ds) == 4
+    batch = dataset.collate([ds[0], ds[3]])
+    assert batch["centerlines"].shape == (2, dataset.MAX_LANES, dataset.POINTS, 2)
+    assert batch["command"].dtype == torch.long
+    assert torch.equal(batch["seed"], torch.tensor([0, 1]))
+
+
+# ----------------------------------------------------------------------- closed loop
+@pytest.mark.parametrize("name", ["overtake", "merge", "roundabout"])
+def test_control_env_matches_expert_start(name: str) -> None:
+    scenario = scenario_by_name(name)
+    expert = sim.make_env(scenario, 4)
+    control = sim.make_env(scenario, 4, for_control=True)
+    ue, uc = expert.unwrapped, control.unwrapped
+    np.testing.assert_allclose(uc.vehicle.position, ue.vehicle.position)
+    assert uc.pgs_command == ue.pgs_command
+    a, b = sim.observe(expert, sim.Perception.exact()), sim.observe(control, sim.Perception.exact())
+    for key in ("centerlines", "lane_mask", "goal", "command"):
+        np.testing.assert_allclose(a[key], b[key], atol=1e-5, err_msg=key)
+    uc.step(np.array([0.5, 0.0], dtype=np.float32))
+    obs = sim.observe(control)
+    assert obs["centerlines"].shape == (dataset.MAX_LANES, dataset.POINTS, 2)
+    assert obs["agent_states"].shape == (dataset.MAX_AGENTS, 7)
+    assert np.isfinite(obs["goal"]).all()
