@@ -22,6 +22,15 @@ from .losses import (
     pgs_loss,
     stps_loss,
 )
+from .sat import (
+    box_corners,
+    box_overlap,
+    box_separation,
+    sat_overlap,
+    sat_separation,
+    trajectory_boxes,
+    trajectory_headings,
+)
 from .targets import (
     IGNORE_INDEX,
     LaneClassCounter,
@@ -51,6 +60,9 @@ __all__ = [
     "STPSLoss",
     "Snapped",
     "__version__",
+    "box_corners",
+    "box_overlap",
+    "box_separation",
     "filter_relevant_lanes",
     "gather_lane_features",
     "inverse_frequency_weights",
@@ -58,7 +70,11 @@ __all__ = [
     "mtps_loss",
     "ntps_loss",
     "pgs_loss",
+    "sat_overlap",
+    "sat_separation",
     "snap_to_centerline",
     "stps_loss",
     "stps_targets",
+    "trajectory_boxes",
+    "trajectory_headings",
 ]

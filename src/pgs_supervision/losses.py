@@ -29,6 +29,7 @@ from ._validation import (
     compute_dtype,
     reduce_loss,
 )
+from .sat import box_overlap, trajectory_boxes
 from .targets import (
     IGNORE_INDEX,
     NUM_SLOTS,
@@ -417,8 +418,6 @@ def _ntps_terms(
         mode_weight = torch.ones(batch, num_agents, num_modes, dtype=dtype, device=dev)
     agents = agents[:, :, :1] if agent_modes == "top1" else agents
     modes_used = agents.shape[2]
-
-    from .sat import box_overlap, trajectory_boxes
 
     with torch.no_grad():
         ego_det = ego.detach()

@@ -1,0 +1,755 @@
+r"""Oriented boxes and the separating axis theorem (SAT), batched.
+
+Box format: ``(..., 5) = (x, y, length, width, heading)`` in metres and radians
+(counter-clockwise from +x); ``length`` is measured along the heading, ``width`` across it.
+Corners come counter-clockwise starting at the front-left corner::
+
+                 left (+y when heading = 0)
+                  ^
+     1 rear-left  |                  0 front-left
+        +---------|------------------+
+        |         |                  |   ^
+        |         c ---------------> |   | width
+        |              heading       |   v
+        +----------------------------+
+     2 rear-right                    3 front-right
+        <---------- length ---------->
+
+Example: the box ``(0, 0, 4, 2, 0)`` (4 m long, 2 m wide, facing +x) has the corners
+``[[2, 1], [-2, 1], [-2, -1], [2, -1]]``; the box ``(10, 5, 4, 2, pi / 2)`` has
+``[[9, 7], [9, 3], [11, 3], [11, 7]]``.
+
+Signed separation (``sat_separation``, ``box_separation``): the largest interval gap of the
+two shapes' projections over the unit edge normals of both shapes. ``> 0``: separated, and
+the value is a lower bound of their Euclidean distance; ``<= 0``: overlapping, and
+``-value`` is the penetration depth (the length of the minimum translation that separates
+them). ``*_overlap`` is ``separation <= 0``: touching counts as overlapping, as in
+``shapely.intersects``.
+
+Fast path: for large inputs on CPU (at least ``_CONFIG.min_pairs`` pairs, outside
+``torch.compile`` tracing) the rectangle and polygon tests run in chunks of
+``_CONFIG.chunk`` pairs through ``torch.compile``\ d kernels that read field-major copies of
+each chunk (a transposition through an exact identity ``mm``), so memory stays linear in the
+number of pairs and the kernels vectorise. ``box_separation`` with gradients goes through a
+closed-form autograd Function. The eager path is the reference: the fast path gives the same
+masks and separations to 1e-5 (kernels may fuse multiply-adds). If compilation fails, a
+warning is emitted once and the eager kernels run in the same chunks. Set the environment
+variable ``PGS_SAT_COMPILE=0`` (or ``pgs_supervision.sat._CONFIG.compile = False``) to disable
+the compiled kernels.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import warnings
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from ._validation import Dims, check_floating, check_same_device, compute_dtype
+
+__all__ = [
+    "box_corners",
+    "box_overlap",
+    "box_separation",
+    "sat_overlap",
+    "sat_separation",
+    "trajectory_boxes",
+    "trajectory_headings",
+]
+
+
+@dataclass
+class _FastPathConfig:
+    """Switches of the fast path (private; tests and benchmarks change them).
+
+    ``min_pairs``: below it the eager reference runs. At 1e3 pairs the eager closed form
+    takes ~0.2 ms and the chunked path ~0.1 ms (2 transposing ``mm`` + one kernel call,
+    ~40 us of fixed cost each); from ~4e3 pairs on the fast path wins (measured on the
+    2-core AMD EPYC dev machine, float32, one thread: see benchmarks/RESULTS.md).
+    ``chunk``: 2**16 pairs are 2.6 MB of field-major float32 workspace (both boxes), close to
+    the L2 cache; 2**14 chunks lost ~40 % to per-call overhead, 2**18 chunks gained < 5 %.
+    """
+
+    compile: bool = os.environ.get("PGS_SAT_COMPILE", "1").strip().lower() not in (
+        "0",
+        "false",
+        "no",
+        "off",
+    )
+    min_pairs: int = 4096
+    chunk: int = 1 << 16
+    compile_failed: bool = False
+
+
+_CONFIG = _FastPathConfig()
+_COMPILED: dict[str, Callable[..., object]] = {}
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_boxes(dims: Dims, name: str, boxes: object) -> Tensor:
+    x = dims.check(name, boxes, "... 5")
+    check_floating(name, x)
+    return x
+
+
+def _broadcast(name_a: str, a_shape: torch.Size, name_b: str, b_shape: torch.Size) -> torch.Size:
+    try:
+        return torch.broadcast_shapes(a_shape, b_shape)
+    except RuntimeError:
+        raise ValueError(
+            f"leading dimensions of `{name_a}` {tuple(a_shape)} and `{name_b}` "
+            f"{tuple(b_shape)} do not broadcast"
+        ) from None
+
+
+def _use_fast_path(num_pairs: int, device: torch.device) -> bool:
+    return (
+        num_pairs >= _CONFIG.min_pairs
+        and device.type == "cpu"
+        and not torch.compiler.is_compiling()
+        and not torch.jit.is_tracing()
+    )
+
+
+# --------------------------------------------------------------------------- boxes
+
+
+def box_corners(boxes: Tensor) -> Tensor:
+    """Corners of oriented boxes, counter-clockwise from front-left.
+
+    Args:
+        boxes: ``(x, y, length, width, heading)`` boxes, metres and radians.
+
+    Returns:
+        Corners front-left, rear-left, rear-right, front-right (see the module diagram),
+        in the compute dtype (float16/bfloat16 give float32).
+
+    Shape:
+        boxes: (..., 5) -> (..., 4, 2).
+    """
+    boxes = _check_boxes(Dims(), "boxes", boxes)
+    boxes = boxes.to(compute_dtype(boxes))
+    x, y, length, width, heading = boxes.unbind(-1)
+    c, s = torch.cos(heading), torch.sin(heading)
+    hl, hw = 0.5 * length, 0.5 * width
+    fx, fy = hl * c, hl * s  # centre -> front
+    lx, ly = -hw * s, hw * c  # centre -> left side
+    cx = torch.stack([x + fx + lx, x - fx + lx, x - fx - lx, x + fx - lx], dim=-1)
+    cy = torch.stack([y + fy + ly, y - fy + ly, y - fy - ly, y + fy - ly], dim=-1)
+    return torch.stack([cx, cy], dim=-1)
+
+
+def _box_sep_fields(
+    xa: Tensor,
+    ya: Tensor,
+    la: Tensor,
+    wa: Tensor,
+    ha: Tensor,
+    xb: Tensor,
+    yb: Tensor,
+    lb: Tensor,
+    wb: Tensor,
+    hb: Tensor,
+) -> Tensor:
+    """Closed-form signed SAT separation of two rectangles, per element (broadcasting).
+
+    The half-extent of box b on a unit axis u is ``l_b/2 |u . dir_b| + w_b/2 |u . n_b|``;
+    with the relative heading ``phi = h_b - h_a`` the four dot products between the axes
+    are ``+-cos(phi)`` and ``+-sin(phi)``, so no corner is ever formed. The centre offset is
+    taken first, so far-from-origin boxes lose no precision.
+    """
+    dx, dy = xb - xa, yb - ya
+    ca, sa = torch.cos(ha), torch.sin(ha)
+    cb, sb = torch.cos(hb), torch.sin(hb)
+    c = (ca * cb + sa * sb).abs()  # |cos(hb - ha)|
+    s = (ca * sb - sa * cb).abs()  # |sin(hb - ha)|
+    la, wa, lb, wb = 0.5 * la, 0.5 * wa, 0.5 * lb, 0.5 * wb
+    g1 = (dx * ca + dy * sa).abs() - la - lb * c - wb * s
+    g2 = (dy * ca - dx * sa).abs() - wa - lb * s - wb * c
+    g3 = (dx * cb + dy * sb).abs() - lb - la * c - wa * s
+    g4 = (dy * cb - dx * sb).abs() - wb - la * s - wa * c
+    return torch.maximum(torch.maximum(g1, g2), torch.maximum(g3, g4))
+
+
+def _box_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
+    """Kernel on field-major chunks: ``ar``, ``br`` (5, n) -> (n,)."""
+    return _box_sep_fields(*ar.unbind(0), *br.unbind(0))
+
+
+def _box_grad_rows(ar: Tensor, br: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
+    """Closed-form gradient of ``_box_sep_rows``: (5, n), (5, n), (n,) -> (5, n), (5, n).
+
+    The gradient flows through the first axis attaining the maximum gap; ``|x|`` has the
+    derivative ``sign(x)`` (0 at 0, as in torch's ``abs``).
+    """
+    xa, ya, la_, wa_, ha = ar.unbind(0)
+    xb, yb, lb_, wb_, hb = br.unbind(0)
+    dx, dy = xb - xa, yb - ya
+    ca, sa = torch.cos(ha), torch.sin(ha)
+    cb, sb = torch.cos(hb), torch.sin(hb)
+    cs = ca * cb + sa * sb
+    ss = ca * sb - sa * cb
+    c, s = cs.abs(), ss.abs()
+    la, wa, lb, wb = 0.5 * la_, 0.5 * wa_, 0.5 * lb_, 0.5 * wb_
+    p1 = dx * ca + dy * sa
+    p2 = dy * ca - dx * sa
+    p3 = dx * cb + dy * sb
+    p4 = dy * cb - dx * sb
+    g1 = p1.abs() - la - lb * c - wb * s
+    g2 = p2.abs() - wa - lb * s - wb * c
+    g3 = p3.abs() - lb - la * c - wa * s
+    g4 = p4.abs() - wb - la * s - wa * c
+    s1 = (g1 >= g2) & (g1 >= g3) & (g1 >= g4)
+    s2 = ~s1 & (g2 >= g3) & (g2 >= g4)
+    s3 = ~s1 & ~s2 & (g3 >= g4)
+    s4 = ~(s1 | s2 | s3)
+    zero = torch.zeros_like(grad)
+    w1 = torch.where(s1, grad, zero)
+    w2 = torch.where(s2, grad, zero)
+    w3 = torch.where(s3, grad, zero)
+    w4 = torch.where(s4, grad, zero)
+    q1, q2, q3, q4 = w1 * p1.sign(), w2 * p2.sign(), w3 * p3.sign(), w4 * p4.sign()
+    gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb
+    gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb
+    g_c = -(w1 * lb + w2 * wb + w3 * la + w4 * wa)
+    g_s = -(w1 * wb + w2 * lb + w3 * wa + w4 * la)
+    g_phi = -g_c * cs.sign() * ss + g_s * ss.sign() * cs  # d/d(hb - ha)
+    gha = q1 * p2 - q2 * p1 - g_phi
+    ghb = q3 * p4 - q4 * p3 + g_phi
+    gla = -0.5 * (w1 + w3 * c + w4 * s)
+    gwa = -0.5 * (w2 + w3 * s + w4 * c)
+    glb = -0.5 * (w1 * c + w2 * s + w3)
+    gwb = -0.5 * (w1 * s + w2 * c + w4)
+    grad_a = torch.stack([-gdx, -gdy, gla, gwa, gha])
+    grad_b = torch.stack([gdx, gdy, glb, gwb, ghb])
+    return grad_a, grad_b
+
+
+# --------------------------------------------------------------------------- polygons
+
+
+def _edge_normals(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Unit edge normals of closed polylines ``(..., N)``; zero-length edges are invalid."""
+    ex = torch.roll(x, -1, dims=-1) - x
+    ey = torch.roll(y, -1, dims=-1) - y
+    len2 = ex * ex + ey * ey
+    tiny = torch.finfo(x.dtype).tiny
+    valid = len2 > tiny
+    inv = torch.rsqrt(len2.clamp(min=tiny))  # safe: finite value and gradient at 0
+    return ey * inv, -ex * inv, valid
+
+
+def _is_degenerate(x: Tensor, y: Tensor) -> Tensor:
+    """Zero-area polygons (points, segments, collinear vertices), ``(..., N) -> (...)``."""
+    x, y = x.detach(), y.detach()
+    xn, yn = torch.roll(x, -1, dims=-1), torch.roll(y, -1, dims=-1)
+    area2 = (x * yn - xn * y).sum(-1).abs()
+    perimeter = ((xn - x).square() + (yn - y).square()).sqrt().sum(-1)
+    tol = 64.0 * torch.finfo(x.dtype).eps
+    return area2 <= tol * perimeter.square()
+
+
+def _poly_sep_core(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
+    """Signed SAT separation of convex polygons, vertices on the last dim, ``(..., N)``.
+
+    Axes: the unit edge normals of both polygons; where either polygon has zero area
+    (points, segments), also the direction between the vertex means, which the edge normals
+    of a point or a segment lack (collinear segments, a point beyond a segment's end).
+    Extra axes never change an overlap's depth (the minimum over all directions is attained
+    at an edge normal) and only tighten a separation's lower bound.
+    """
+    ox = ax.mean(-1, keepdim=True)
+    oy = ay.mean(-1, keepdim=True)
+    ax, ay, bx, by = ax - ox, ay - oy, bx - ox, by - oy
+    nax, nay, va = _edge_normals(ax, ay)
+    nbx, nby, vb = _edge_normals(bx, by)
+    dx = bx.mean(-1, keepdim=True)
+    dy = by.mean(-1, keepdim=True)
+    d2 = dx * dx + dy * dy
+    tiny = torch.finfo(ax.dtype).tiny
+    inv = torch.rsqrt(d2.clamp(min=tiny))
+    degenerate = (_is_degenerate(ax, ay) | _is_degenerate(bx, by)).unsqueeze(-1)
+    vd = degenerate & (d2 > tiny)
+    shape = torch.broadcast_shapes(nax.shape[:-1], nbx.shape[:-1], vd.shape[:-1])
+    ux = torch.cat([t.expand(*shape, -1) for t in (nax, nbx, dx * inv)], dim=-1)
+    uy = torch.cat([t.expand(*shape, -1) for t in (nay, nby, dy * inv)], dim=-1)
+    valid = torch.cat([t.expand(*shape, -1) for t in (va, vb, vd)], dim=-1)
+    ux, uy = ux.unsqueeze(-1), uy.unsqueeze(-1)  # (..., K, 1)
+    pa = ux * ax.unsqueeze(-2) + uy * ay.unsqueeze(-2)  # (..., K, N)
+    pb = ux * bx.unsqueeze(-2) + uy * by.unsqueeze(-2)  # (..., K, M)
+    gap = torch.maximum(pb.amin(-1) - pa.amax(-1), pa.amin(-1) - pb.amax(-1))
+    gap = torch.where(valid, gap, torch.full_like(gap, -math.inf))
+    sep = gap.amax(-1)
+    # No axis at all: two coincident points (or vertex means), which touch.
+    return torch.where(torch.isneginf(sep), torch.zeros_like(sep), sep)
+
+
+def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
+    """Kernel on vertex-major chunks: ``ar`` (2N, n), ``br`` (2M, n) -> (n,).
+
+    The same computation as :func:`_poly_sep_core`, unrolled over the (static) vertices so
+    that the compiler emits one vectorised pointwise loop over the pairs.
+    """
+    rows_a, rows_b = ar.unbind(0), br.unbind(0)
+    n_a, n_b = len(rows_a) // 2, len(rows_b) // 2
+    ox = sum(rows_a[0::2][1:], rows_a[0]) / n_a
+    oy = sum(rows_a[1::2][1:], rows_a[1]) / n_a
+    ax = [r - ox for r in rows_a[0::2]]
+    ay = [r - oy for r in rows_a[1::2]]
+    bx = [r - ox for r in rows_b[0::2]]
+    by = [r - oy for r in rows_b[1::2]]
+    tiny = torch.finfo(ar.dtype).tiny
+    tol = 64.0 * torch.finfo(ar.dtype).eps
+
+    def normals(
+        x: list[Tensor], y: list[Tensor]
+    ) -> tuple[list[tuple[Tensor, Tensor, Tensor]], Tensor]:
+        out = []
+        area2 = torch.zeros_like(x[0])
+        perimeter = torch.zeros_like(x[0])
+        for i in range(len(x)):
+            j = (i + 1) % len(x)
+            ex, ey = x[j] - x[i], y[j] - y[i]
+            len2 = ex * ex + ey * ey
+            inv = torch.rsqrt(len2.clamp(min=tiny))
+            out.append((ey * inv, -ex * inv, len2 > tiny))
+            area2 = area2 + (x[i] * y[j] - x[j] * y[i])
+            perimeter = perimeter + len2.sqrt()
+        return out, area2.abs() <= tol * perimeter * perimeter
+
+    axes_a, degenerate_a = normals(ax, ay)
+    axes_b, degenerate_b = normals(bx, by)
+    dx = sum(bx[1:], bx[0]) / n_b
+    dy = sum(by[1:], by[0]) / n_b
+    d2 = dx * dx + dy * dy
+    inv = torch.rsqrt(d2.clamp(min=tiny))
+    axes = [*axes_a, *axes_b, (dx * inv, dy * inv, (degenerate_a | degenerate_b) & (d2 > tiny))]
+    sep = torch.full_like(ox, -math.inf)
+    for ux, uy, valid in axes:
+        pa = [ux * x + uy * y for x, y in zip(ax, ay, strict=True)]
+        pb = [ux * x + uy * y for x, y in zip(bx, by, strict=True)]
+        min_a, max_a, min_b, max_b = pa[0], pa[0], pb[0], pb[0]
+        for p in pa[1:]:
+            min_a, max_a = torch.minimum(min_a, p), torch.maximum(max_a, p)
+        for p in pb[1:]:
+            min_b, max_b = torch.minimum(min_b, p), torch.maximum(max_b, p)
+        gap = torch.maximum(min_b - max_a, min_a - max_b)
+        sep = torch.where(valid, torch.maximum(sep, gap), sep)
+    return torch.where(torch.isneginf(sep), torch.zeros_like(sep), sep)
+
+
+# --------------------------------------------------------------------------- fast path
+
+_KERNELS: dict[str, Callable[..., object]] = {
+    "box_sep": _box_sep_rows,
+    "box_grad": _box_grad_rows,
+    "poly_sep": _poly_sep_rows,
+}
+
+
+def _kernel(name: str, *args: Tensor) -> object:
+    """Run a kernel compiled once and cached; fall back to eager if compilation fails."""
+    eager = _KERNELS[name]
+    if not _CONFIG.compile or _CONFIG.compile_failed:
+        return eager(*args)
+    fn = _COMPILED.get(name)
+    if fn is None:
+        fn = torch.compile(eager, fullgraph=True)
+        _COMPILED[name] = fn
+    try:
+        for arg in args:  # the pair count varies, the vertex/field counts are static
+            torch._dynamo.mark_dynamic(arg, arg.dim() - 1)
+        return fn(*args)
+    except Exception as exc:  # any compiler/toolchain failure: stay correct, go eager
+        _CONFIG.compile_failed = True
+        warnings.warn(
+            f"pgs_supervision.sat: torch.compile failed ({type(exc).__name__}: {exc}); "
+            "using the eager kernels",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return eager(*args)
+
+
+def _blocks(shape: tuple[int, ...], chunk: int) -> Iterator[tuple[int | slice, ...]]:
+    """Index tuples covering ``shape`` in row-major order, each <= ``chunk`` elements.
+
+    Each index is a prefix of integers and one slice, so a block of an expanded view is a
+    view (copied only when the chunk itself is reshaped).
+    """
+    numel = math.prod(shape)
+    if numel <= chunk or not shape:
+        yield ()
+        return
+    j = len(shape)
+    while j > 0 and math.prod(shape[j - 1 :]) <= chunk:
+        j -= 1
+    # shape[j:] fits in a chunk, shape[j - 1:] does not (j >= 1).
+    inner = math.prod(shape[j:])
+    rows = max(1, chunk // inner)
+    for prefix in itertools.product(*(range(n) for n in shape[: j - 1])):
+        for r0 in range(0, shape[j - 1], rows):
+            yield (*prefix, slice(r0, min(r0 + rows, shape[j - 1])))
+
+
+def _flat_operands(
+    a: Tensor, b: Tensor, batch: torch.Size, tail_a: int, tail_b: int
+) -> tuple[Tensor, Tensor, tuple[int, ...]]:
+    """Expanded operands; flattened to one pair dim when neither needs broadcasting."""
+    a = a.expand(*batch, *a.shape[a.dim() - tail_a :])
+    b = b.expand(*batch, *b.shape[b.dim() - tail_b :])
+    full = all(s != 0 for s in a.stride()[: len(batch)]) and all(
+        s != 0 for s in b.stride()[: len(batch)]
+    )
+    if full and len(batch) != 1:
+        n = math.prod(batch)
+        a = a.reshape(n, *a.shape[len(batch) :])
+        b = b.reshape(n, *b.shape[len(batch) :])
+        return a, b, (n,)
+    return a, b, tuple(batch)
+
+
+def _to_rows(x: Tensor, eye: Tensor, out: Tensor) -> Tensor:
+    """Field-major copy ``(n, F) -> (F, n)`` through an exact identity matmul into ``out``.
+
+    ``eye @ x.T`` is exact for finite values (``1 * v + 0 * w``) and runs at memory speed,
+    unlike a strided transposing copy (measured 230 M vs 70 M boxes/s, float32, 1 thread).
+    A non-finite field makes the other fields of the same box NaN, which only affects that
+    box's own (already non-finite) result.
+    """
+    n, f = x.shape
+    rows = out[: f * n].view(f, n)
+    torch.mm(eye, x.t(), out=rows)
+    return rows
+
+
+def _chunked_pairs(
+    kernel: str,
+    a: Tensor,
+    b: Tensor,
+    batch: torch.Size,
+    tail_a: int,
+    tail_b: int,
+    *,
+    mask: bool = False,
+) -> Tensor:
+    """Run a pair kernel over chunks of the broadcast batch; returns ``batch``-shaped output.
+
+    ``mask=True`` returns ``result <= 0`` (bool), compared chunk by chunk while it is hot.
+    """
+    a, b, shape = _flat_operands(a, b, batch, tail_a, tail_b)
+    fa = math.prod(a.shape[len(shape) :])
+    fb = math.prod(b.shape[len(shape) :])
+    chunk = _CONFIG.chunk
+    out = torch.empty(math.prod(shape), dtype=torch.bool if mask else a.dtype, device=a.device)
+    eye_a = torch.eye(fa, dtype=a.dtype, device=a.device)
+    eye_b = eye_a if fb == fa else torch.eye(fb, dtype=a.dtype, device=a.device)
+    n_max = min(out.numel(), max(chunk, math.prod(shape[-1:]) if shape else 1))
+    work_a = torch.empty(fa * n_max, dtype=a.dtype, device=a.device)
+    work_b = torch.empty(fb * n_max, dtype=a.dtype, device=a.device)
+    offset = 0
+    for index in _blocks(shape, chunk):
+        blk_a = a[index].reshape(-1, fa)
+        blk_b = b[index].reshape(-1, fb)
+        n = blk_a.shape[0]
+        if n == 0:
+            continue
+        if n > n_max:  # a single row longer than the workspace: grow it
+            n_max = n
+            work_a = torch.empty(fa * n, dtype=a.dtype, device=a.device)
+            work_b = torch.empty(fb * n, dtype=a.dtype, device=a.device)
+        ar = _to_rows(blk_a, eye_a, work_a)
+        br = _to_rows(blk_b, eye_b, work_b)
+        result = _kernel(kernel, ar, br) if n >= 16 else _KERNELS[kernel](ar, br)
+        assert isinstance(result, Tensor)
+        if mask:
+            torch.le(result, 0, out=out[offset : offset + n])
+        else:
+            out[offset : offset + n] = result
+        offset += n
+    return out.view(batch)
+
+
+class _BoxSeparationFn(torch.autograd.Function):
+    """Chunked box separation with a closed-form, chunked backward."""
+
+    @staticmethod
+    def forward(ctx: Any, a: Tensor, b: Tensor) -> Tensor:
+        batch = torch.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+        ctx.save_for_backward(a, b)
+        with torch.no_grad():
+            return _chunked_pairs("box_sep", a, b, batch, 1, 1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        a, b = ctx.saved_tensors
+        need_a, need_b = ctx.needs_input_grad
+        batch = grad.shape
+        ea, eb, shape = _flat_operands(a, b, batch, 1, 1)
+        g = grad.reshape(shape).contiguous()
+        grad_a = torch.empty((*shape, 5), dtype=a.dtype, device=a.device)
+        grad_b = torch.empty((*shape, 5), dtype=a.dtype, device=a.device)
+        eye = torch.eye(5, dtype=a.dtype, device=a.device)
+        work_a = torch.empty(0, dtype=a.dtype, device=a.device)
+        work_b = torch.empty(0, dtype=a.dtype, device=a.device)
+        for index in _blocks(shape, _CONFIG.chunk):
+            blk_a = ea[index].reshape(-1, 5)
+            blk_b = eb[index].reshape(-1, 5)
+            n = blk_a.shape[0]
+            if n == 0:
+                continue
+            if work_a.numel() < 5 * n:
+                work_a = torch.empty(5 * n, dtype=a.dtype, device=a.device)
+                work_b = torch.empty(5 * n, dtype=a.dtype, device=a.device)
+            ar = _to_rows(blk_a, eye, work_a)
+            br = _to_rows(blk_b, eye, work_b)
+            g_blk = g[index].reshape(-1)
+            result = (
+                _kernel("box_grad", ar, br, g_blk) if n >= 16 else _box_grad_rows(ar, br, g_blk)
+            )
+            assert isinstance(result, tuple)
+            ga, gb = result
+            # Back to box-major through the same exact identity matmul.
+            torch.mm(ga.t(), eye, out=grad_a[index].view(n, 5))
+            torch.mm(gb.t(), eye, out=grad_b[index].view(n, 5))
+        out_a = grad_a.view(*batch, 5).sum_to_size(a.shape) if need_a else None
+        out_b = grad_b.view(*batch, 5).sum_to_size(b.shape) if need_b else None
+        return out_a, out_b
+
+
+def _prepare_boxes(boxes_a: Tensor, boxes_b: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
+    dims = Dims()
+    _check_boxes(dims, "boxes_a", boxes_a)
+    _check_boxes(dims, "boxes_b", boxes_b)
+    check_same_device("boxes_a", boxes_a, boxes_b=boxes_b)
+    batch = _broadcast("boxes_a", boxes_a.shape[:-1], "boxes_b", boxes_b.shape[:-1])
+    dtype = compute_dtype(boxes_a, boxes_b)
+    return boxes_a.to(dtype), boxes_b.to(dtype), batch
+
+
+def box_separation(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """Signed SAT separation of two sets of oriented boxes (closed form, 2 + 2 axes).
+
+    The half-extent of box b on a unit axis u is ``l_b/2 |u . dir_b| + w_b/2 |u . n_b|``,
+    so no corner is formed. Zero length or width boxes behave as segments (or points).
+    Lengths and widths are expected non-negative (not checked: that would need a sync).
+
+    Args:
+        boxes_a: ``(x, y, length, width, heading)`` boxes.
+        boxes_b: boxes, broadcast against ``boxes_a`` over the leading dims.
+
+    Returns:
+        The largest interval gap over the four box axes: ``> 0`` separated (a lower bound
+        of the distance, metres), ``<= 0`` overlapping with ``-value`` the penetration
+        depth. Differentiable with respect to every box parameter (finite gradients
+        everywhere). float16/bfloat16 are computed and returned in float32.
+
+    Shape:
+        boxes_a: (..., 5), boxes_b: (..., 5) -> broadcast(...).
+    """
+    a, b, batch = _prepare_boxes(boxes_a, boxes_b)
+    if _use_fast_path(math.prod(batch), a.device):
+        if torch.is_grad_enabled() and (a.requires_grad or b.requires_grad):
+            out = _BoxSeparationFn.apply(a, b)
+            assert isinstance(out, Tensor)
+            return out
+        with torch.no_grad():
+            return _chunked_pairs("box_sep", a, b, batch, 1, 1)
+    return _box_sep_fields(*a.unbind(-1), *b.unbind(-1)).expand(batch)
+
+
+def box_overlap(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
+    """Whether oriented boxes overlap: ``box_separation(...) <= 0`` (touching overlaps).
+
+    Args:
+        boxes_a: ``(x, y, length, width, heading)`` boxes.
+        boxes_b: boxes, broadcast against ``boxes_a`` over the leading dims.
+
+    Returns:
+        Bool tensor, True where the boxes intersect (as ``shapely.intersects``); computed
+        without gradient.
+
+    Shape:
+        boxes_a: (..., 5), boxes_b: (..., 5) -> broadcast(...).
+    """
+    a, b, batch = _prepare_boxes(boxes_a, boxes_b)
+    with torch.no_grad():
+        if _use_fast_path(math.prod(batch), a.device):
+            return _chunked_pairs("box_sep", a, b, batch, 1, 1, mask=True)
+        return _box_sep_fields(*a.unbind(-1), *b.unbind(-1)).expand(batch) <= 0
+
+
+def _prepare_polygons(poly_a: Tensor, poly_b: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
+    dims = Dims()
+    dims.check("poly_a", poly_a, "... N 2")
+    dims.check("poly_b", poly_b, "... M 2")
+    for name, p in (("poly_a", poly_a), ("poly_b", poly_b)):
+        check_floating(name, p)
+        if p.shape[-2] == 0:
+            raise ValueError(f"`{name}` must have at least one vertex, got {tuple(p.shape)}")
+    check_same_device("poly_a", poly_a, poly_b=poly_b)
+    batch = _broadcast("poly_a", poly_a.shape[:-2], "poly_b", poly_b.shape[:-2])
+    dtype = compute_dtype(poly_a, poly_b)
+    return poly_a.to(dtype), poly_b.to(dtype), batch
+
+
+def sat_separation(poly_a: Tensor, poly_b: Tensor) -> Tensor:
+    """Signed SAT separation of convex polygons (any vertex count, either winding).
+
+    Args:
+        poly_a: convex polygons, vertices in order (clockwise or counter-clockwise);
+            repeated vertices (zero-length edges) are ignored, so points (N = 1) and
+            segments (N = 2) are accepted.
+        poly_b: convex polygons, broadcast against ``poly_a`` over the leading dims.
+
+    Returns:
+        The largest interval gap over the unit edge normals of both polygons: ``> 0``
+        separated (a lower bound of the distance), ``<= 0`` overlapping with ``-value`` the
+        penetration depth. Differentiable with respect to every vertex (finite gradients).
+        Centres are made relative to ``poly_a``'s vertex mean before projecting.
+
+    Shape:
+        poly_a: (..., N, 2), poly_b: (..., M, 2) -> broadcast(...).
+    """
+    a, b, batch = _prepare_polygons(poly_a, poly_b)
+    needs_grad = torch.is_grad_enabled() and (a.requires_grad or b.requires_grad)
+    if not needs_grad and _use_fast_path(math.prod(batch), a.device):
+        with torch.no_grad():
+            return _chunked_pairs("poly_sep", a, b, batch, 2, 2)
+    sep = _poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1])
+    return sep.expand(batch)
+
+
+def sat_overlap(poly_a: Tensor, poly_b: Tensor) -> Tensor:
+    """Whether convex polygons overlap: ``sat_separation(...) <= 0`` (touching overlaps).
+
+    Args:
+        poly_a: convex polygons (see :func:`sat_separation`).
+        poly_b: convex polygons, broadcast against ``poly_a`` over the leading dims.
+
+    Returns:
+        Bool tensor, True where the polygons intersect; computed without gradient.
+
+    Shape:
+        poly_a: (..., N, 2), poly_b: (..., M, 2) -> broadcast(...).
+    """
+    a, b, batch = _prepare_polygons(poly_a, poly_b)
+    with torch.no_grad():
+        if _use_fast_path(math.prod(batch), a.device):
+            return _chunked_pairs("poly_sep", a, b, batch, 2, 2, mask=True)
+        return _poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1]).expand(batch) <= 0
+
+
+# --------------------------------------------------------------------------- trajectories
+
+#: Default ``min_step``: 5 cm. Planners emit waypoints every 0.1-0.5 s, so this is a speed
+#: of 0.1-0.5 m/s; below it, centimetre regression/tracking jitter dominates the offset
+#: (1 cm of noise on a 5 cm step already tilts the heading by ~11 degrees), and a parked
+#: or creeping car should keep its yaw.
+_DEFAULT_MIN_STEP = 0.05
+
+
+def trajectory_headings(
+    traj: Tensor,
+    start_xy: Tensor,
+    start_heading: Tensor,
+    *,
+    min_step: float = _DEFAULT_MIN_STEP,
+) -> Tensor:
+    """Heading of every step of a trajectory from its offset to the previous point.
+
+    The first step's offset is taken from ``start_xy``. Offsets shorter than ``min_step``
+    (or non-finite) keep the previous heading, starting from ``start_heading``, so a
+    stationary car keeps its yaw (a forward fill through ``cummax``, no loop over T).
+    Reversing gives the heading of the motion (a car backing up is seen turned around).
+
+    Args:
+        traj: future positions, metres.
+        start_xy: position before the first step (e.g. the current position).
+        start_heading: current heading, radians.
+        min_step: shortest offset (metres) that defines a heading; default 5 cm.
+
+    Returns:
+        Headings in radians, in ``(-pi, pi]`` where computed from offsets, in the compute
+        dtype. Differentiable with respect to ``traj``, ``start_xy`` and
+        ``start_heading`` (finite gradients).
+
+    Shape:
+        traj: (..., T, 2), start_xy: (..., 2), start_heading: (...) -> (..., T), leading
+        dims broadcast.
+    """
+    dims = Dims()
+    dims.check("traj", traj, "... T 2")
+    dims.check("start_xy", start_xy, "... 2")
+    if not isinstance(start_heading, Tensor):
+        raise TypeError(
+            f"`start_heading` must be a torch.Tensor, got {type(start_heading).__name__}"
+        )
+    for name, t in (("traj", traj), ("start_xy", start_xy), ("start_heading", start_heading)):
+        check_floating(name, t)
+    check_same_device("traj", traj, start_xy=start_xy, start_heading=start_heading)
+    if not (isinstance(min_step, (int, float)) and min_step >= 0):
+        raise ValueError(f"`min_step` must be a non-negative number, got {min_step!r}")
+    batch = _broadcast("traj", traj.shape[:-2], "start_xy", start_xy.shape[:-1])
+    batch = _broadcast("traj", batch, "start_heading", start_heading.shape)
+    dtype = compute_dtype(traj, start_xy, start_heading)
+    steps = traj.shape[-2]
+    traj = traj.to(dtype).expand(*batch, steps, 2)
+    start_xy = start_xy.to(dtype).expand(*batch, 2)
+    start_heading = start_heading.to(dtype).expand(batch)
+    prev = torch.cat([start_xy.unsqueeze(-2), traj[..., :-1, :]], dim=-2)
+    off = traj - prev
+    len2 = off.square().sum(-1)
+    valid = torch.isfinite(len2) & (len2 >= min_step * min_step) & (len2 > 0)
+    safe = torch.where(valid.unsqueeze(-1), off, torch.ones_like(off))
+    raw = torch.atan2(safe[..., 1], safe[..., 0])
+    candidates = torch.cat([start_heading.unsqueeze(-1), raw], dim=-1)  # (..., T + 1)
+    step_index = torch.arange(1, steps + 1, device=traj.device).expand_as(valid)
+    last = torch.where(valid, step_index, torch.zeros_like(step_index))
+    if steps > 0:
+        last = torch.cummax(last, dim=-1).values
+    return torch.gather(candidates, -1, last)
+
+
+def trajectory_boxes(
+    traj: Tensor,
+    size: Tensor,
+    start_xy: Tensor,
+    start_heading: Tensor,
+    *,
+    min_step: float = _DEFAULT_MIN_STEP,
+) -> Tensor:
+    """Oriented boxes along a trajectory, headings from :func:`trajectory_headings`.
+
+    Args:
+        traj: future positions (box centres), metres.
+        size: ``(length, width)`` of the object, metres.
+        start_xy: position before the first step.
+        start_heading: current heading, radians.
+        min_step: shortest offset (metres) that defines a heading.
+
+    Returns:
+        ``(x, y, length, width, heading)`` boxes per step, in the compute dtype.
+
+    Shape:
+        traj: (..., T, 2), size: (..., 2), start_xy: (..., 2), start_heading: (...)
+        -> (..., T, 5), leading dims broadcast.
+    """
+    Dims().check("size", size, "... 2")
+    check_floating("size", size)
+    check_same_device("traj", traj, size=size)
+    heading = trajectory_headings(traj, start_xy, start_heading, min_step=min_step)
+    batch = _broadcast("traj", heading.shape[:-1], "size", size.shape[:-1])
+    steps = traj.shape[-2]
+    xy = traj.to(heading.dtype).expand(*batch, steps, 2)
+    wl = size.to(heading.dtype).unsqueeze(-2).expand(*batch, steps, 2)
+    return torch.cat([xy, wl, heading.expand(*batch, steps).unsqueeze(-1)], dim=-1)
