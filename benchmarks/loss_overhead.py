@@ -30,6 +30,7 @@ import platform
 import resource
 import subprocess
 import sys
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -48,13 +49,15 @@ def vad_scale_inputs(
     """Seeded inputs shaped like a VAD training step (planner predictions require grad)."""
     g = torch.Generator().manual_seed(0)
     xs = torch.linspace(-20, 60, points)
-    offsets = torch.cat([torch.tensor([0.0, 3.5, -3.5]), torch.rand(lanes - 3, generator=g) * 60 - 30])
+    clutter = torch.rand(lanes - 3, generator=g) * 60 - 30
+    offsets = torch.cat([torch.tensor([0.0, 3.5, -3.5]), clutter])
     cl = torch.stack([xs.expand(lanes, -1), offsets[:, None].expand(-1, points)], -1)
     cl = cl[None].repeat(b, 1, 1, 1) + torch.randn(b, lanes, points, 2, generator=g) * 0.1
     steps = torch.arange(1, t + 1).float()
     gt = torch.stack([steps.expand(b, -1) * 3, (torch.rand(b, 1, generator=g) - 0.5) * steps], -1)
     start = torch.randn(b, agents, 2, generator=g) * 15 + torch.tensor([15.0, 0.0])
-    agent_traj = start[:, :, None, None] + torch.randn(b, agents, modes, 1, 2, generator=g) * steps[:, None]
+    velocity = torch.randn(b, agents, modes, 1, 2, generator=g)
+    agent_traj = start[:, :, None, None] + velocity * steps[:, None]
     return {
         "centerlines": cl,
         "lane_mask": torch.rand(b, lanes, generator=g) > 0.05,
@@ -102,17 +105,24 @@ def timed(fn: Any, threads: int, label: str, sub: str) -> benchmark.Measurement:
 def planner_step(b: int, quick: bool) -> Any:
     """Forward + backward of the reference planner at VAD scale (None if unavailable)."""
     try:
-        from examples.vad_like.model import PlannerConfig, VADLikePlanner, model_inputs, synthetic_batch
+        from examples.vad_like.model import (
+            PlannerConfig,
+            VADLikePlanner,
+            model_inputs,
+            synthetic_batch,
+        )
     except ImportError:
         return None
     model = VADLikePlanner(PlannerConfig(head="topology"))
-    batch = synthetic_batch(b, num_lanes=100 if not quick else 16, num_agents=300 if not quick else 16)
+    lanes, agents = (16, 16) if quick else (100, 300)
+    batch = synthetic_batch(b, num_lanes=lanes, num_agents=agents)
     inputs = model_inputs(batch)
 
     def step() -> None:
         model.zero_grad(set_to_none=True)
         out = model(**inputs)
-        (out.ego_modes.sum() + out.agent_traj.sum() + out.lane_logits.clamp(min=-1e4).sum()).backward()
+        total = out.ego_modes.sum() + out.agent_traj.sum() + out.lane_logits.clamp(min=-1e4).sum()
+        total.backward()
 
     return step
 
@@ -121,7 +131,7 @@ def peak_memory_cpu(b: int) -> float:
     """MiB of peak-RSS growth of one loss forward+backward, measured in a subprocess."""
     code = f"""
 import resource, sys, torch
-sys.path.insert(0, {str(ROOT / 'benchmarks')!r})
+sys.path.insert(0, {str(ROOT / "benchmarks")!r})
 from loss_overhead import vad_scale_inputs, loss_step
 from pgs_supervision import PGSLoss
 torch.set_num_threads(1)
@@ -153,14 +163,14 @@ def main() -> None:
         x = vad_scale_inputs(b)
         loss = PGSLoss(w_imitation=1.0, label_horizon=4)
         res: dict[str, Any] = {"B": b, "threads": threads}
-        m = timed(lambda: loss_step(loss, x), threads, "PGSLoss fwd+bwd", f"B={b}")
+        m = timed(partial(loss_step, loss, x), threads, "PGSLoss fwd+bwd", f"B={b}")
         res["loss_ms"], res["loss_iqr_ms"] = m.median * 1e3, m.iqr * 1e3
-        m = timed(lambda: filter_step(x), threads, "filter+gather", f"B={b}")
+        m = timed(partial(filter_step, x), threads, "filter+gather", f"B={b}")
         res["filter_ms"] = m.median * 1e3
         if args.compile:
             compiled = torch.compile(loss)
             loss_step(compiled, x)  # warm up / compile
-            m = timed(lambda: loss_step(compiled, x), threads, "compiled PGSLoss", f"B={b}")
+            m = timed(partial(loss_step, compiled, x), threads, "compiled PGSLoss", f"B={b}")
             res["compiled_loss_ms"] = m.median * 1e3
         step = planner_step(b, args.quick)
         if step is not None:
@@ -172,13 +182,17 @@ def main() -> None:
         rows.append(res)
         print(json.dumps(res))
     print()
-    print("| B | threads | PGSLoss fwd+bwd (ms, median) | filter+gather (ms) | planner fwd+bwd (ms) | loss / planner | peak mem (MiB) |")
+    print(
+        "| B | threads | PGSLoss fwd+bwd (ms, median) | filter+gather (ms) "
+        "| planner fwd+bwd (ms) | loss / planner | peak mem (MiB) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['B']} | {r['threads']} | {r['loss_ms']:.2f} +- {r['loss_iqr_ms']:.2f} | "
             f"{r['filter_ms']:.2f} | {r.get('planner_ms', float('nan')):.1f} | "
-            f"{100 * r.get('loss_fraction', float('nan')):.1f} % | {r.get('peak_mem_mib', float('nan')):.1f} |"
+            f"{100 * r.get('loss_fraction', float('nan')):.1f} % | "
+            f"{r.get('peak_mem_mib', float('nan')):.1f} |"
         )
     if args.json:
         meta = {

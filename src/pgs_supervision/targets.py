@@ -269,10 +269,6 @@ def filter_relevant_lanes(
         raise ValueError(f"`max_heading_diff` must be a non-negative angle, got {max_heading_diff}")
 
     pts = centerlines.to(dtype)
-    valid = _point_validity(pts, point_mask)
-    if lane_mask is not None:
-        valid = valid & lane_mask.unsqueeze(-1)
-    pts = torch.where(valid.unsqueeze(-1), pts, torch.zeros((), dtype=dtype, device=dev))
     width = _as_batch_param("lane_width", lane_width, batch, pts, positive=True)
     if ego_xy is None:
         ego = torch.zeros(batch, 2, dtype=dtype, device=dev)
@@ -284,9 +280,17 @@ def filter_relevant_lanes(
         else torch.nan_to_num(ego_heading.to(dtype))
     )
 
+    # One pass over the (B, L, P) points: squared distances are non-finite exactly where a
+    # coordinate is, so they double as the finiteness test; the sqrt is taken per lane.
     rel = pts - ego[:, None, None, :]  # (B, L, P, 2)
-    dist = torch.linalg.vector_norm(rel, dim=-1)  # (B, L, P)
-    d, arg = _masked_argmin(dist, valid, dim=-1)  # (B, L)
+    dist2 = rel.square().sum(-1)  # (B, L, P)
+    valid = torch.isfinite(dist2)
+    if point_mask is not None:
+        valid = valid & point_mask
+    if lane_mask is not None:
+        valid = valid & lane_mask.unsqueeze(-1)
+    d2, arg = _masked_argmin(dist2, valid, dim=-1)  # (B, L)
+    d = d2.sqrt()
     if num_points > 0:
         nearest = rel.gather(2, arg[..., None, None].expand(batch, num_lanes, 1, 2)).squeeze(2)
     else:
