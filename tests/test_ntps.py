@@ -286,3 +286,32 @@ def test_compile_fullgraph_matches_eager() -> None:
     eager = loss(ego, agents, size, agent_scores=scores)
     compiled = torch.compile(loss, fullgraph=True)(ego, agents, size, agent_scores=scores)
     torch.testing.assert_close(compiled, eager)
+
+
+@given(st.integers(0, 2**31 - 1), st.sampled_from([torch.float32, torch.float64]))
+def test_direction_path_equals_box_overlap_oracle(seed: int, dtype: torch.dtype) -> None:
+    """NTPS's atan2-free mask equals box_overlap on trajectory_boxes (the public path)."""
+    from pgs_supervision.sat import (
+        _trajectory_box_sep,
+        box_separation,
+        trajectory_boxes,
+    )
+
+    g = torch.Generator().manual_seed(seed)
+    steps = torch.rand(3, 1, 6, 2, generator=g, dtype=dtype) * 3
+    steps[..., ::3, :] *= 0.01  # some stationary steps keep the previous heading
+    ego = torch.cumsum(steps, 2)
+    agents = ego + torch.randn(3, 4, 6, 2, generator=g, dtype=dtype) * 3
+    e_size = torch.rand(3, 1, 2, generator=g, dtype=dtype) * 4 + 0.5
+    a_size = torch.rand(3, 4, 2, generator=g, dtype=dtype) * 4 + 0.5
+    e_xy, a_xy = torch.zeros(3, 1, 2, dtype=dtype), agents[:, :, 0] - 1.0
+    e_h = torch.randn(3, 1, generator=g, dtype=dtype)
+    a_h = torch.randn(3, 4, generator=g, dtype=dtype)
+    fast = _trajectory_box_sep(ego, e_size, e_xy, e_h, agents, a_size, a_xy, a_h)
+    ref = box_separation(
+        trajectory_boxes(ego, e_size, e_xy, e_h), trajectory_boxes(agents, a_size, a_xy, a_h)
+    )
+    tol = 1e-4 if dtype == torch.float32 else 1e-9
+    torch.testing.assert_close(fast, ref, atol=tol, rtol=tol)
+    clear = ref.abs() > tol
+    assert ((fast <= 0) == (ref <= 0))[clear].all()

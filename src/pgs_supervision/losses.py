@@ -29,7 +29,7 @@ from ._validation import (
     compute_dtype,
     reduce_loss,
 )
-from .sat import box_overlap, trajectory_boxes
+from .sat import _trajectory_box_sep
 from .targets import (
     IGNORE_INDEX,
     NUM_SLOTS,
@@ -304,9 +304,8 @@ def _size_tensor(name: str, size: tuple[float, float] | Tensor, batch: int, like
     ).expand(batch, 2)
 
 
-def _safe_norm(v: Tensor) -> Tensor:
-    """Euclidean norm over the last dim with a finite (zero) gradient at the origin."""
-    sq = (v * v).sum(-1)
+def _safe_sqrt(sq: Tensor) -> Tensor:
+    """``sqrt`` of a squared norm with a finite (zero) gradient at 0 (coinciding centres)."""
     nonzero = sq > 0
     return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), sq)
 
@@ -319,7 +318,8 @@ def _default_start(traj: Tensor) -> tuple[Tensor, Tensor]:
     else:
         step = torch.zeros_like(first)
     start = torch.nan_to_num(first) - step
-    heading = torch.atan2(step[..., 1], step[..., 0])
+    sx, sy = step.unbind(-1)
+    heading = torch.atan2(sy.contiguous(), sx.contiguous())
     return start, heading
 
 
@@ -390,7 +390,6 @@ def _ntps_terms(
 
     dtype = compute_dtype(ego_traj, agent_traj)
     batch, num_agents = agent_size.shape[:2]
-    steps = ego_traj.shape[1]
     dev = ego_traj.device
     ego = ego_traj.to(dtype)
     agents = agent_traj.to(dtype)
@@ -403,21 +402,27 @@ def _ntps_terms(
         agents = agents.unsqueeze(2)  # (B, A, 1, T, 2)
     num_modes = agents.shape[2]
 
-    # Mode selection and per-mode weights.
+    # Mode selection: "top1" keeps one mode per agent before any geometry is built.
+    mode_weight: Tensor | None = None
     if agent_modes == "top1" and num_modes > 1:
         assert scores is not None
         best = scores.argmax(dim=-1)  # (B, A)
-        agents = agents.gather(
-            2, best[:, :, None, None, None].expand(batch, num_agents, 1, steps, 2)
-        )
-        mode_weight = torch.ones(batch, num_agents, 1, dtype=dtype, device=dev)
+        b_idx = torch.arange(batch, device=dev)[:, None]
+        a_idx = torch.arange(num_agents, device=dev)[None, :]
+        agents = agents[b_idx, a_idx, best].unsqueeze(2)  # (B, A, 1, T, 2)
     elif agent_modes == "weighted" and num_modes > 1:
         assert scores is not None
-        mode_weight = torch.softmax(scores, dim=-1)
-    else:  # "all", or a single mode
-        mode_weight = torch.ones(batch, num_agents, num_modes, dtype=dtype, device=dev)
-    agents = agents[:, :, :1] if agent_modes == "top1" else agents
+        mode_weight = torch.softmax(scores, dim=-1).unsqueeze(-1)  # (B, A, K, 1)
     modes_used = agents.shape[2]
+
+    # Contiguous x / y components (elementwise kernels are several times slower on the
+    # strided views agents[..., 0]); non-finite agent steps are invalid, zeroed.
+    ax, ay = (c.contiguous() for c in agents.unbind(-1))  # (B, A, M, T)
+    ex, ey = (c.contiguous() for c in ego.unbind(-1))  # (B, T)
+    agent_ok = torch.isfinite(ax) & torch.isfinite(ay)
+    ax, ay = torch.where(agent_ok, ax, 0.0), torch.where(agent_ok, ay, 0.0)
+    dx = ax - ex[:, None, None]  # (B, A, M, T), centre offsets agent - ego
+    dy = ay - ey[:, None, None]
 
     with torch.no_grad():
         ego_det = ego.detach()
@@ -432,21 +437,28 @@ def _ntps_terms(
             else ego_start_heading.to(dtype)
         )
         esize = _size_tensor("ego_size", ego_size, batch, ego_det)
-        ego_boxes = trajectory_boxes(ego_det, esize, e_xy, e_h)  # (B, T, 5)
-
-        a_det = agents.detach()
-        a_xy, a_h = _default_start(a_det)  # (B, A, M, 2), (B, A, M)
+        a_det = torch.stack([ax.detach(), ay.detach()], dim=-1)  # (B, A, M, T, 2)
+        if agent_start_xy is None or agent_start_heading is None:
+            a_xy, a_h = _default_start(a_det)  # (B, A, M, 2), (B, A, M)
         if agent_start_xy is not None:
-            a_xy = agent_start_xy.to(dtype).unsqueeze(2).expand_as(a_xy)
+            a_xy = agent_start_xy.to(dtype).unsqueeze(2).expand(batch, num_agents, modes_used, 2)
         if agent_start_heading is not None:
-            a_h = agent_start_heading.to(dtype).unsqueeze(2).expand_as(a_h)
+            a_h = agent_start_heading.to(dtype).unsqueeze(2).expand(batch, num_agents, modes_used)
         asize = torch.nan_to_num(size.detach()).clamp(min=0)
-        a_size = asize.unsqueeze(2).expand(batch, num_agents, modes_used, 2)
-        agent_boxes = trajectory_boxes(torch.nan_to_num(a_det), a_size, a_xy, a_h)
-        step_ok = torch.isfinite(a_det).all(-1) & torch.isfinite(ego_det).all(-1)[:, None, None]
+        sep = _trajectory_box_sep(
+            torch.nan_to_num(ego_det)[:, None, None],
+            esize[:, None, None],
+            e_xy[:, None, None],
+            e_h[:, None, None],
+            a_det,
+            asize[:, :, None],
+            a_xy,
+            a_h,
+        )  # (B, A, M, T)
+        ego_ok = torch.isfinite(ex) & torch.isfinite(ey)
+        overlap = (sep <= 0) & agent_ok & ego_ok[:, None, None]  # (B, A, M, T)
         if agent_mask is not None:
-            step_ok = step_ok & agent_mask[:, :, None, None]
-        overlap = box_overlap(ego_boxes[:, None, None], agent_boxes) & step_ok  # (B, A, M, T)
+            overlap = overlap & agent_mask[:, :, None, None]
         if margin is None:
             r_ego = 0.5 * torch.linalg.vector_norm(esize, dim=-1)  # (B,)
             r_agent = 0.5 * torch.linalg.vector_norm(asize, dim=-1)  # (B, A)
@@ -454,10 +466,11 @@ def _ntps_terms(
         else:
             beta = torch.full((), float(margin), dtype=dtype, device=dev)
 
-    centre_gap = _safe_norm(ego[:, None, None] - torch.nan_to_num(agents))  # (B, A, M, T)
+    centre_gap = _safe_sqrt(dx * dx + dy * dy)  # (B, A, M, T)
     hinge = torch.relu(beta - centre_gap)
-    weight = overlap.to(dtype) * mode_weight.unsqueeze(-1)
-    contrib = torch.where(overlap, hinge * weight, torch.zeros_like(hinge))
+    if mode_weight is not None:
+        hinge = hinge * mode_weight
+    contrib = torch.where(overlap, hinge, torch.zeros_like(hinge))
     per_sample = contrib.sum(dim=(1, 2, 3))
     collisions = overlap.any(dim=2)
     return _NTPSTerms(per_sample, collisions, overlap.sum())

@@ -166,9 +166,28 @@ def _box_sep_fields(
     are ``+-cos(phi)`` and ``+-sin(phi)``, so no corner is ever formed. The centre offset is
     taken first, so far-from-origin boxes lose no precision.
     """
-    dx, dy = xb - xa, yb - ya
-    ca, sa = torch.cos(ha), torch.sin(ha)
-    cb, sb = torch.cos(hb), torch.sin(hb)
+    return _box_sep_dirs(
+        xb - xa, yb - ya, la, wa, torch.cos(ha), torch.sin(ha), lb, wb, torch.cos(hb), torch.sin(hb)
+    )
+
+
+def _box_sep_dirs(
+    dx: Tensor,
+    dy: Tensor,
+    la: Tensor,
+    wa: Tensor,
+    ca: Tensor,
+    sa: Tensor,
+    lb: Tensor,
+    wb: Tensor,
+    cb: Tensor,
+    sb: Tensor,
+) -> Tensor:
+    """:func:`_box_sep_fields` from the centre offset ``b - a`` and unit heading vectors.
+
+    The NTPS path gets ``(cos, sin)`` of each step straight from the normalised offsets
+    (:func:`_trajectory_directions`), skipping ``atan2``, ``cos`` and ``sin`` per step.
+    """
     c = (ca * cb + sa * sb).abs()  # |cos(hb - ha)|
     s = (ca * sb - sa * cb).abs()  # |sin(hb - ha)|
     la, wa, lb, wb = 0.5 * la, 0.5 * wa, 0.5 * lb, 0.5 * wb
@@ -347,6 +366,40 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
 
 
 # --------------------------------------------------------------------------- fast path
+
+
+def _trajectory_box_sep(
+    traj_a: Tensor,
+    size_a: Tensor,
+    start_xy_a: Tensor,
+    start_heading_a: Tensor,
+    traj_b: Tensor,
+    size_b: Tensor,
+    start_xy_b: Tensor,
+    start_heading_b: Tensor,
+) -> Tensor:
+    """Per-step signed separation of the boxes along two trajectories (NTPS's mask).
+
+    Equals ``box_separation(trajectory_boxes(traj_a, ...), trajectory_boxes(traj_b, ...))``
+    with the default ``min_step``, built from unit direction vectors (no atan2/cos/sin per
+    step), without gradient. Inputs in the compute dtype, already broadcastable; shapes
+    ``(..., T, 2)``, ``(..., 2)``, ``(..., 2)``, ``(...)``; output ``(..., T)``.
+    """
+    ca, sa = _trajectory_directions(traj_a, start_xy_a, start_heading_a, _DEFAULT_MIN_STEP)
+    cb, sb = _trajectory_directions(traj_b, start_xy_b, start_heading_b, _DEFAULT_MIN_STEP)
+    return _box_sep_dirs(
+        traj_b[..., 0] - traj_a[..., 0],
+        traj_b[..., 1] - traj_a[..., 1],
+        size_a[..., :1],
+        size_a[..., 1:],
+        ca,
+        sa,
+        size_b[..., :1],
+        size_b[..., 1:],
+        cb,
+        sb,
+    )
+
 
 _KERNELS: dict[str, Callable[..., object]] = {
     "box_sep": _box_sep_rows,
@@ -706,18 +759,53 @@ def trajectory_headings(
     traj = traj.to(dtype).expand(*batch, steps, 2)
     start_xy = start_xy.to(dtype).expand(*batch, 2)
     start_heading = start_heading.to(dtype).expand(batch)
-    prev = torch.cat([start_xy.unsqueeze(-2), traj[..., :-1, :]], dim=-2)
-    off = traj - prev
-    len2 = off.square().sum(-1)
-    valid = torch.isfinite(len2) & (len2 >= min_step * min_step) & (len2 > 0)
-    safe = torch.where(valid.unsqueeze(-1), off, torch.ones_like(off))
-    raw = torch.atan2(safe[..., 1], safe[..., 0])
+    ox, oy, valid = _step_offsets(traj, start_xy, min_step)
+    raw = torch.atan2(torch.where(valid, oy, 0.0), torch.where(valid, ox, 1.0))
     candidates = torch.cat([start_heading.unsqueeze(-1), raw], dim=-1)  # (..., T + 1)
-    step_index = torch.arange(1, steps + 1, device=traj.device).expand_as(valid)
+    return torch.gather(candidates, -1, _last_valid_step(valid))
+
+
+def _step_offsets(traj: Tensor, start_xy: Tensor, min_step: float) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-step offsets ``(dx, dy)`` as contiguous (..., T) tensors, and which define a heading.
+
+    Contiguous components matter: elementwise transcendental kernels run ~10x slower on the
+    strided views ``off[..., 0]`` than on contiguous tensors.
+    """
+    x, y = traj[..., 0], traj[..., 1]
+    ox = x - torch.cat([start_xy[..., :1], x[..., :-1]], dim=-1)
+    oy = y - torch.cat([start_xy[..., 1:], y[..., :-1]], dim=-1)
+    len2 = ox * ox + oy * oy
+    valid = torch.isfinite(len2) & (len2 >= min_step * min_step) & (len2 > 0)
+    return ox, oy, valid
+
+
+def _last_valid_step(valid: Tensor) -> Tensor:
+    """(..., T) index into ``[start, step 1, ..., step T]`` of the last valid step so far.
+
+    A forward fill through ``cummax`` (no loop over T): 0 (the start) until the first
+    valid step.
+    """
+    steps = valid.shape[-1]
+    step_index = torch.arange(1, steps + 1, device=valid.device).expand_as(valid)
     last = torch.where(valid, step_index, torch.zeros_like(step_index))
-    if steps > 0:
-        last = torch.cummax(last, dim=-1).values
-    return torch.gather(candidates, -1, last)
+    return torch.cummax(last, dim=-1).values if steps > 0 else last
+
+
+def _trajectory_directions(
+    traj: Tensor, start_xy: Tensor, start_heading: Tensor, min_step: float
+) -> tuple[Tensor, Tensor]:
+    """Unit heading vectors ``(cos, sin)`` (..., T) of :func:`trajectory_headings`, no atan2.
+
+    Same rule: each step's direction is its normalised offset; short or non-finite
+    offsets keep the previous direction, starting from ``start_heading``. Inputs are
+    already broadcast and in the compute dtype; no gradient is needed (used for masks).
+    """
+    ox, oy, valid = _step_offsets(traj, start_xy, min_step)
+    inv = torch.rsqrt(torch.where(valid, ox * ox + oy * oy, 1.0))
+    idx = _last_valid_step(valid)
+    c = torch.cat([torch.cos(start_heading).unsqueeze(-1), torch.where(valid, ox * inv, 1.0)], -1)
+    s = torch.cat([torch.sin(start_heading).unsqueeze(-1), torch.where(valid, oy * inv, 0.0)], -1)
+    return torch.gather(c, -1, idx), torch.gather(s, -1, idx)
 
 
 def trajectory_boxes(
