@@ -29,7 +29,7 @@ from ._validation import (
     compute_dtype,
     reduce_loss,
 )
-from .sat import _trajectory_box_sep
+from .sat import _box_sep_dirs, _trajectory_directions
 from .targets import (
     IGNORE_INDEX,
     NUM_SLOTS,
@@ -310,17 +310,24 @@ def _safe_sqrt(sq: Tensor) -> Tensor:
     return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), sq)
 
 
-def _default_start(traj: Tensor) -> tuple[Tensor, Tensor]:
-    """Start point and heading extrapolated backwards from the first offset of ``traj``."""
-    first = traj[..., 0, :]
-    if traj.shape[-2] > 1:
-        step = torch.nan_to_num(traj[..., 1, :] - first)
+def _default_start(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Start point and heading extrapolated backwards from the first offset.
+
+    Args:
+        x: (..., T) x coordinates.
+        y: (..., T) y coordinates.
+
+    Returns:
+        ``(start_x, start_y, heading)``, each (...).
+    """
+    if x.shape[-1] > 1:
+        sx = torch.nan_to_num(x[..., 1] - x[..., 0])
+        sy = torch.nan_to_num(y[..., 1] - y[..., 0])
     else:
-        step = torch.zeros_like(first)
-    start = torch.nan_to_num(first) - step
-    sx, sy = step.unbind(-1)
-    heading = torch.atan2(sy.contiguous(), sx.contiguous())
-    return start, heading
+        sx, sy = torch.zeros_like(x[..., 0]), torch.zeros_like(y[..., 0])
+    start_x = torch.nan_to_num(x[..., 0]) - sx
+    start_y = torch.nan_to_num(y[..., 0]) - sy
+    return start_x, start_y, torch.atan2(sy, sx)
 
 
 def _ntps_terms(
@@ -437,23 +444,34 @@ def _ntps_terms(
             else ego_start_heading.to(dtype)
         )
         esize = _size_tensor("ego_size", ego_size, batch, ego_det)
-        a_det = torch.stack([ax.detach(), ay.detach()], dim=-1)  # (B, A, M, T, 2)
+        ax_d, ay_d = ax.detach(), ay.detach()
         if agent_start_xy is None or agent_start_heading is None:
-            a_xy, a_h = _default_start(a_det)  # (B, A, M, 2), (B, A, M)
+            a_x, a_y, a_h = _default_start(ax_d, ay_d)  # (B, A, M) each
         if agent_start_xy is not None:
-            a_xy = agent_start_xy.to(dtype).unsqueeze(2).expand(batch, num_agents, modes_used, 2)
+            start = agent_start_xy.to(dtype).unsqueeze(2).expand(batch, num_agents, modes_used, 2)
+            a_x, a_y = start[..., 0], start[..., 1]
         if agent_start_heading is not None:
             a_h = agent_start_heading.to(dtype).unsqueeze(2).expand(batch, num_agents, modes_used)
+        ac, as_ = _trajectory_directions(ax_d, ay_d, a_x, a_y, a_h)  # (B, A, M, T)
+        ec, es = _trajectory_directions(  # (B, T)
+            torch.nan_to_num(ex.detach()),
+            torch.nan_to_num(ey.detach()),
+            e_xy[:, 0],
+            e_xy[:, 1],
+            e_h,
+        )
         asize = torch.nan_to_num(size.detach()).clamp(min=0)
-        sep = _trajectory_box_sep(
-            torch.nan_to_num(ego_det)[:, None, None],
-            esize[:, None, None],
-            e_xy[:, None, None],
-            e_h[:, None, None],
-            a_det,
-            asize[:, :, None],
-            a_xy,
-            a_h,
+        sep = _box_sep_dirs(
+            dx.detach(),
+            dy.detach(),
+            esize[:, :1, None, None],
+            esize[:, 1:, None, None],
+            ec[:, None, None],
+            es[:, None, None],
+            asize[:, :, :1, None],
+            asize[:, :, 1:, None],
+            ac,
+            as_,
         )  # (B, A, M, T)
         ego_ok = torch.isfinite(ex) & torch.isfinite(ey)
         overlap = (sep <= 0) & agent_ok & ego_ok[:, None, None]  # (B, A, M, T)

@@ -385,8 +385,12 @@ def _trajectory_box_sep(
     step), without gradient. Inputs in the compute dtype, already broadcastable; shapes
     ``(..., T, 2)``, ``(..., 2)``, ``(..., 2)``, ``(...)``; output ``(..., T)``.
     """
-    ca, sa = _trajectory_directions(traj_a, start_xy_a, start_heading_a, _DEFAULT_MIN_STEP)
-    cb, sb = _trajectory_directions(traj_b, start_xy_b, start_heading_b, _DEFAULT_MIN_STEP)
+    ca, sa = _trajectory_directions(
+        traj_a[..., 0], traj_a[..., 1], start_xy_a[..., 0], start_xy_a[..., 1], start_heading_a
+    )
+    cb, sb = _trajectory_directions(
+        traj_b[..., 0], traj_b[..., 1], start_xy_b[..., 0], start_xy_b[..., 1], start_heading_b
+    )
     return _box_sep_dirs(
         traj_b[..., 0] - traj_a[..., 0],
         traj_b[..., 1] - traj_a[..., 1],
@@ -759,24 +763,28 @@ def trajectory_headings(
     traj = traj.to(dtype).expand(*batch, steps, 2)
     start_xy = start_xy.to(dtype).expand(*batch, 2)
     start_heading = start_heading.to(dtype).expand(batch)
-    ox, oy, valid = _step_offsets(traj, start_xy, min_step)
+    ox, oy, _, valid = _step_offsets(
+        traj[..., 0], traj[..., 1], start_xy[..., 0], start_xy[..., 1], min_step
+    )
     raw = torch.atan2(torch.where(valid, oy, 0.0), torch.where(valid, ox, 1.0))
     candidates = torch.cat([start_heading.unsqueeze(-1), raw], dim=-1)  # (..., T + 1)
     return torch.gather(candidates, -1, _last_valid_step(valid))
 
 
-def _step_offsets(traj: Tensor, start_xy: Tensor, min_step: float) -> tuple[Tensor, Tensor, Tensor]:
-    """Per-step offsets ``(dx, dy)`` as contiguous (..., T) tensors, and which define a heading.
+def _step_offsets(
+    x: Tensor, y: Tensor, start_x: Tensor, start_y: Tensor, min_step: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per-step offsets from (..., T) coordinates and (...) start: ``ox, oy, len2, valid``.
 
-    Contiguous components matter: elementwise transcendental kernels run ~10x slower on the
-    strided views ``off[..., 0]`` than on contiguous tensors.
+    ``valid`` marks offsets that define a heading (finite, at least ``min_step`` long).
+    The outputs are contiguous: elementwise transcendental kernels run ~10x slower on
+    strided views such as ``off[..., 0]`` than on contiguous tensors.
     """
-    x, y = traj[..., 0], traj[..., 1]
-    ox = x - torch.cat([start_xy[..., :1], x[..., :-1]], dim=-1)
-    oy = y - torch.cat([start_xy[..., 1:], y[..., :-1]], dim=-1)
+    ox = x - torch.cat([start_x.unsqueeze(-1), x[..., :-1]], dim=-1)
+    oy = y - torch.cat([start_y.unsqueeze(-1), y[..., :-1]], dim=-1)
     len2 = ox * ox + oy * oy
     valid = torch.isfinite(len2) & (len2 >= min_step * min_step) & (len2 > 0)
-    return ox, oy, valid
+    return ox, oy, len2, valid
 
 
 def _last_valid_step(valid: Tensor) -> Tensor:
@@ -792,16 +800,21 @@ def _last_valid_step(valid: Tensor) -> Tensor:
 
 
 def _trajectory_directions(
-    traj: Tensor, start_xy: Tensor, start_heading: Tensor, min_step: float
+    x: Tensor,
+    y: Tensor,
+    start_x: Tensor,
+    start_y: Tensor,
+    start_heading: Tensor,
+    min_step: float = _DEFAULT_MIN_STEP,
 ) -> tuple[Tensor, Tensor]:
     """Unit heading vectors ``(cos, sin)`` (..., T) of :func:`trajectory_headings`, no atan2.
 
-    Same rule: each step's direction is its normalised offset; short or non-finite
-    offsets keep the previous direction, starting from ``start_heading``. Inputs are
-    already broadcast and in the compute dtype; no gradient is needed (used for masks).
+    Same rule from coordinates ``x, y`` (..., T) and the start (...): each step's
+    direction is its normalised offset; short or non-finite offsets keep the previous
+    direction, starting from ``start_heading``. Used for masks (no gradient needed).
     """
-    ox, oy, valid = _step_offsets(traj, start_xy, min_step)
-    inv = torch.rsqrt(torch.where(valid, ox * ox + oy * oy, 1.0))
+    ox, oy, len2, valid = _step_offsets(x, y, start_x, start_y, min_step)
+    inv = torch.rsqrt(torch.where(valid, len2, 1.0))
     idx = _last_valid_step(valid)
     c = torch.cat([torch.cos(start_heading).unsqueeze(-1), torch.where(valid, ox * inv, 1.0)], -1)
     s = torch.cat([torch.sin(start_heading).unsqueeze(-1), torch.where(valid, oy * inv, 0.0)], -1)
