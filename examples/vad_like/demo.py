@@ -1,0 +1,141 @@
+"""The example's main job: data, two trainings, the open-loop table and scene pictures.
+
+On a fresh machine (two CPU cores, no GPU)::
+
+    python -m examples.vad_like.demo            # ~6-9 minutes
+    python -m examples.vad_like.demo --quick    # ~1 minute smoke run
+
+1. simulates highway-env episodes of every scenario (train and validation seeds are
+   disjoint; cached, see :func:`examples.vad_like.dataset.generate`);
+2. trains the VAD-like planner twice, ``base`` (imitation only, single trajectory head)
+   and ``all`` (PGS: MTPS + STPS + NTPS + imitation, Road-Topology-Guided head);
+3. prints the open-loop Markdown table (L2, target-lane accuracy and recall, collision
+   rate of the plan with the true agent futures), with the clean expert as a reference;
+4. writes scene pictures and the table under ``--out`` (default ``outputs/``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .evaluate import evaluate_model, expert_result, format_table, save_figures
+from .train import VARIANTS, TrainConfig, train
+
+__all__ = ["main", "run_demo"]
+
+
+def _data(
+    args: argparse.Namespace,
+) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, Any]]:
+    from .dataset import generate
+    from .scenarios import SCENARIOS, split_seeds
+
+    t0 = time.perf_counter()
+    train_data = generate(SCENARIOS, split_seeds("train", args.train_seeds), workers=args.workers)
+    val_data = generate(SCENARIOS, split_seeds("val", args.val_seeds), workers=args.workers)
+    info = {
+        "data_s": round(time.perf_counter() - t0, 1),
+        "train_samples": int(train_data["centerlines"].shape[0]),
+        "val_samples": int(val_data["centerlines"].shape[0]),
+    }
+    return {"train": train_data, "val": val_data}, info
+
+
+def run_demo(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run the demo; return the table, timings and written paths."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    p.add_argument("--out", default="outputs", help="directory for runs, table and pictures")
+    p.add_argument("--quick", action="store_true", help="~1 minute smoke run")
+    p.add_argument("--variants", default="base,all", help="comma-separated variants")
+    p.add_argument("--train-seeds", type=int, default=None, help="episodes per scenario")
+    p.add_argument("--val-seeds", type=int, default=None, help="episodes per scenario")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=64)
+    # The paper's 4e-4 is for 12 epochs on 16 GPUs; in this ~500-step CPU budget 1e-3
+    # converged faster (PGS_All, 10 epochs, val avg L2 over 2 s: 0.85 m vs 0.90 m).
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="simulation processes")
+    p.add_argument("--threads", type=int, default=None, help="torch threads for training")
+    args = p.parse_args(argv)
+    defaults = (4, 2, 2) if args.quick else (24, 6, 10)
+    args.train_seeds = args.train_seeds or defaults[0]
+    args.val_seeds = args.val_seeds or defaults[1]
+    args.epochs = args.epochs or defaults[2]
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    for v in variants:
+        if v not in VARIANTS:
+            raise SystemExit(f"unknown variant {v!r}; known: {', '.join(VARIANTS)}")
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+
+    start = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"[1/4] data: {args.train_seeds} train + {args.val_seeds} val episodes per scenario")
+    data, info = _data(args)
+    print(f"      {info['train_samples']} train / {info['val_samples']} val samples")
+
+    rows = []
+    models = {}
+    timings: dict[str, float] = {"data_s": info["data_s"]}
+    for name in variants:
+        print(f"[2/4] training {name} ({VARIANTS[name].description}), {args.epochs} epochs")
+        cfg = TrainConfig(
+            variant=name,
+            epochs=args.epochs,
+            batch_size=args.batch_size,
+            lr=args.lr,
+            seed=args.seed,
+            out=str(out / "runs"),
+        )
+        summary = train(cfg, data["train"], None)
+        timings[f"train_{name}_s"] = round(summary["wall_s"], 1)
+        model = summary["model"]
+        models[name] = model
+        rows.append((name, model.config.head, evaluate_model(model, data["val"]).summary()))
+    rows.append(("expert (clean)", "-", expert_result(data["val"]).summary()))
+
+    print("[3/4] open-loop evaluation on the validation episodes")
+    table = format_table(rows)
+    print(table)
+    (out / "open_loop.md").write_text(table + "\n")
+
+    print("[4/4] pictures")
+    figures: list[str] = []
+    indices = None
+    for name, model in models.items():
+        paths = save_figures(model, data["val"], out / "figures", name=name, indices=indices)
+        if indices is None:  # the same scenes for every variant
+            indices = [int(path.stem.rsplit("_", 1)[1]) for path in paths]
+        figures += [str(path) for path in paths]
+    for path in figures:
+        print(f"      {path}")
+    timings["total_s"] = round(time.perf_counter() - start, 1)
+    result = {
+        "table": table,
+        "timings": timings,
+        "figures": figures,
+        "samples": {k: info[k] for k in ("train_samples", "val_samples")},
+        "metrics": {name: summary for name, _, summary in rows},
+        "args": vars(args),
+    }
+    (out / "demo_summary.json").write_text(json.dumps(result, indent=2, default=str) + "\n")
+    print(f"done in {timings['total_s']:.0f} s; table in {out / 'open_loop.md'}")
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """Command-line entry point."""
+    run_demo(argv)
+
+
+if __name__ == "__main__":
+    main()

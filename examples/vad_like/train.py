@@ -1,0 +1,595 @@
+r"""Train the VAD-like planner with one of the PGS ablation variants (paper Table 3).
+
+Examples::
+
+    python -m examples.vad_like.train --variant all --train-seeds 24 --val-seeds 6 \
+        --epochs 10 --out outputs/runs
+    torchrun --nproc_per_node=2 -m examples.vad_like.train --variant base --train-seeds 24
+    python -m examples.vad_like.train --variant stps --synthetic 256 --epochs 1   # smoke
+
+Variants (all also train the agent motion head, winner-takes-all L1 + mode CE):
+
+=========  =========  ======  ======  ======  =========
+variant    ego head   w_MTPS  w_STPS  w_NTPS  w_imitation
+=========  =========  ======  ======  ======  =========
+base       single     0       0       0       1
+stps       single     0       0.3     0       1
+stps_mtps  topology   1       0.3     0       1
+all        topology   1       0.3     1       1
+ntps       single     0       0       1       1
+self       topology   1       0.3     1       0
+=========  =========  ======  ======  ======  =========
+
+STPS and MTPS use the model's perceived centerlines (the relevant lanes of its forward
+pass); NTPS the model's own agent predictions, detached by the loss. Class weights of
+MTPS are the inverse frequencies of the target-lane labels of the training set
+(:class:`pgs_supervision.LaneClassCounter`, summed over ranks under DDP).
+
+Under ``torchrun`` the script runs DDP with the gloo backend (CPU) and a
+``DistributedSampler``; rank 0 writes the checkpoint and the JSONL log.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+
+from pgs_supervision import LaneClassCounter, PGSLoss, label_target_lane
+
+from .model import (
+    PlannerConfig,
+    PlannerOutput,
+    VADLikePlanner,
+    agent_motion_loss,
+    model_inputs,
+    relevant_lanes,
+    synthetic_batch,
+)
+
+__all__ = [
+    "VARIANTS",
+    "TrainConfig",
+    "Variant",
+    "build_loss",
+    "compute_losses",
+    "count_lane_classes",
+    "load_checkpoint",
+    "load_data",
+    "main",
+    "make_loader",
+    "simulate_split",
+    "train",
+]
+
+#: Steps of the first 2 s of the expert trajectory at 2 Hz: the paper's label horizon.
+LABEL_HORIZON = 4
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One row of the paper's ablation (Table 3): ego head and PGS loss weights."""
+
+    head: str
+    w_mtps: float
+    w_stps: float
+    w_ntps: float
+    w_imitation: float
+    description: str
+
+
+VARIANTS: dict[str, Variant] = {
+    "base": Variant("single", 0.0, 0.0, 0.0, 1.0, "PGS_Base: imitation only"),
+    "stps": Variant("single", 0.0, 0.3, 0.0, 1.0, "Base + STPS"),
+    "stps_mtps": Variant("topology", 1.0, 0.3, 0.0, 1.0, "Base + STPS + MTPS (topology head)"),
+    "all": Variant("topology", 1.0, 0.3, 1.0, 1.0, "PGS_All: + NTPS"),
+    "ntps": Variant("single", 0.0, 0.0, 1.0, 1.0, "PGS_NTPS: imitation + NTPS"),
+    "self": Variant("topology", 1.0, 0.3, 1.0, 0.0, "PGS_self: PGS without imitation"),
+}
+
+
+@dataclass
+class TrainConfig:
+    """Everything a training run depends on (saved in the checkpoint)."""
+
+    variant: str = "all"
+    epochs: int = 8
+    batch_size: int = 64
+    lr: float = 4e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 5.0
+    seed: int = 0
+    w_agent: float = 1.0
+    stps_radius: float = 1.75
+    ntps_margin: float | None = None
+    max_steps: int | None = None
+    out: str = "outputs/runs"
+    run_name: str | None = None
+    progress: bool = True
+    model: dict[str, Any] = field(default_factory=dict)
+
+    def variant_spec(self) -> Variant:
+        """The :class:`Variant` of this run."""
+        if self.variant not in VARIANTS:
+            raise ValueError(f"`variant` must be one of {tuple(VARIANTS)}, got {self.variant!r}")
+        return VARIANTS[self.variant]
+
+    def planner_config(self) -> PlannerConfig:
+        """The model configuration: the variant's head plus overrides in ``model``."""
+        return PlannerConfig.from_dict({**self.model, "head": self.variant_spec().head})
+
+
+# --------------------------------------------------------------------------- data
+
+
+class _IndexDataset(Dataset[int]):
+    """Indices into a dict of stacked tensors; batches are gathered in one go."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __getitem__(self, index: int) -> int:
+        return index
+
+
+class _Gather:
+    """Collate a list of indices into a batch dict (picklable for worker processes)."""
+
+    def __init__(self, data: Mapping[str, Tensor]) -> None:
+        self.data = data
+
+    def __call__(self, indices: Sequence[int]) -> dict[str, Tensor]:
+        idx = torch.as_tensor(list(indices), dtype=torch.long)
+        return {k: v[idx] for k, v in self.data.items()}
+
+
+def dataset_size(data: Mapping[str, Tensor]) -> int:
+    """Number of samples of a dict of stacked tensors."""
+    return int(data["centerlines"].shape[0])
+
+
+def make_loader(
+    data: Mapping[str, Tensor],
+    batch_size: int,
+    *,
+    shuffle: bool,
+    seed: int = 0,
+    distributed: bool = False,
+    drop_last: bool = False,
+) -> DataLoader[int]:
+    """A DataLoader over a dict of stacked tensors (a DistributedSampler under DDP)."""
+    ds = _IndexDataset(dataset_size(data))
+    sampler: DistributedSampler[int] | None = None
+    if distributed:
+        sampler = DistributedSampler(ds, shuffle=shuffle, seed=seed, drop_last=drop_last)
+    generator = torch.Generator().manual_seed(seed)
+    return DataLoader(
+        ds,
+        batch_size=batch_size,
+        shuffle=shuffle and sampler is None,
+        sampler=sampler,
+        collate_fn=_Gather(data),
+        drop_last=drop_last,
+        generator=generator,
+    )
+
+
+def load_data(path: str | os.PathLike[str]) -> dict[str, Tensor]:
+    """Load a dataset dict saved with ``torch.save`` (e.g. a ``generate`` cache file)."""
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    if not isinstance(data, dict) or "centerlines" not in data:
+        raise ValueError(f"{path} does not hold a dataset dict with `centerlines`")
+    return data
+
+
+def simulate_split(
+    split: str, episodes: int, *, workers: int = 2, progress: bool = True
+) -> dict[str, Tensor]:
+    """``episodes`` highway-env episodes per scenario of a seed split (cached on disk).
+
+    See :func:`examples.vad_like.dataset.generate`; the cache makes a second call with the
+    same arguments (in this or another process) a file read.
+    """
+    from .dataset import generate
+    from .scenarios import SCENARIOS, split_seeds
+
+    return generate(SCENARIOS, split_seeds(split, episodes), workers=workers, progress=progress)
+
+
+# --------------------------------------------------------------------------- losses
+
+
+def build_loss(
+    variant: Variant,
+    cfg: TrainConfig,
+    class_weights: Tensor | None,
+    ego_size: tuple[float, float] = (5.0, 2.0),
+) -> PGSLoss:
+    """The :class:`pgs_supervision.PGSLoss` of a variant.
+
+    Args:
+        variant: the ablation row (loss weights).
+        cfg: the run's configuration (STPS radius, NTPS margin).
+        class_weights: (3,) MTPS class weights, or ``None``.
+        ego_size: ego (length, width) in metres for the NTPS boxes.
+    """
+    return PGSLoss(
+        w_mtps=variant.w_mtps,
+        w_stps=variant.w_stps,
+        w_ntps=variant.w_ntps,
+        w_imitation=variant.w_imitation,
+        class_weights=class_weights,
+        label_horizon=LABEL_HORIZON,
+        stps_radius=cfg.stps_radius,
+        ntps_margin=cfg.ntps_margin,
+        ego_size=ego_size,
+    )
+
+
+def compute_losses(
+    out: PlannerOutput,
+    batch: Mapping[str, Tensor],
+    loss_fn: PGSLoss,
+    *,
+    w_agent: float = 1.0,
+) -> tuple[Tensor, dict[str, Tensor]]:
+    """Total training loss of one batch and its named parts (detached).
+
+    The ego part is :class:`pgs_supervision.PGSLoss` on the model's outputs (per-slot
+    trajectories for the topology head, the single trajectory otherwise), the agent part
+    the winner-takes-all motion loss.
+    """
+    multi = out.ego_modes.shape[1] > 1
+    agent_states = batch["agent_states"]
+    pgs = loss_fn(
+        out.lane_logits,
+        out.ego_modes if multi else out.ego_traj,
+        out.lanes,
+        batch["ego_future"],
+        gt_mask=batch["ego_future_mask"],
+        agent_traj=out.agent_traj,
+        agent_size=agent_states[..., 3:5],
+        agent_mask=batch["agent_mask"],
+        agent_scores=out.agent_logits,
+        agent_start_xy=agent_states[..., :2],
+        agent_start_heading=agent_states[..., 2],
+    )
+    motion = agent_motion_loss(
+        out.agent_traj,
+        out.agent_logits,
+        batch["agent_future"],
+        batch["agent_future_mask"],
+        batch["agent_mask"],
+    )
+    total = pgs.total + w_agent * (motion.regression + motion.classification)
+    parts = {
+        "total": total,
+        "pgs": pgs.total,
+        "mtps": pgs.mtps,
+        "stps": pgs.stps,
+        "ntps": pgs.ntps,
+        "imitation": pgs.imitation,
+        "agent_reg": motion.regression,
+        "agent_cls": motion.classification,
+    }
+    return total, {k: v.detach() for k, v in parts.items()}
+
+
+@torch.no_grad()
+def count_lane_classes(
+    loader: DataLoader[Any], *, default_lane_width: float = 3.5
+) -> LaneClassCounter:
+    """Target-lane class counts of the training labels (one pass, summed over ranks).
+
+    Labels are computed like the loss computes them: relevant lanes of the perceived
+    centerlines, nearest slot to the end of the first 2 s of the expert trajectory.
+    """
+    counter = LaneClassCounter()
+    for batch in loader:
+        lanes = relevant_lanes(
+            batch["centerlines"],
+            batch["lane_mask"],
+            batch["point_mask"],
+            batch["ego_state"],
+            default_lane_width=default_lane_width,
+        )
+        counter.update(
+            label_target_lane(
+                lanes,
+                batch["ego_future"],
+                gt_mask=batch["ego_future_mask"],
+                horizon=LABEL_HORIZON,
+            )
+        )
+    return counter.all_reduce()
+
+
+# --------------------------------------------------------------------------- training
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    torch.manual_seed(seed)
+    try:
+        import numpy as np
+
+        np.random.seed(seed)
+    except ImportError:  # pragma: no cover - numpy is a dependency
+        pass
+
+
+def _progress(iterable: Any, enabled: bool, **kwargs: Any) -> Any:
+    if not enabled:
+        return iterable
+    try:
+        from tqdm.auto import tqdm
+    except ImportError:  # pragma: no cover - tqdm is in the examples extra
+        return iterable
+    return tqdm(iterable, **kwargs)
+
+
+def _dist_info() -> tuple[bool, int, int]:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and dist.is_available():
+        if not dist.is_initialized():
+            dist.init_process_group("gloo")
+        return True, dist.get_rank(), dist.get_world_size()
+    return False, 0, 1
+
+
+def _all_reduce_mean(values: dict[str, float], count: int, distributed: bool) -> dict[str, float]:
+    keys = sorted(values)
+    t = torch.tensor([values[k] for k in keys] + [float(count)], dtype=torch.float64)
+    if distributed:
+        dist.all_reduce(t)
+    n = max(t[-1].item(), 1.0)
+    return {k: t[i].item() / n for i, k in enumerate(keys)}
+
+
+def _iterate(loader: DataLoader[Any], max_steps: int | None) -> Iterator[dict[str, Tensor]]:
+    for step, batch in enumerate(loader):
+        if max_steps is not None and step >= max_steps:
+            return
+        yield batch
+
+
+def train(
+    cfg: TrainConfig,
+    train_data: Mapping[str, Tensor],
+    val_data: Mapping[str, Tensor] | None = None,
+) -> dict[str, Any]:
+    """Train one variant; return a summary (checkpoint path, final losses, timings).
+
+    Runs DDP when launched by ``torchrun`` (``WORLD_SIZE > 1``); only rank 0 writes.
+    """
+    from .evaluate import evaluate_model
+
+    variant = cfg.variant_spec()
+    distributed, rank, world = _dist_info()
+    _seed_everything(cfg.seed)
+    planner_cfg = cfg.planner_config()
+    model = VADLikePlanner(planner_cfg)
+    net: nn.Module = model
+    if distributed:
+        net = nn.parallel.DistributedDataParallel(model)
+
+    loader = make_loader(
+        train_data, cfg.batch_size, shuffle=True, seed=cfg.seed, distributed=distributed
+    )
+    # Counting pass: each rank counts a disjoint stride of the samples (no padding
+    # duplicates as a DistributedSampler would add), then the counts are all-reduced.
+    count_loader = DataLoader(
+        Subset(
+            _IndexDataset(dataset_size(train_data)), range(rank, dataset_size(train_data), world)
+        ),
+        batch_size=256,
+        collate_fn=_Gather(train_data),
+    )
+    counter = count_lane_classes(count_loader, default_lane_width=planner_cfg.default_lane_width)
+    size = train_data["ego_size"].float().mean(0).tolist()
+    loss_fn = build_loss(variant, cfg, counter.weights(), ego_size=(size[0], size[1]))
+    optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = len(loader) if cfg.max_steps is None else min(len(loader), cfg.max_steps)
+    total_steps = max(1, steps_per_epoch * cfg.epochs)
+    warmup = min(50, total_steps // 10)
+
+    def lr_lambda(step: int) -> float:
+        # Linear warm-up then cosine decay to 5 % of the peak.
+        if step < warmup:
+            return (step + 1) / warmup
+        progress = (step - warmup) / max(1, total_steps - warmup)
+        return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(progress, 1.0)))
+
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda)
+    run_dir = Path(cfg.out) / (cfg.run_name or cfg.variant)
+    log_path = run_dir / "metrics.jsonl"
+    if rank == 0:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        log_path.write_text("")
+    start = time.perf_counter()
+    history: list[dict[str, Any]] = []
+    for epoch in range(cfg.epochs):
+        net.train()
+        if isinstance(loader.sampler, DistributedSampler):
+            loader.sampler.set_epoch(epoch)
+        sums: dict[str, float] = {}
+        count = 0
+        bar = _progress(
+            _iterate(loader, cfg.max_steps),
+            cfg.progress and rank == 0,
+            total=steps_per_epoch,
+            desc=f"{cfg.variant} epoch {epoch + 1}/{cfg.epochs}",
+            leave=False,
+        )
+        for batch in bar:
+            out = net(**model_inputs(batch))
+            loss, parts = compute_losses(out, batch, loss_fn, w_agent=cfg.w_agent)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if cfg.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            n = int(batch["centerlines"].shape[0])
+            for k, v in parts.items():
+                sums[k] = sums.get(k, 0.0) + float(v) * n
+            count += n
+            if hasattr(bar, "set_postfix"):
+                bar.set_postfix(loss=f"{float(parts['total']):.3f}")
+        record: dict[str, Any] = {
+            "epoch": epoch + 1,
+            "lr": scheduler.get_last_lr()[0],
+            "time_s": round(time.perf_counter() - start, 2),
+            "train": _all_reduce_mean(sums, count, distributed),
+        }
+        if val_data is not None and rank == 0:
+            record["val"] = evaluate_model(model, val_data, batch_size=256).summary()
+        history.append(record)
+        if rank == 0:
+            with log_path.open("a") as fh:
+                fh.write(json.dumps(record) + "\n")
+    checkpoint = run_dir / "checkpoint.pt"
+    if rank == 0:
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "config": planner_cfg.to_dict(),
+                "train_config": asdict(cfg),
+                "variant": cfg.variant,
+                "class_counts": counter.counts.clone(),
+                "world_size": world,
+            },
+            checkpoint,
+        )
+    if distributed:
+        dist.barrier()
+    return {
+        "checkpoint": str(checkpoint),
+        "history": history,
+        "class_counts": counter.counts.tolist(),
+        "wall_s": time.perf_counter() - start,
+        "world_size": world,
+        "model": model,
+    }
+
+
+def load_checkpoint(path: str | os.PathLike[str]) -> tuple[VADLikePlanner, dict[str, Any]]:
+    """Rebuild a trained planner (in eval mode) and return it with the checkpoint dict."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    model = VADLikePlanner(PlannerConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, ckpt
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    p.add_argument("--variant", choices=tuple(VARIANTS), default="all")
+    p.add_argument("--data", help="training set saved with torch.save (dict of tensors)")
+    p.add_argument("--val-data", help="validation set for per-epoch metrics (rank 0)")
+    p.add_argument(
+        "--train-seeds", type=int, default=0, help="simulate N train episodes per scenario"
+    )
+    p.add_argument("--val-seeds", type=int, default=0, help="... and N validation episodes")
+    p.add_argument("--workers", type=int, default=2, help="simulation processes")
+    p.add_argument("--synthetic", type=int, default=0, help="train on N synthetic samples")
+    p.add_argument("--epochs", type=int, default=8)
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=4e-4)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--d-model", type=int, default=64)
+    p.add_argument("--max-steps", type=int, default=None, help="cap on steps per epoch")
+    p.add_argument("--out", default="outputs/runs")
+    p.add_argument("--run-name", default=None)
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Command-line entry point (see the module docstring)."""
+    args = _parser().parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    train_data: dict[str, Tensor]
+    val_data: dict[str, Tensor] | None
+    if args.synthetic > 0:
+        train_data = synthetic_batch(args.synthetic, seed=args.seed)
+        val_data = synthetic_batch(max(8, args.synthetic // 4), seed=args.seed + 1)
+    elif args.data:
+        train_data = load_data(args.data)
+        val_data = load_data(args.val_data) if args.val_data else None
+    elif args.train_seeds > 0:
+        # Under torchrun every rank calls generate: rank 0 simulates and writes the cache,
+        # the others wait for it at the barrier and read it.
+        distributed, rank, _ = _dist_info()
+        if rank == 0:
+            train_data = simulate_split("train", args.train_seeds, workers=args.workers)
+            val_data = (
+                simulate_split("val", args.val_seeds, workers=args.workers)
+                if args.val_seeds
+                else None
+            )
+        if distributed:
+            dist.barrier()
+        if rank != 0:
+            train_data = simulate_split("train", args.train_seeds, progress=False)
+            val_data = (
+                simulate_split("val", args.val_seeds, progress=False) if args.val_seeds else None
+            )
+    else:
+        raise SystemExit("give --train-seeds N, --data PATH or --synthetic N")
+    cfg = TrainConfig(
+        variant=args.variant,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        seed=args.seed,
+        max_steps=args.max_steps,
+        out=args.out,
+        run_name=args.run_name,
+        progress=not args.no_progress,
+        model={"d_model": args.d_model},
+    )
+    summary = train(cfg, train_data, val_data)
+    rank = dist.get_rank() if dist.is_available() and dist.is_initialized() else 0
+    if rank == 0:
+        last = summary["history"][-1] if summary["history"] else {}
+        print(
+            json.dumps(
+                {
+                    "checkpoint": summary["checkpoint"],
+                    "wall_s": round(summary["wall_s"], 1),
+                    "world_size": summary["world_size"],
+                    "class_counts": summary["class_counts"],
+                    "last_epoch": last,
+                }
+            )
+        )
+    if dist.is_available() and dist.is_initialized():
+        dist.destroy_process_group()
+    return summary
+
+
+if __name__ == "__main__":
+    main()
