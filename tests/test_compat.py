@@ -113,3 +113,66 @@ def test_all_reduce_without_process_group_is_noop() -> None:
     counter = LaneClassCounter().update(torch.tensor([0, 1, 1]))
     counter.all_reduce()
     assert counter.counts.tolist() == [1, 2, 0]
+
+
+class ToyPlanner(nn.Module):
+    """Slot logits and per-slot trajectories from slot features (a PGS head in miniature)."""
+
+    def __init__(self, dim: int = 8, steps: int = 6) -> None:
+        super().__init__()
+        self.steps = steps
+        self.score = nn.Linear(dim, 1)
+        self.traj = nn.Linear(dim, steps * 2)
+
+    def forward(self, slot: Tensor) -> tuple[Tensor, Tensor]:
+        b = slot.shape[0]
+        return self.score(slot).squeeze(-1), self.traj(slot).view(b, 3, self.steps, 2)
+
+
+def _ddp_train_worker(rank: int, world: int, port: int, out_dir: str) -> None:
+    from torch.nn.parallel import DistributedDataParallel
+
+    from pgs_supervision import PGSLoss
+
+    os.environ["MASTER_ADDR"] = "127.0.0.1"
+    os.environ["MASTER_PORT"] = str(port)
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        torch.manual_seed(0)  # same initial weights on every rank
+        model = DistributedDataParallel(ToyPlanner())
+        opt = torch.optim.SGD(model.parameters(), lr=0.05)
+        cl, mask, feats = _inputs(10 + rank, batch=4)  # different data per rank
+        lanes = filter_relevant_lanes(cl, lane_mask=mask)
+        slot = gather_lane_features(feats, lanes)
+        steps = torch.arange(1, 7).float()
+        gt = torch.stack([3 * steps.expand(4, -1), 0.5 * steps.expand(4, -1)], -1)
+        agents = gt[:, None] + torch.tensor([2.0, 0.0])
+        criterion = PGSLoss(w_imitation=1.0)
+        losses = []
+        for _ in range(8):
+            logits, trajs = model(slot)
+            out = criterion(
+                logits, trajs, lanes, gt, agent_traj=agents, agent_size=torch.ones(4, 1, 2) * 2
+            )
+            opt.zero_grad()
+            out.total.backward()
+            opt.step()
+            losses.append(float(out.total))
+        params = torch.cat([p.detach().flatten() for p in model.parameters()])
+        torch.save({"losses": losses, "params": params}, os.path.join(out_dir, f"r{rank}.pt"))
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_pgs_loss_trains_inside_ddp() -> None:
+    if not dist.is_available():
+        pytest.skip("torch.distributed not available")
+    with tempfile.TemporaryDirectory() as out_dir:
+        mp.spawn(_ddp_train_worker, args=(2, _free_port(), out_dir), nprocs=2, join=True)
+        results = [torch.load(os.path.join(out_dir, f"r{r}.pt")) for r in range(2)]
+    for res in results:
+        assert res["losses"][-1] < res["losses"][0]
+    # Gradients were averaged: both ranks hold the same weights after training.
+    torch.testing.assert_close(results[0]["params"], results[1]["params"])
