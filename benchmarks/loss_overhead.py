@@ -128,7 +128,11 @@ def planner_step(b: int, quick: bool) -> Any:
 
 
 def peak_memory_cpu(b: int) -> float:
-    """MiB of peak-RSS growth of one loss forward+backward, measured in a subprocess."""
+    """MiB of peak-RSS growth of one loss forward+backward over the RSS just before it.
+
+    Measured in a fresh subprocess with the kernel's peak mark reset before the call
+    (``sat_throughput.reset_peak_rss``).
+    """
     code = f"""
 import resource, sys, torch
 sys.path.insert(0, {str(ROOT / "benchmarks")!r})
@@ -137,9 +141,11 @@ from pgs_supervision import PGSLoss
 torch.set_num_threads(1)
 x = vad_scale_inputs({b})
 loss = PGSLoss(w_imitation=1.0, label_horizon=4)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+from sat_throughput import peak_rss_kib, reset_peak_rss
+loss_step(loss, x)  # warm-up: first-call allocations are not the steady state
+before = reset_peak_rss()
 loss_step(loss, x)
-after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+after = peak_rss_kib()
 print((after - before) / 1024)
 """
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

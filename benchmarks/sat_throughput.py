@@ -5,9 +5,10 @@ Every method runs on the same seeded random box pairs (overlap rate ~30 %). Timi
 streaming bandwidth (a large float32 read) gives the memory bound: 40 bytes per float32
 pair (two 5-float boxes), 80 per float64 pair.
 
-Peak memory at 1e7 pairs is measured in a subprocess as the ``ru_maxrss`` delta of the
-call (torch's CPU allocations are invisible to tracemalloc); the subprocess first runs the
-call on a small input so compilation memory is not counted.
+Peak memory at 1e7 pairs is measured in a subprocess as the growth of the peak resident
+set (``VmHWM``, reset just before the call through ``/proc/self/clear_refs``) over the
+resident set at the call's start (torch's CPU allocations are invisible to tracemalloc);
+the subprocess first runs the call on a small input so compilation memory is not counted.
 
     python benchmarks/sat_throughput.py                 # full sweep 1e3 .. 1e7
     python benchmarks/sat_throughput.py --quick         # < 1 minute
@@ -104,16 +105,56 @@ def bandwidth(threads: int) -> float:
     return x.numel() * 4 / m.median
 
 
+def _status_kib(field: str) -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise OSError(field)
+
+
+def reset_peak_rss() -> int:
+    """Reset the kernel's peak-RSS mark (Linux: ``clear_refs`` 5) and return the RSS in KiB.
+
+    After this, ``VmHWM`` is the peak of what follows, so the growth of a call is measured
+    from its own start rather than from an earlier high-water mark left by building the
+    inputs. Off Linux, falls back to ``ru_maxrss`` (an upper bound).
+    """
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return _status_kib("VmRSS")
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def peak_rss_kib() -> int:
+    """Peak RSS in KiB since :func:`reset_peak_rss` (``VmHWM``), else ``ru_maxrss``."""
+    try:
+        return _status_kib("VmHWM")
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
+def _fwd_bwd(a: torch.Tensor, b: torch.Tensor) -> None:
+    a, b = a.requires_grad_(), b.requires_grad_()
+    sat.box_separation(a, b).sum().backward()
+
+
 def peak_memory_child(n: int, method: str) -> None:
     torch.set_num_threads(1)
     a, b = make_pairs(n, torch.float32)
-    fn = {"box_overlap": sat.box_overlap, "box_separation": sat.box_separation}[method]
-    fn(a[:100000], b[:100000])  # compile outside the measured window
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    fn = {
+        "box_overlap": sat.box_overlap,
+        "box_separation": sat.box_separation,
+        "box_separation_fwd_bwd": _fwd_bwd,
+    }[method]
+    fn(a[:100000].clone(), b[:100000].clone())  # compile outside the measured window
+    before = reset_peak_rss()
     t0 = time.perf_counter()
     fn(a, b)
     dt = time.perf_counter() - t0
-    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    after = peak_rss_kib()
     print(
         json.dumps(
             {
@@ -280,7 +321,7 @@ def main() -> None:
         r["vs_shapely"] = (r["pairs_per_s"] / base) if base else None  # type: ignore[operator]
     memory = {}
     if not args.no_memory:
-        for method in ("box_overlap", "box_separation"):
+        for method in ("box_overlap", "box_separation", "box_separation_fwd_bwd"):
             memory[method] = peak_memory(10_000_000, method)
             print(f"peak memory {method} 1e7: {memory[method]}", flush=True)
     meta = {

@@ -48,8 +48,11 @@ class Dims:
     def __init__(self) -> None:
         self.sizes: dict[str, int] = {}
 
-    def check(self, name: str, x: object, spec: str) -> Tensor:
-        """Check ``x`` against ``spec`` and return it; raise naming ``name`` otherwise."""
+    def check(self, name: str, x: object, spec: str, *, kind: str | None = None) -> Tensor:
+        """Check ``x`` against ``spec`` and return it; raise naming ``name`` otherwise.
+
+        ``kind`` adds a dtype check: ``"float"``, ``"bool"`` (a mask) or ``"index"``.
+        """
         if not isinstance(x, Tensor):
             raise TypeError(f"`{name}` must be a torch.Tensor, got {type(x).__name__}")
         tokens = spec.split()
@@ -79,7 +82,15 @@ class Dims:
         for token, size in zip(fixed, actual, strict=True):
             if not token.isdigit():
                 self.sizes.setdefault(token, size)
+        if kind is not None:
+            _KIND_CHECKS[kind](name, x)
         return x
+
+    def optional(
+        self, name: str, x: Tensor | None, spec: str, *, kind: str | None = None
+    ) -> Tensor | None:
+        """:meth:`check` for an argument that may be ``None`` (returned as is)."""
+        return None if x is None else self.check(name, x, spec, kind=kind)
 
 
 def check_floating(name: str, x: Tensor) -> None:
@@ -107,6 +118,9 @@ def check_same_device(ref_name: str, ref: Tensor, **others: Tensor | None) -> No
             raise ValueError(
                 f"`{name}` is on device {x.device} but `{ref_name}` is on device {ref.device}"
             )
+
+
+_KIND_CHECKS = {"float": check_floating, "bool": check_bool, "index": check_index}
 
 
 def compute_dtype(*tensors: Tensor | None) -> torch.dtype:

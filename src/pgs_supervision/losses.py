@@ -21,9 +21,7 @@ from torch import Tensor, nn
 
 from ._validation import (
     Dims,
-    check_bool,
     check_floating,
-    check_index,
     check_reduction,
     check_same_device,
     compute_dtype,
@@ -108,13 +106,9 @@ def mtps_loss(
     """
     check_reduction(reduction)
     dims = Dims()
-    dims.check("logits", logits, "B C")
-    check_floating("logits", logits)
-    dims.check("target", target, "B")
-    check_index("target", target)
-    if valid is not None:
-        dims.check("valid", valid, "B C")
-        check_bool("valid", valid)
+    dims.check("logits", logits, "B C", kind="float")
+    dims.check("target", target, "B", kind="index")
+    dims.optional("valid", valid, "B C", kind="bool")
     _check_class_weights(class_weights, logits.shape[1])
     check_same_device("logits", logits, target=target, valid=valid, class_weights=class_weights)
     dtype = compute_dtype(logits)
@@ -239,9 +233,7 @@ def stps_loss(
     dims.check("target", target, "B T 2")
     check_floating("pred", pred)
     check_floating("target", target)
-    if mask is not None:
-        dims.check("mask", mask, "B T")
-        check_bool("mask", mask)
+    dims.optional("mask", mask, "B T", kind="bool")
     check_same_device("pred", pred, target=target, mask=mask)
     dtype = compute_dtype(pred, target)
     tgt = target.detach().to(dtype)
@@ -351,37 +343,28 @@ def _ntps_terms(
     if margin is not None and not (isinstance(margin, (int, float)) and margin >= 0):
         raise ValueError(f"`margin` must be a non-negative number or None, got {margin!r}")
     dims = Dims()
-    dims.check("ego_traj", ego_traj, "B T 2")
-    check_floating("ego_traj", ego_traj)
+    dims.check("ego_traj", ego_traj, "B T 2", kind="float")
     multimodal = agent_traj.dim() == 5
     dims.check("agent_traj", agent_traj, "B A K T 2" if multimodal else "B A T 2")
     check_floating("agent_traj", agent_traj)
-    dims.check("agent_size", agent_size, "B A 2")
-    check_floating("agent_size", agent_size)
-    if agent_mask is not None:
-        dims.check("agent_mask", agent_mask, "B A")
-        check_bool("agent_mask", agent_mask)
+    dims.check("agent_size", agent_size, "B A 2", kind="float")
+    dims.optional("agent_mask", agent_mask, "B A", kind="bool")
     if agent_scores is not None:
         if not multimodal:
             raise ValueError(
                 "`agent_scores` (B, A, K) needs multi-modal `agent_traj` (B, A, K, T, 2), "
                 f"got agent_traj of shape {tuple(agent_traj.shape)}"
             )
-        dims.check("agent_scores", agent_scores, "B A K")
-        check_floating("agent_scores", agent_scores)
+        dims.check("agent_scores", agent_scores, "B A K", kind="float")
     elif multimodal and agent_modes != "all" and agent_traj.shape[2] > 1:
         raise ValueError(
             f"agent_modes={agent_modes!r} with K = {agent_traj.shape[2]} modes needs "
             "`agent_scores` (B, A, K); pass them or use agent_modes='all'"
         )
-    if ego_start_xy is not None:
-        dims.check("ego_start_xy", ego_start_xy, "B 2")
-    if ego_start_heading is not None:
-        dims.check("ego_start_heading", ego_start_heading, "B")
-    if agent_start_xy is not None:
-        dims.check("agent_start_xy", agent_start_xy, "B A 2")
-    if agent_start_heading is not None:
-        dims.check("agent_start_heading", agent_start_heading, "B A")
+    dims.optional("ego_start_xy", ego_start_xy, "B 2")
+    dims.optional("ego_start_heading", ego_start_heading, "B")
+    dims.optional("agent_start_xy", agent_start_xy, "B A 2")
+    dims.optional("agent_start_heading", agent_start_heading, "B A")
     check_same_device(
         "ego_traj",
         ego_traj,
@@ -701,6 +684,12 @@ class PGSLossOutput(NamedTuple):
     num_ignored: Tensor
 
 
+def _check_weights(**weights: float) -> None:
+    for name, w in weights.items():
+        if not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
+            raise ValueError(f"`{name}` must be a finite non-negative number, got {w!r}")
+
+
 def pgs_loss(
     lane_logits: Tensor | None,
     ego_traj: Tensor,
@@ -796,22 +785,12 @@ def pgs_loss(
         - output total/mtps/stps/ntps/imitation: (); target_lane: (B,);
           stps_target, plan: (B, T, 2); collisions: (B, A, T)
     """
-    for name, w in (
-        ("w_mtps", w_mtps),
-        ("w_stps", w_stps),
-        ("w_ntps", w_ntps),
-        ("w_imitation", w_imitation),
-    ):
-        if not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
-            raise ValueError(f"`{name}` must be a finite non-negative number, got {w!r}")
+    _check_weights(w_mtps=w_mtps, w_stps=w_stps, w_ntps=w_ntps, w_imitation=w_imitation)
     dims = Dims()
     per_slot = ego_traj.dim() == 4
-    dims.check("ego_traj", ego_traj, "B 3 T 2" if per_slot else "B T 2")
-    check_floating("ego_traj", ego_traj)
-    dims.check("gt_traj", gt_traj, "B T 2")
-    check_floating("gt_traj", gt_traj)
-    if gt_mask is not None:
-        dims.check("gt_mask", gt_mask, "B T")
+    dims.check("ego_traj", ego_traj, "B 3 T 2" if per_slot else "B T 2", kind="float")
+    dims.check("gt_traj", gt_traj, "B T 2", kind="float")
+    dims.optional("gt_mask", gt_mask, "B T", kind="bool")
     if lane_logits is not None:
         dims.check("lane_logits", lane_logits, "B 3")
     elif w_mtps > 0:
@@ -971,14 +950,7 @@ class PGSLoss(nn.Module):
         detach_agents: bool = True,
     ) -> None:
         super().__init__()
-        for name, w in (
-            ("w_mtps", w_mtps),
-            ("w_stps", w_stps),
-            ("w_ntps", w_ntps),
-            ("w_imitation", w_imitation),
-        ):
-            if not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
-                raise ValueError(f"`{name}` must be a finite non-negative number, got {w!r}")
+        _check_weights(w_mtps=w_mtps, w_stps=w_stps, w_ntps=w_ntps, w_imitation=w_imitation)
         if stps_mode not in ("point", "segment"):
             raise ValueError(f"`stps_mode` must be 'point' or 'segment', got {stps_mode!r}")
         if not isinstance(stps_radius, (int, float)) or stps_radius < 0:

@@ -34,7 +34,6 @@ from torch import Tensor, nn
 
 from ._validation import (
     Dims,
-    check_bool,
     check_floating,
     check_index,
     check_same_device,
@@ -238,23 +237,14 @@ def filter_relevant_lanes(
         tensor([[0, 1, 2]])
     """
     dims = Dims()
-    dims.check("centerlines", centerlines, "B L P 2")
-    check_floating("centerlines", centerlines)
+    dims.check("centerlines", centerlines, "B L P 2", kind="float")
     batch, num_lanes, num_points, _ = centerlines.shape
     dtype = compute_dtype(centerlines, ego_xy, ego_heading)
     dev = centerlines.device
-    if ego_xy is not None:
-        dims.check("ego_xy", ego_xy, "B 2")
-        check_floating("ego_xy", ego_xy)
-    if ego_heading is not None:
-        dims.check("ego_heading", ego_heading, "B")
-        check_floating("ego_heading", ego_heading)
-    if lane_mask is not None:
-        dims.check("lane_mask", lane_mask, "B L")
-        check_bool("lane_mask", lane_mask)
-    if point_mask is not None:
-        dims.check("point_mask", point_mask, "B L P")
-        check_bool("point_mask", point_mask)
+    dims.optional("ego_xy", ego_xy, "B 2", kind="float")
+    dims.optional("ego_heading", ego_heading, "B", kind="float")
+    dims.optional("lane_mask", lane_mask, "B L", kind="bool")
+    dims.optional("point_mask", point_mask, "B L P", kind="bool")
     check_same_device(
         "centerlines",
         centerlines,
@@ -410,11 +400,8 @@ def label_target_lane(
     """
     dims = Dims()
     dims.check("lanes.points", lanes.points, "B 3 P 2")
-    dims.check("gt_traj", gt_traj, "B T 2")
-    check_floating("gt_traj", gt_traj)
-    if gt_mask is not None:
-        dims.check("gt_mask", gt_mask, "B T")
-        check_bool("gt_mask", gt_mask)
+    dims.check("gt_traj", gt_traj, "B T 2", kind="float")
+    dims.optional("gt_mask", gt_mask, "B T", kind="bool")
     check_same_device("gt_traj", gt_traj, **{"lanes.points": lanes.points, "gt_mask": gt_mask})
     if horizon is not None and (not isinstance(horizon, int) or horizon < 1):
         raise ValueError(f"`horizon` must be a positive int or None, got {horizon!r}")
@@ -586,12 +573,8 @@ def snap_to_centerline(
     dims.check("centerline", centerline, "B P 2")
     check_floating("traj", traj)
     check_floating("centerline", centerline)
-    if traj_mask is not None:
-        dims.check("traj_mask", traj_mask, "B T")
-        check_bool("traj_mask", traj_mask)
-    if point_mask is not None:
-        dims.check("point_mask", point_mask, "B P")
-        check_bool("point_mask", point_mask)
+    dims.optional("traj_mask", traj_mask, "B T", kind="bool")
+    dims.optional("point_mask", point_mask, "B P", kind="bool")
     check_same_device(
         "traj", traj, centerline=centerline, traj_mask=traj_mask, point_mask=point_mask
     )
@@ -652,8 +635,7 @@ def stps_targets(
     """
     dims = Dims()
     dims.check("lanes.points", lanes.points, "B 3 P 2")
-    dims.check("target_lane", target_lane, "B")
-    check_index("target_lane", target_lane)
+    dims.check("target_lane", target_lane, "B", kind="index")
     check_same_device("lanes.points", lanes.points, target_lane=target_lane)
     batch, _, num_points, _ = lanes.points.shape
     known = (target_lane >= 0) & (target_lane < NUM_SLOTS)
