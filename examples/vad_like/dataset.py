@@ -242,8 +242,12 @@ def _stack(key: str, values: list[np.ndarray]) -> np.ndarray:
 
 
 def to_tensors(sample: dict[str, np.ndarray]) -> dict[str, Tensor]:
-    """Converts a numpy sample (or stacked samples) to tensors, dtypes kept."""
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
+    """Converts a numpy sample (or stacked samples) to tensors, dtypes and shapes kept.
+
+    ``np.array(order="C")`` rather than ``np.ascontiguousarray``, which turns the 0-d
+    entries (``command``, ``scenario``, ...) into shape (1,).
+    """
+    return {k: torch.from_numpy(np.array(v, order="C")) for k, v in sample.items()}
 
 
 def collate(samples: Sequence[dict[str, Tensor]]) -> dict[str, Tensor]:

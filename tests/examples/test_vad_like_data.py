@@ -221,3 +221,11 @@ def test_control_env_matches_expert_start(name: str) -> None:
     assert obs["centerlines"].shape == (dataset.MAX_LANES, dataset.POINTS, 2)
     assert obs["agent_states"].shape == (dataset.MAX_AGENTS, 7)
     assert np.isfinite(obs["goal"]).all()
+
+
+def test_to_tensors_keeps_scalar_shapes() -> None:
+    from examples.vad_like.dataset import to_tensors
+
+    out = to_tensors({"command": np.array(2, dtype=np.int64), "goal": np.zeros(2, np.float32)})
+    assert out["command"].shape == ()
+    assert out["goal"].shape == (2,)
