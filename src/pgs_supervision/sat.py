@@ -674,6 +674,13 @@ def sat_separation(poly_a: Tensor, poly_b: Tensor) -> Tensor:
         penetration depth. Differentiable with respect to every vertex (finite gradients).
         Centres are made relative to ``poly_a``'s vertex mean before projecting.
 
+    Note:
+        Non-convex polygons are undefined input: the SAT tests the edge normals only, so
+        for a concave shape the answer is that of some shape between it and its convex
+        hull (e.g. "overlapping" for a box inside an L-shape's notch). Convexity is not
+        checked (it would need a data-dependent test, i.e. a host sync); split concave
+        shapes into convex parts and take the minimum separation.
+
     Shape:
         poly_a: (..., N, 2), poly_b: (..., M, 2) -> broadcast(...).
     """
