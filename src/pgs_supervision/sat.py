@@ -675,11 +675,11 @@ def sat_separation(poly_a: Tensor, poly_b: Tensor) -> Tensor:
         Centres are made relative to ``poly_a``'s vertex mean before projecting.
 
     Note:
-        Non-convex polygons are undefined input: the SAT tests the edge normals only, so
-        for a concave shape the answer is that of some shape between it and its convex
-        hull (e.g. "overlapping" for a box inside an L-shape's notch). Convexity is not
-        checked (it would need a data-dependent test, i.e. a host sync); split concave
-        shapes into convex parts and take the minimum separation.
+        Non-convex polygons are undefined input: projections of a concave polygon are
+        those of its convex hull and the hull's bridging edges give no axis, so a box
+        inside an L-shape's notch reads as overlapping, and shapes whose hulls are apart
+        can too. Convexity is not checked (that would need a data-dependent test, i.e. a
+        host sync); split concave shapes into convex parts and take the minimum.
 
     Shape:
         poly_a: (..., N, 2), poly_b: (..., M, 2) -> broadcast(...).
