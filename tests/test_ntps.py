@@ -315,3 +315,41 @@ def test_direction_path_equals_box_overlap_oracle(seed: int, dtype: torch.dtype)
     torch.testing.assert_close(fast, ref, atol=tol, rtol=tol)
     clear = ref.abs() > tol
     assert ((fast <= 0) == (ref <= 0))[clear].all()
+
+
+def test_nan_gap_in_agent_keeps_heading_after_the_gap() -> None:
+    """Steps after a missing prediction use the last good heading (as trajectory_headings)."""
+    from pgs_supervision.losses import _ntps_terms
+    from pgs_supervision.sat import box_overlap, trajectory_boxes
+
+    # An agent driving +y (heading pi/2) past the ego's path, one step missing.
+    agent = torch.tensor([[[[6.0, -6.0], [6.0, -4.0], [float("nan")] * 2, [6.0, 0.0], [6.0, 2.0]]]])
+    ego = torch.tensor([[[1.0, 0.0], [1.5, 0.0], [1.8, 0.0], [2.0, 0.0], [2.2, 0.0]]])
+    size = torch.tensor([[[4.5, 1.8]]])
+    start = torch.tensor([[[6.0, -8.0]]])
+    heading = torch.tensor([[math.pi / 2]])
+    terms = _ntps_terms(
+        ego,
+        agent,
+        size,
+        margin=None,
+        ego_size=(4.5, 1.8),
+        agent_modes="top1",
+        detach_agents=True,
+        agent_mask=None,
+        agent_scores=None,
+        ego_start_xy=None,
+        ego_start_heading=None,
+        agent_start_xy=start,
+        agent_start_heading=heading,
+    )
+    ref = box_overlap(
+        trajectory_boxes(ego, torch.tensor([[4.5, 1.8]]), torch.zeros(1, 2), torch.zeros(1))[
+            :, None
+        ],
+        trajectory_boxes(agent, size, start, heading),
+    ) & torch.isfinite(agent).all(-1)
+    assert terms.collisions.tolist() == ref.tolist()
+    # Right after the gap the agent still points along +y (x extent 5.1..6.9 m) and the
+    # ego (x up to 4.25 m) is clear; a heading from the gap (along +x) would overlap.
+    assert not terms.collisions[0, 0, 3]

@@ -409,10 +409,10 @@ def _ntps_terms(
 
     # Contiguous x / y components (elementwise kernels are several times slower on the
     # strided views agents[..., 0]); non-finite agent steps are invalid, zeroed.
-    ax, ay = (c.contiguous() for c in agents.unbind(-1))  # (B, A, M, T)
+    ax_raw, ay_raw = (c.contiguous() for c in agents.unbind(-1))  # (B, A, M, T)
     ex, ey = (c.contiguous() for c in ego.unbind(-1))  # (B, T)
-    agent_ok = torch.isfinite(ax) & torch.isfinite(ay)
-    ax, ay = torch.where(agent_ok, ax, 0.0), torch.where(agent_ok, ay, 0.0)
+    agent_ok = torch.isfinite(ax_raw) & torch.isfinite(ay_raw)
+    ax, ay = torch.where(agent_ok, ax_raw, 0.0), torch.where(agent_ok, ay_raw, 0.0)
     dx = ax - ex[:, None, None]  # (B, A, M, T), centre offsets agent - ego
     dy = ay - ey[:, None, None]
 
@@ -437,7 +437,11 @@ def _ntps_terms(
             a_x, a_y = start[..., 0], start[..., 1]
         if agent_start_heading is not None:
             a_h = agent_start_heading.to(dtype).unsqueeze(2).expand(batch, num_agents, modes_used)
-        ac, as_ = _trajectory_directions(ax_d, ay_d, a_x, a_y, a_h)  # (B, A, M, T)
+        # Headings from the raw positions: an offset touching a non-finite step is
+        # invalid, so the steps after a gap keep the last good heading.
+        ac, as_ = _trajectory_directions(  # (B, A, M, T)
+            ax_raw.detach(), ay_raw.detach(), a_x, a_y, a_h
+        )
         ec, es = _trajectory_directions(  # (B, T)
             torch.nan_to_num(ex.detach()),
             torch.nan_to_num(ey.detach()),
