@@ -292,7 +292,8 @@ def test_compile_fullgraph_matches_eager() -> None:
 def test_direction_path_equals_box_overlap_oracle(seed: int, dtype: torch.dtype) -> None:
     """NTPS's atan2-free mask equals box_overlap on trajectory_boxes (the public path)."""
     from pgs_supervision.sat import (
-        _trajectory_box_sep,
+        _box_sep_dirs,
+        _trajectory_directions,
         box_separation,
         trajectory_boxes,
     )
@@ -307,7 +308,23 @@ def test_direction_path_equals_box_overlap_oracle(seed: int, dtype: torch.dtype)
     e_xy, a_xy = torch.zeros(3, 1, 2, dtype=dtype), agents[:, :, 0] - 1.0
     e_h = torch.randn(3, 1, generator=g, dtype=dtype)
     a_h = torch.randn(3, 4, generator=g, dtype=dtype)
-    fast = _trajectory_box_sep(ego, e_size, e_xy, e_h, agents, a_size, a_xy, a_h)
+    ec, es = _trajectory_directions(ego[..., 0], ego[..., 1], e_xy[..., 0], e_xy[..., 1], e_h)
+    ac, as_ = _trajectory_directions(
+        agents[..., 0], agents[..., 1], a_xy[..., 0], a_xy[..., 1], a_h
+    )
+    d = agents - ego
+    fast = _box_sep_dirs(
+        d[..., 0],
+        d[..., 1],
+        e_size[..., :1],
+        e_size[..., 1:],
+        ec,
+        es,
+        a_size[..., :1],
+        a_size[..., 1:],
+        ac,
+        as_,
+    )
     ref = box_separation(
         trajectory_boxes(ego, e_size, e_xy, e_h), trajectory_boxes(agents, a_size, a_xy, a_h)
     )

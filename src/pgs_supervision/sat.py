@@ -368,43 +368,6 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
 # --------------------------------------------------------------------------- fast path
 
 
-def _trajectory_box_sep(
-    traj_a: Tensor,
-    size_a: Tensor,
-    start_xy_a: Tensor,
-    start_heading_a: Tensor,
-    traj_b: Tensor,
-    size_b: Tensor,
-    start_xy_b: Tensor,
-    start_heading_b: Tensor,
-) -> Tensor:
-    """Per-step signed separation of the boxes along two trajectories (NTPS's mask).
-
-    Equals ``box_separation(trajectory_boxes(traj_a, ...), trajectory_boxes(traj_b, ...))``
-    with the default ``min_step``, built from unit direction vectors (no atan2/cos/sin per
-    step), without gradient. Inputs in the compute dtype, already broadcastable; shapes
-    ``(..., T, 2)``, ``(..., 2)``, ``(..., 2)``, ``(...)``; output ``(..., T)``.
-    """
-    ca, sa = _trajectory_directions(
-        traj_a[..., 0], traj_a[..., 1], start_xy_a[..., 0], start_xy_a[..., 1], start_heading_a
-    )
-    cb, sb = _trajectory_directions(
-        traj_b[..., 0], traj_b[..., 1], start_xy_b[..., 0], start_xy_b[..., 1], start_heading_b
-    )
-    return _box_sep_dirs(
-        traj_b[..., 0] - traj_a[..., 0],
-        traj_b[..., 1] - traj_a[..., 1],
-        size_a[..., :1],
-        size_a[..., 1:],
-        ca,
-        sa,
-        size_b[..., :1],
-        size_b[..., 1:],
-        cb,
-        sb,
-    )
-
-
 _KERNELS: dict[str, Callable[..., object]] = {
     "box_sep": _box_sep_rows,
     "box_grad": _box_grad_rows,
