@@ -141,6 +141,21 @@ def test_polygon_overlap_matches_shapely(pa: np.ndarray, pb: np.ndarray) -> None
     assert sat_separation(tb, ta).item() == pytest.approx(sep, abs=1e-9)
 
 
+def test_polygon_separation_symmetric_with_a_vanishing_edge() -> None:
+    # Found by hypothesis: pb's first edge is 5.6e-17 long. Centred on pa's vertex mean it
+    # vanished (its normal was dropped), centred on pb's own it did not: 1.48 vs 1.58.
+    f64 = torch.float64
+    pa = torch.tensor([[1.0, 0.0], [0.54030231, 0.78887905], [-0.41614684, 0.85246634]], dtype=f64)
+    pb = torch.tensor(
+        [[4.0, 0.0], [4.0, 5.55111512e-17], [3.54030231, 0.210367746], [2.58385316, 0.227324357]],
+        dtype=f64,
+    )
+    forward, backward = sat_separation(pa, pb), sat_separation(pb, pa)
+    assert forward.item() == pytest.approx(backward.item(), abs=1e-12)
+    # the (1, 0) normal of the tiny edge gives the gap 2.5839 - 1 = 1.5839
+    assert forward.item() == pytest.approx(2.58385316 - 1.0, abs=1e-6)
+
+
 @given(convex_polygons(), st.floats(-3, 3), st.floats(-3, 3))
 def test_penetration_depth_is_min_translation(pa: np.ndarray, dx: float, dy: float) -> None:
     pb = pa[::-1] * 0.7 + np.array([dx, dy])

@@ -28,14 +28,16 @@ them). ``*_overlap`` is ``separation <= 0``: touching counts as overlapping, as 
 
 Fast path: for large inputs on CPU (at least ``_CONFIG.min_pairs`` pairs, outside
 ``torch.compile`` tracing) the rectangle and polygon tests run in chunks of
-``_CONFIG.chunk`` pairs through ``torch.compile``\ d kernels that read field-major copies of
-each chunk (a transposition through an exact identity ``mm``), so memory stays linear in the
-number of pairs and the kernels vectorise. ``box_separation`` with gradients goes through a
-closed-form autograd Function. The eager path is the reference: the fast path gives the same
-masks and separations to 1e-5 (kernels may fuse multiply-adds). If compilation fails, a
-warning is emitted once and the eager kernels run in the same chunks. Set the environment
-variable ``PGS_SAT_COMPILE=0`` (or ``pgs_supervision.sat._CONFIG.compile = False``) to disable
-the compiled kernels.
+``_CONFIG.chunk`` pairs, one call per chunk to a kernel that ``torch.compile`` builds once
+for that static chunk size: a tiled transposition of the interleaved chunk to field-major
+rows, then one vectorised loop over the pairs (for float32 boxes with its own pointwise
+``sin``/``cos``, see ``_box_axis``). Memory stays linear in the number of pairs.
+``box_separation`` with gradients goes through a closed-form autograd Function chunked the
+same way. The eager path is the reference: the fast path gives the same masks and
+separations to 1e-7 relative to the scene's extent (polynomial ``sin``/``cos``, fused
+multiply-adds). If compilation fails, a warning is emitted once and the same chunk
+kernels run eagerly. Set the environment variable ``PGS_SAT_COMPILE=0`` (or
+``pgs_supervision.sat._CONFIG.compile = False``) to disable the compiled kernels.
 """
 
 from __future__ import annotations
@@ -68,12 +70,12 @@ __all__ = [
 class _FastPathConfig:
     """Switches of the fast path (private; tests and benchmarks change them).
 
-    ``min_pairs``: below it the eager reference runs. At 1e3 pairs the eager closed form
-    takes ~0.2 ms and the chunked path ~0.1 ms (2 transposing ``mm`` + one kernel call,
-    ~40 us of fixed cost each); from ~4e3 pairs on the fast path wins (measured on the
-    2-core AMD EPYC dev machine, float32, one thread: see benchmarks/RESULTS.md).
-    ``chunk``: 2**16 pairs are 2.6 MB of field-major float32 workspace (both boxes), close to
-    the L2 cache; 2**14 chunks lost ~40 % to per-call overhead, 2**18 chunks gained < 5 %.
+    ``min_pairs``: below it the eager reference runs (a call to the fast path costs at least
+    one full chunk, ~0.4 ms; the eager closed form takes that long at ~8e3 pairs).
+    ``chunk``: the static pair count of one compiled call. 2**16 pairs (2.6 MB of float32
+    boxes per operand) amortise the ~25 us cost of a compiled call; 2**15 lost ~10 %,
+    2**17 gained nothing (measured on the 2-core AMD EPYC dev machine, float32, one thread:
+    see benchmarks/RESULTS.md).
     """
 
     compile: bool = os.environ.get("PGS_SAT_COMPILE", "1").strip().lower() not in (
@@ -198,22 +200,57 @@ def _box_sep_dirs(
     return torch.maximum(torch.maximum(g1, g2), torch.maximum(g3, g4))
 
 
+#: Cody-Waite split of pi / 2 (float32; the first two parts have trailing zero bits, so
+#: ``k * part`` is exact for ``|k| < 2**12``) and the minimax coefficients of sin and cos on
+#: ``[-pi/4, pi/4]`` (Cephes ``sinf``/``cosf``).
+_PIO2 = (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8)
+_SIN = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
+_COS = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+
+
+def _box_axis(heading: Tensor) -> tuple[Tensor, Tensor]:
+    """``(cos h, sin h)`` up to a common sign, for the compiled float32 kernels.
+
+    A box is unchanged by a half turn and every formula of the box kernels (separation and
+    gradient) is even in the sign of a box's axis, so only ``h mod pi`` matters: reduce by
+    ``k = round(2 h / pi)`` quarter turns (Cody-Waite, three parts) and evaluate the two
+    polynomials once; an odd ``k`` swaps them, ``(cos, sin) -> (-sin r, cos r)``. Pure
+    pointwise arithmetic, so the compiler vectorises it with the rest of the kernel (the
+    library sin/cos are two separate calls, ~1.5x slower here). Max error 1e-7 (1.5 ulp)
+    for ``|h| <= 1e4`` rad, 1e-6 at 1e5. Other dtypes use ``torch.cos``/``torch.sin``.
+    """
+    if heading.dtype != torch.float32:
+        return torch.cos(heading), torch.sin(heading)
+    k = torch.round(heading * (2.0 / math.pi))
+    r = heading - k * _PIO2[0] - k * _PIO2[1] - k * _PIO2[2]
+    r2 = r * r
+    sin_r = r + r * r2 * (_SIN[0] + r2 * (_SIN[1] + r2 * _SIN[2]))
+    cos_r = 1.0 - 0.5 * r2 + r2 * r2 * (_COS[0] + r2 * (_COS[1] + r2 * _COS[2]))
+    odd = (k - 2.0 * torch.floor(0.5 * k)) != 0
+    return torch.where(odd, -sin_r, cos_r), torch.where(odd, cos_r, sin_r)
+
+
 def _box_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
-    """Kernel on field-major chunks: ``ar``, ``br`` (5, n) -> (n,)."""
-    return _box_sep_fields(*ar.unbind(0), *br.unbind(0))
+    """Kernel on field-major rows: ``ar``, ``br`` (5, n) -> (n,)."""
+    xa, ya, la, wa, ha = ar.unbind(0)
+    xb, yb, lb, wb, hb = br.unbind(0)
+    ca, sa = _box_axis(ha)
+    cb, sb = _box_axis(hb)
+    return _box_sep_dirs(xb - xa, yb - ya, la, wa, ca, sa, lb, wb, cb, sb)
 
 
 def _box_grad_rows(ar: Tensor, br: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     """Closed-form gradient of ``_box_sep_rows``: (5, n), (5, n), (n,) -> (5, n), (5, n).
 
     The gradient flows through the first axis attaining the maximum gap; ``|x|`` has the
-    derivative ``sign(x)`` (0 at 0, as in torch's ``abs``).
+    derivative ``sign(x)`` (0 at 0, as in torch's ``abs``). Every term is even in the sign
+    of each box's axis ``(ca, sa)``, ``(cb, sb)``, as :func:`_box_axis` requires.
     """
     xa, ya, la_, wa_, ha = ar.unbind(0)
     xb, yb, lb_, wb_, hb = br.unbind(0)
     dx, dy = xb - xa, yb - ya
-    ca, sa = torch.cos(ha), torch.sin(ha)
-    cb, sb = torch.cos(hb), torch.sin(hb)
+    ca, sa = _box_axis(ha)
+    cb, sb = _box_axis(hb)
     cs = ca * cb + sa * sb
     ss = ca * sb - sa * cb
     c, s = cs.abs(), ss.abs()
@@ -285,17 +322,20 @@ def _poly_sep_core(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
     Extra axes never change an overlap's depth (the minimum over all directions is attained
     at an edge normal) and only tighten a separation's lower bound.
     """
-    ox = ax.mean(-1, keepdim=True)
-    oy = ay.mean(-1, keepdim=True)
-    ax, ay, bx, by = ax - ox, ay - oy, bx - ox, by - oy
+    # Normals and degeneracy of each polygon from its own vertices only, so the axis set
+    # does not depend on the argument order (a 1e-17 edge must not survive one centring and
+    # vanish in the other).
     nax, nay, va = _edge_normals(ax, ay)
     nbx, nby, vb = _edge_normals(bx, by)
-    dx = bx.mean(-1, keepdim=True)
-    dy = by.mean(-1, keepdim=True)
+    oax, oay = ax.mean(-1, keepdim=True), ay.mean(-1, keepdim=True)
+    obx, oby = bx.mean(-1, keepdim=True), by.mean(-1, keepdim=True)
+    degenerate = _is_degenerate(ax - oax, ay - oay) | _is_degenerate(bx - obx, by - oby)
+    degenerate = degenerate.unsqueeze(-1)
+    ax, ay, bx, by = ax - oax, ay - oay, bx - oax, by - oay
+    dx, dy = obx - oax, oby - oay
     d2 = dx * dx + dy * dy
     tiny = torch.finfo(ax.dtype).tiny
     inv = torch.rsqrt(d2.clamp(min=tiny))
-    degenerate = (_is_degenerate(ax, ay) | _is_degenerate(bx, by)).unsqueeze(-1)
     vd = degenerate & (d2 > tiny)
     shape = torch.broadcast_shapes(nax.shape[:-1], nbx.shape[:-1], vd.shape[:-1])
     ux = torch.cat([t.expand(*shape, -1) for t in (nax, nbx, dx * inv)], dim=-1)
@@ -318,20 +358,15 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
     that the compiler emits one vectorised pointwise loop over the pairs.
     """
     rows_a, rows_b = ar.unbind(0), br.unbind(0)
-    n_a, n_b = len(rows_a) // 2, len(rows_b) // 2
-    ox = sum(rows_a[0::2][1:], rows_a[0]) / n_a
-    oy = sum(rows_a[1::2][1:], rows_a[1]) / n_a
-    ax = [r - ox for r in rows_a[0::2]]
-    ay = [r - oy for r in rows_a[1::2]]
-    bx = [r - ox for r in rows_b[0::2]]
-    by = [r - oy for r in rows_b[1::2]]
     tiny = torch.finfo(ar.dtype).tiny
     tol = 64.0 * torch.finfo(ar.dtype).eps
 
     def normals(
         x: list[Tensor], y: list[Tensor]
-    ) -> tuple[list[tuple[Tensor, Tensor, Tensor]], Tensor]:
+    ) -> tuple[list[tuple[Tensor, Tensor, Tensor]], Tensor, Tensor, Tensor]:
+        # From the polygon's own vertices only, as in _poly_sep_core.
         out = []
+        mx, my = sum(x[1:], x[0]) / len(x), sum(y[1:], y[0]) / len(y)
         area2 = torch.zeros_like(x[0])
         perimeter = torch.zeros_like(x[0])
         for i in range(len(x)):
@@ -340,14 +375,17 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
             len2 = ex * ex + ey * ey
             inv = torch.rsqrt(len2.clamp(min=tiny))
             out.append((ey * inv, -ex * inv, len2 > tiny))
-            area2 = area2 + (x[i] * y[j] - x[j] * y[i])
+            area2 = area2 + ((x[i] - mx) * (y[j] - my) - (x[j] - mx) * (y[i] - my))
             perimeter = perimeter + len2.sqrt()
-        return out, area2.abs() <= tol * perimeter * perimeter
+        return out, area2.abs() <= tol * perimeter * perimeter, mx, my
 
-    axes_a, degenerate_a = normals(ax, ay)
-    axes_b, degenerate_b = normals(bx, by)
-    dx = sum(bx[1:], bx[0]) / n_b
-    dy = sum(by[1:], by[0]) / n_b
+    axes_a, degenerate_a, ox, oy = normals(list(rows_a[0::2]), list(rows_a[1::2]))
+    axes_b, degenerate_b, mbx, mby = normals(list(rows_b[0::2]), list(rows_b[1::2]))
+    ax = [r - ox for r in rows_a[0::2]]
+    ay = [r - oy for r in rows_a[1::2]]
+    bx = [r - ox for r in rows_b[0::2]]
+    by = [r - oy for r in rows_b[1::2]]
+    dx, dy = mbx - ox, mby - oy
     d2 = dx * dx + dy * dy
     inv = torch.rsqrt(d2.clamp(min=tiny))
     axes = [*axes_a, *axes_b, (dx * inv, dy * inv, (degenerate_a | degenerate_b) & (d2 > tiny))]
@@ -366,28 +404,69 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
 
 
 # --------------------------------------------------------------------------- fast path
+#
+# Each kernel takes one chunk of ``_CONFIG.chunk`` pairs in the caller's interleaved
+# layout and is compiled once for that static size (per dtype and vertex count), so a
+# chunk costs one compiled call. Inside, the compiler transposes the chunk to field-major
+# rows with tiled 16 x 16 transposes and then runs one vectorised loop over the pairs. The
+# field-major rows are also returned, only so that they are materialised: inlined into the
+# loop, the interleaved loads become per-lane gathers, 2.5x slower (measured). Partial and
+# broadcast blocks are copied into a zero-initialised staging chunk.
 
 
-_KERNELS: dict[str, Callable[..., object]] = {
-    "box_sep": _box_sep_rows,
-    "box_grad": _box_grad_rows,
-    "poly_sep": _poly_sep_rows,
+def _box_sep_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Signed separation of one chunk: ``a``, ``b`` (C, 5) -> (C,), plus the rows."""
+    ar, br = a.t().contiguous(), b.t().contiguous()
+    return _box_sep_rows(ar, br), ar, br
+
+
+def _box_mask_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``_box_sep_chunk <= 0`` as uint8 (C,) (0/1; a bool store is ~3x slower there)."""
+    sep, ar, br = _box_sep_chunk(a, b)
+    return torch.where(sep <= 0, 1, 0).to(torch.uint8), ar, br
+
+
+def _box_grad_chunk(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Input gradients of one chunk, interleaved like the inputs: (C, 5) each, plus rows."""
+    ar, br = a.t().contiguous(), b.t().contiguous()
+    ga, gb = _box_grad_rows(ar, br, grad)
+    return torch.stack(ga.unbind(0), -1), torch.stack(gb.unbind(0), -1), ar, br
+
+
+def _poly_sep_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Polygon separation of one chunk: ``a`` (C, N, 2), ``b`` (C, M, 2) -> (C,), rows."""
+    ar, br = a.flatten(1).t().contiguous(), b.flatten(1).t().contiguous()
+    return _poly_sep_rows(ar, br), ar, br
+
+
+def _poly_mask_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """``_poly_sep_chunk <= 0`` as uint8 (C,)."""
+    sep, ar, br = _poly_sep_chunk(a, b)
+    return torch.where(sep <= 0, 1, 0).to(torch.uint8), ar, br
+
+
+_KERNELS: dict[str, Callable[..., tuple[Tensor, ...]]] = {
+    "box_grad": _box_grad_chunk,
+    "box_mask": _box_mask_chunk,
+    "box_sep": _box_sep_chunk,
+    "poly_mask": _poly_mask_chunk,
+    "poly_sep": _poly_sep_chunk,
 }
 
 
-def _kernel(name: str, *args: Tensor) -> object:
-    """Run a kernel compiled once and cached; fall back to eager if compilation fails."""
+def _kernel(name: str, *args: Tensor) -> tuple[Tensor, ...]:
+    """Run a chunk kernel compiled once and cached; fall back to eager if compiling fails."""
     eager = _KERNELS[name]
     if not _CONFIG.compile or _CONFIG.compile_failed:
         return eager(*args)
     fn = _COMPILED.get(name)
     if fn is None:
-        fn = torch.compile(eager, fullgraph=True)
+        fn = torch.compile(eager, fullgraph=True, dynamic=False)
         _COMPILED[name] = fn
     try:
-        for arg in args:  # the pair count varies, the vertex/field counts are static
-            torch._dynamo.mark_dynamic(arg, arg.dim() - 1)
-        return fn(*args)
+        result = fn(*args)
+        assert isinstance(result, tuple)
+        return result
     except Exception as exc:  # any compiler/toolchain failure: stay correct, go eager
         _CONFIG.compile_failed = True
         warnings.warn(
@@ -403,7 +482,7 @@ def _blocks(shape: tuple[int, ...], chunk: int) -> Iterator[tuple[int | slice, .
     """Index tuples covering ``shape`` in row-major order, each <= ``chunk`` elements.
 
     Each index is a prefix of integers and one slice, so a block of an expanded view is a
-    view (copied only when the chunk itself is reshaped).
+    view (copied only into the staging chunk).
     """
     numel = math.prod(shape)
     if numel <= chunk or not shape:
@@ -437,64 +516,44 @@ def _flat_operands(
     return a, b, tuple(batch)
 
 
-def _to_rows(x: Tensor, eye: Tensor, out: Tensor) -> Tensor:
-    """Field-major copy ``(n, F) -> (F, n)`` through an exact identity matmul into ``out``.
+class _Stage:
+    """Presents blocks of ``x`` (``(..., *tail)``) as static ``(chunk, *tail)`` chunks."""
 
-    ``eye @ x.T`` is exact for finite values (``1 * v + 0 * w``) and runs at memory speed,
-    unlike a strided transposing copy (measured 230 M vs 70 M boxes/s, float32, 1 thread).
-    A non-finite field makes the other fields of the same box NaN, which only affects that
-    box's own (already non-finite) result.
-    """
-    n, f = x.shape
-    rows = out[: f * n].view(f, n)
-    torch.mm(eye, x.t(), out=rows)
-    return rows
+    def __init__(self, x: Tensor, tail: int) -> None:
+        self.x = x.detach()  # a tensor that requires grad would be a second compiled graph
+        self.tail = tuple(x.shape[x.dim() - tail :])
+        self.buffer: Tensor | None = None
+
+    def chunk(self, index: tuple[int | slice, ...], n: int) -> Tensor:
+        block = self.x[index]
+        size = _CONFIG.chunk
+        if n == size and block.is_contiguous():
+            return block.view(size, *self.tail)
+        if self.buffer is None:  # zeros: the padding rows are computed, then dropped
+            self.buffer = self.x.new_zeros((size, *self.tail))
+        self.buffer[:n].view(block.shape).copy_(block)
+        return self.buffer
 
 
 def _chunked_pairs(
-    kernel: str,
-    a: Tensor,
-    b: Tensor,
-    batch: torch.Size,
-    tail_a: int,
-    tail_b: int,
-    *,
-    mask: bool = False,
+    kernel: str, a: Tensor, b: Tensor, batch: torch.Size, tail_a: int, tail_b: int
 ) -> Tensor:
-    """Run a pair kernel over chunks of the broadcast batch; returns ``batch``-shaped output.
+    """Run a pair kernel over static chunks of the broadcast batch; ``batch``-shaped output.
 
-    ``mask=True`` returns ``result <= 0`` (bool), compared chunk by chunk while it is hot.
+    ``*_mask`` kernels give a bool result, the others one in the operands' dtype.
     """
     a, b, shape = _flat_operands(a, b, batch, tail_a, tail_b)
-    fa = math.prod(a.shape[len(shape) :])
-    fb = math.prod(b.shape[len(shape) :])
-    chunk = _CONFIG.chunk
-    out = torch.empty(math.prod(shape), dtype=torch.bool if mask else a.dtype, device=a.device)
-    eye_a = torch.eye(fa, dtype=a.dtype, device=a.device)
-    eye_b = eye_a if fb == fa else torch.eye(fb, dtype=a.dtype, device=a.device)
-    n_max = min(out.numel(), max(chunk, math.prod(shape[-1:]) if shape else 1))
-    work_a = torch.empty(fa * n_max, dtype=a.dtype, device=a.device)
-    work_b = torch.empty(fb * n_max, dtype=a.dtype, device=a.device)
-    offset = 0
-    for index in _blocks(shape, chunk):
-        blk_a = a[index].reshape(-1, fa)
-        blk_b = b[index].reshape(-1, fb)
-        n = blk_a.shape[0]
+    mask = kernel.endswith("_mask")
+    out = torch.empty(shape, dtype=torch.bool if mask else a.dtype, device=a.device)
+    target = out.view(torch.uint8) if mask else out
+    stage_a, stage_b = _Stage(a, tail_a), _Stage(b, tail_b)
+    for index in _blocks(shape, _CONFIG.chunk):
+        dst = target[index]
+        n = dst.numel()
         if n == 0:
             continue
-        if n > n_max:  # a single row longer than the workspace: grow it
-            n_max = n
-            work_a = torch.empty(fa * n, dtype=a.dtype, device=a.device)
-            work_b = torch.empty(fb * n, dtype=a.dtype, device=a.device)
-        ar = _to_rows(blk_a, eye_a, work_a)
-        br = _to_rows(blk_b, eye_b, work_b)
-        result = _kernel(kernel, ar, br) if n >= 16 else _KERNELS[kernel](ar, br)
-        assert isinstance(result, Tensor)
-        if mask:
-            torch.le(result, 0, out=out[offset : offset + n])
-        else:
-            out[offset : offset + n] = result
-        offset += n
+        result = _kernel(kernel, stage_a.chunk(index, n), stage_b.chunk(index, n))[0]
+        dst.copy_(result[:n].view(dst.shape))
     return out.view(batch)
 
 
@@ -515,32 +574,19 @@ class _BoxSeparationFn(torch.autograd.Function):
         need_a, need_b = ctx.needs_input_grad
         batch = grad.shape
         ea, eb, shape = _flat_operands(a, b, batch, 1, 1)
-        g = grad.reshape(shape).contiguous()
+        g = grad.reshape(shape)
         grad_a = torch.empty((*shape, 5), dtype=a.dtype, device=a.device)
         grad_b = torch.empty((*shape, 5), dtype=a.dtype, device=a.device)
-        eye = torch.eye(5, dtype=a.dtype, device=a.device)
-        work_a = torch.empty(0, dtype=a.dtype, device=a.device)
-        work_b = torch.empty(0, dtype=a.dtype, device=a.device)
+        stage_a, stage_b, stage_g = _Stage(ea, 1), _Stage(eb, 1), _Stage(g, 0)
         for index in _blocks(shape, _CONFIG.chunk):
-            blk_a = ea[index].reshape(-1, 5)
-            blk_b = eb[index].reshape(-1, 5)
-            n = blk_a.shape[0]
+            dst_a, dst_b = grad_a[index], grad_b[index]
+            n = dst_a.numel() // 5
             if n == 0:
                 continue
-            if work_a.numel() < 5 * n:
-                work_a = torch.empty(5 * n, dtype=a.dtype, device=a.device)
-                work_b = torch.empty(5 * n, dtype=a.dtype, device=a.device)
-            ar = _to_rows(blk_a, eye, work_a)
-            br = _to_rows(blk_b, eye, work_b)
-            g_blk = g[index].reshape(-1)
-            result = (
-                _kernel("box_grad", ar, br, g_blk) if n >= 16 else _box_grad_rows(ar, br, g_blk)
-            )
-            assert isinstance(result, tuple)
-            ga, gb = result
-            # Back to box-major through the same exact identity matmul.
-            torch.mm(ga.t(), eye, out=grad_a[index].view(n, 5))
-            torch.mm(gb.t(), eye, out=grad_b[index].view(n, 5))
+            chunks = (stage_a.chunk(index, n), stage_b.chunk(index, n), stage_g.chunk(index, n))
+            ga, gb = _kernel("box_grad", *chunks)[:2]
+            dst_a.copy_(ga[:n].view(dst_a.shape))
+            dst_b.copy_(gb[:n].view(dst_b.shape))
         out_a = grad_a.view(*batch, 5).sum_to_size(a.shape) if need_a else None
         out_b = grad_b.view(*batch, 5).sum_to_size(b.shape) if need_b else None
         return out_a, out_b
@@ -604,7 +650,7 @@ def box_overlap(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     a, b, batch = _prepare_boxes(boxes_a, boxes_b)
     with torch.no_grad():
         if _use_fast_path(math.prod(batch), a.device):
-            return _chunked_pairs("box_sep", a, b, batch, 1, 1, mask=True)
+            return _chunked_pairs("box_mask", a, b, batch, 1, 1)
         return _box_sep_fields(*a.unbind(-1), *b.unbind(-1)).expand(batch) <= 0
 
 
@@ -672,7 +718,7 @@ def sat_overlap(poly_a: Tensor, poly_b: Tensor) -> Tensor:
     a, b, batch = _prepare_polygons(poly_a, poly_b)
     with torch.no_grad():
         if _use_fast_path(math.prod(batch), a.device):
-            return _chunked_pairs("poly_sep", a, b, batch, 2, 2, mask=True)
+            return _chunked_pairs("poly_mask", a, b, batch, 2, 2)
         return _poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1]).expand(batch) <= 0
 
 
