@@ -370,3 +370,44 @@ def test_nan_gap_in_agent_keeps_heading_after_the_gap() -> None:
     # Right after the gap the agent still points along +y (x extent 5.1..6.9 m) and the
     # ego (x up to 4.25 m) is clear; a heading from the gap (along +x) would overlap.
     assert not terms.collisions[0, 0, 3]
+
+
+@given(st.integers(0, 9), st.integers(0, 2**31 - 1))
+def test_last_valid_step_matches_cummax_in_any_dim(steps: int, seed: int) -> None:
+    """The doubling scan equals the sequential definition (cummax), time last or first."""
+    from pgs_supervision.sat import _last_valid_step
+
+    g = torch.Generator().manual_seed(seed)
+    valid = torch.rand(3, 2, steps, generator=g) > 0.5
+    idx = torch.arange(1, steps + 1).expand_as(valid)
+    want = torch.where(valid, idx, 0)
+    if steps:
+        want = torch.cummax(want, dim=-1).values
+    assert torch.equal(_last_valid_step(valid), want)
+    assert torch.equal(_last_valid_step(valid.movedim(-1, 0), dim=0), want.movedim(-1, 0))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("modes", ["top1", "all", "weighted"])
+def test_compiled_overlap_equals_eager(monkeypatch: pytest.MonkeyPatch, modes: str) -> None:
+    """The compiled mask kernel (large CPU inputs) gives the eager masks, losses, gradients."""
+    from pgs_supervision import sat
+
+    g = torch.Generator().manual_seed(1)
+    ego = torch.cumsum(torch.rand(3, 6, 2, generator=g) * 2, 1)
+    agents = ego[:, None, None] + torch.randn(3, 40, 4, 6, 2, generator=g) * 3
+    agents[0, 3, :, 2] = float("nan")  # a missing step
+    size = torch.rand(3, 40, 2, generator=g) * 3 + 1
+    scores = torch.randn(3, 40, 4, generator=g)
+    mask = torch.rand(3, 40, generator=g) > 0.2
+    results = []
+    for min_pairs in (1, 1 << 62):
+        monkeypatch.setattr(sat._CONFIG, "min_pairs", min_pairs)
+        e = ego.clone().requires_grad_()
+        out = ntps_loss(e, agents, size, agent_modes=modes, agent_scores=scores, agent_mask=mask)
+        out.backward()
+        results.append((out.detach(), e.grad))
+    assert "trajectory_overlap" in sat._COMPILED
+    torch.testing.assert_close(results[0][0], results[1][0])
+    torch.testing.assert_close(results[0][1], results[1][1])
+    assert results[1][0] > 0  # the case has collisions

@@ -27,7 +27,7 @@ from ._validation import (
     compute_dtype,
     reduce_loss,
 )
-from .sat import _box_sep_dirs, _trajectory_directions
+from .sat import _trajectory_overlap
 from .targets import (
     IGNORE_INDEX,
     NUM_SLOTS,
@@ -306,19 +306,19 @@ def _default_start(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Start point and heading extrapolated backwards from the first offset.
 
     Args:
-        x: (..., T) x coordinates.
-        y: (..., T) y coordinates.
+        x: (T, ...) x coordinates, time-major.
+        y: (T, ...) y coordinates.
 
     Returns:
         ``(start_x, start_y, heading)``, each (...).
     """
-    if x.shape[-1] > 1:
-        sx = torch.nan_to_num(x[..., 1] - x[..., 0])
-        sy = torch.nan_to_num(y[..., 1] - y[..., 0])
+    if x.shape[0] > 1:
+        sx = torch.nan_to_num(x[1] - x[0])
+        sy = torch.nan_to_num(y[1] - y[0])
     else:
-        sx, sy = torch.zeros_like(x[..., 0]), torch.zeros_like(y[..., 0])
-    start_x = torch.nan_to_num(x[..., 0]) - sx
-    start_y = torch.nan_to_num(y[..., 0]) - sy
+        sx, sy = torch.zeros_like(x[0]), torch.zeros_like(y[0])
+    start_x = torch.nan_to_num(x[0]) - sx
+    start_y = torch.nan_to_num(y[0]) - sy
     return start_x, start_y, torch.atan2(sy, sx)
 
 
@@ -404,82 +404,67 @@ def _ntps_terms(
         agents = flat.index_select(0, rows).view(batch, num_agents, 1, *agents.shape[3:])
     elif agent_modes == "weighted" and num_modes > 1:
         assert scores is not None
-        mode_weight = torch.softmax(scores, dim=-1).unsqueeze(-1)  # (B, A, K, 1)
+        mode_weight = torch.softmax(scores, dim=-1).transpose(1, 2).contiguous()  # (B, K, A)
     modes_used = agents.shape[2]
 
-    # Contiguous x / y components (elementwise kernels are several times slower on the
-    # strided views agents[..., 0]); non-finite agent steps are invalid, zeroed.
-    ax_raw, ay_raw = (c.contiguous() for c in agents.unbind(-1))  # (B, A, M, T)
-    ex, ey = (c.contiguous() for c in ego.unbind(-1))  # (B, T)
-    agent_ok = torch.isfinite(ax_raw) & torch.isfinite(ay_raw)
-    ax, ay = torch.where(agent_ok, ax_raw, 0.0), torch.where(agent_ok, ay_raw, 0.0)
-    dx = ax - ex[:, None, None]  # (B, A, M, T), centre offsets agent - ego
-    dy = ay - ey[:, None, None]
+    # Time-major layout (T, B, M, A): per-agent operands broadcast over outer dims and
+    # per-step ego operands over the inner ones, so every elementwise kernel runs long
+    # contiguous (vectorised) inner loops. On (B, A, M, T) the inner loop is T = 6 long and
+    # a broadcast operand made each kernel ~10x slower (78 vs 8 us per op, B=32, A=300).
+    ax_raw = agents[..., 0].permute(3, 0, 2, 1).contiguous()  # (T, B, M, A)
+    ay_raw = agents[..., 1].permute(3, 0, 2, 1).contiguous()
+    ex = ego[..., 0].t().contiguous()  # (T, B)
+    ey = ego[..., 1].t().contiguous()
+    agent_ok = torch.isfinite(ax_raw) & torch.isfinite(ay_raw)  # non-finite steps: invalid
+    dx = torch.where(agent_ok, ax_raw, 0.0) - ex[:, :, None, None]  # (T, B, M, A), agent - ego
+    dy = torch.where(agent_ok, ay_raw, 0.0) - ey[:, :, None, None]
 
     with torch.no_grad():
         ego_det = ego.detach()
-        e_xy = (
-            torch.zeros(batch, 2, dtype=dtype, device=dev)
-            if ego_start_xy is None
-            else ego_start_xy.to(dtype)
-        )
-        e_h = (
-            torch.zeros(batch, dtype=dtype, device=dev)
-            if ego_start_heading is None
-            else ego_start_heading.to(dtype)
-        )
+        e_start = torch.zeros(3, batch, dtype=dtype, device=dev)  # x, y, heading
+        if ego_start_xy is not None:
+            e_start[:2] = ego_start_xy.to(dtype).t()
+        if ego_start_heading is not None:
+            e_start[2] = ego_start_heading.to(dtype)
         esize = _size_tensor("ego_size", ego_size, batch, ego_det)
-        ax_d, ay_d = ax.detach(), ay.detach()
+        ax_d, ay_d = ax_raw.detach(), ay_raw.detach()
         if agent_start_xy is None or agent_start_heading is None:
-            a_x, a_y, a_h = _default_start(ax_d, ay_d)  # (B, A, M) each
+            a_start = torch.stack(_default_start(ax_d, ay_d))  # (3, B, M, A)
+        else:
+            a_start = torch.empty(3, batch, modes_used, num_agents, dtype=dtype, device=dev)
         if agent_start_xy is not None:
-            start = agent_start_xy.to(dtype).unsqueeze(2).expand(batch, num_agents, modes_used, 2)
-            a_x, a_y = start[..., 0], start[..., 1]
+            a_start[:2] = agent_start_xy.to(dtype).permute(2, 0, 1).unsqueeze(2)
         if agent_start_heading is not None:
-            a_h = agent_start_heading.to(dtype).unsqueeze(2).expand(batch, num_agents, modes_used)
+            a_start[2] = agent_start_heading.to(dtype).unsqueeze(1)
+        asize = torch.nan_to_num(size.detach()).clamp(min=0)  # (B, A, 2)
         # Headings from the raw positions: an offset touching a non-finite step is
         # invalid, so the steps after a gap keep the last good heading.
-        ac, as_ = _trajectory_directions(  # (B, A, M, T)
-            ax_raw.detach(), ay_raw.detach(), a_x, a_y, a_h
+        overlap = _trajectory_overlap(  # (T, B, M, A)
+            ax_d,
+            ay_d,
+            ex.detach(),
+            ey.detach(),
+            a_start,
+            e_start,
+            asize.permute(2, 0, 1).contiguous(),
+            esize.t().contiguous(),
         )
-        ec, es = _trajectory_directions(  # (B, T)
-            torch.nan_to_num(ex.detach()),
-            torch.nan_to_num(ey.detach()),
-            e_xy[:, 0],
-            e_xy[:, 1],
-            e_h,
-        )
-        asize = torch.nan_to_num(size.detach()).clamp(min=0)
-        sep = _box_sep_dirs(
-            dx.detach(),
-            dy.detach(),
-            esize[:, :1, None, None],
-            esize[:, 1:, None, None],
-            ec[:, None, None],
-            es[:, None, None],
-            asize[:, :, :1, None],
-            asize[:, :, 1:, None],
-            ac,
-            as_,
-        )  # (B, A, M, T)
-        ego_ok = torch.isfinite(ex) & torch.isfinite(ey)
-        overlap = (sep <= 0) & agent_ok & ego_ok[:, None, None]  # (B, A, M, T)
         if agent_mask is not None:
-            overlap = overlap & agent_mask[:, :, None, None]
+            overlap = overlap & agent_mask[None, :, None]
         if margin is None:
             r_ego = 0.5 * torch.linalg.vector_norm(esize, dim=-1)  # (B,)
             r_agent = 0.5 * torch.linalg.vector_norm(asize, dim=-1)  # (B, A)
-            beta = (r_ego[:, None] + r_agent)[:, :, None, None]
+            beta = (r_ego[:, None] + r_agent)[None, :, None]  # (1, B, 1, A)
         else:
             beta = torch.full((), float(margin), dtype=dtype, device=dev)
 
-    centre_gap = _safe_sqrt(dx * dx + dy * dy)  # (B, A, M, T)
+    centre_gap = _safe_sqrt(dx * dx + dy * dy)  # (T, B, M, A)
     hinge = torch.relu(beta - centre_gap)
     if mode_weight is not None:
         hinge = hinge * mode_weight
     contrib = torch.where(overlap, hinge, torch.zeros_like(hinge))
-    per_sample = contrib.sum(dim=(1, 2, 3))
-    collisions = overlap.any(dim=2)
+    per_sample = contrib.sum(dim=(0, 2, 3))
+    collisions = overlap.any(dim=2).permute(1, 2, 0)  # (B, A, T)
     return _NTPSTerms(per_sample, collisions, overlap.sum())
 
 

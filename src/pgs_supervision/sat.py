@@ -452,6 +452,9 @@ _KERNELS: dict[str, Callable[..., tuple[Tensor, ...]]] = {
     "poly_mask": _poly_mask_chunk,
     "poly_sep": _poly_sep_chunk,
 }
+#: Kernels compiled with automatic dynamic shapes (static first, dynamic after the first
+#: new shape) instead of one static chunk size.
+_AUTO_DYNAMIC: set[str] = set()
 
 
 def _kernel(name: str, *args: Tensor) -> tuple[Tensor, ...]:
@@ -461,7 +464,8 @@ def _kernel(name: str, *args: Tensor) -> tuple[Tensor, ...]:
         return eager(*args)
     fn = _COMPILED.get(name)
     if fn is None:
-        fn = torch.compile(eager, fullgraph=True, dynamic=False)
+        dynamic = None if name in _AUTO_DYNAMIC else False
+        fn = torch.compile(eager, fullgraph=True, dynamic=dynamic)
         _COMPILED[name] = fn
     try:
         result = fn(*args)
@@ -787,32 +791,52 @@ def trajectory_headings(
     return torch.gather(candidates, -1, _last_valid_step(valid))
 
 
+def _prepend(first: Tensor, x: Tensor, dim: int) -> Tensor:
+    """``[first, x_0, ..., x_{T-2}]`` along ``dim``: ``x`` shifted by one step."""
+    head = [slice(None)] * x.dim()
+    head[dim] = slice(None, -1)
+    return torch.cat([first.unsqueeze(dim), x[tuple(head)]], dim=dim)
+
+
 def _step_offsets(
-    x: Tensor, y: Tensor, start_x: Tensor, start_y: Tensor, min_step: float
+    x: Tensor, y: Tensor, start_x: Tensor, start_y: Tensor, min_step: float, dim: int = -1
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Per-step offsets from (..., T) coordinates and (...) start: ``ox, oy, len2, valid``.
+    """Per-step offsets from coordinates (time on ``dim``) and the start: ``ox, oy, len2, valid``.
 
     ``valid`` marks offsets that define a heading (finite, at least ``min_step`` long).
     The outputs are contiguous: elementwise transcendental kernels run ~10x slower on
     strided views such as ``off[..., 0]`` than on contiguous tensors.
     """
-    ox = x - torch.cat([start_x.unsqueeze(-1), x[..., :-1]], dim=-1)
-    oy = y - torch.cat([start_y.unsqueeze(-1), y[..., :-1]], dim=-1)
+    ox = x - _prepend(start_x, x, dim)
+    oy = y - _prepend(start_y, y, dim)
     len2 = ox * ox + oy * oy
     valid = torch.isfinite(len2) & (len2 >= min_step * min_step) & (len2 > 0)
     return ox, oy, len2, valid
 
 
-def _last_valid_step(valid: Tensor) -> Tensor:
-    """(..., T) index into ``[start, step 1, ..., step T]`` of the last valid step so far.
+def _last_valid_step(valid: Tensor, dim: int = -1) -> Tensor:
+    """Index into ``[start, step 1, ..., step T]`` (along ``dim``) of the last valid step so far.
 
-    A forward fill through ``cummax`` (no loop over T): 0 (the start) until the first
-    valid step.
+    A forward fill: 0 (the start) until the first valid step. Computed as an inclusive
+    prefix maximum of ``t * valid_t`` by doubling (Hillis-Steele: ``ceil(log2 T)``
+    shift-and-max passes over the whole tensor, no loop over the steps); on a time-major
+    layout each pass is one contiguous kernel, 3x faster than ``torch.cummax`` there.
     """
-    steps = valid.shape[-1]
-    step_index = torch.arange(1, steps + 1, device=valid.device).expand_as(valid)
-    last = torch.where(valid, step_index, torch.zeros_like(step_index))
-    return torch.cummax(last, dim=-1).values if steps > 0 else last
+    steps = valid.shape[dim]
+    shape = [1] * valid.dim()
+    shape[dim] = steps
+    step_index = torch.arange(1, steps + 1, device=valid.device).view(shape)
+    last = torch.where(valid, step_index, 0)
+    shift = 1
+    while shift < steps:
+        head = [slice(None)] * valid.dim()
+        head[dim] = slice(None, steps - shift)
+        pad = list(last.shape)
+        pad[dim] = shift
+        earlier = torch.cat([last.new_zeros(pad), last[tuple(head)]], dim=dim)
+        last = torch.maximum(last, earlier)
+        shift *= 2
+    return last
 
 
 def _trajectory_directions(
@@ -822,19 +846,96 @@ def _trajectory_directions(
     start_y: Tensor,
     start_heading: Tensor,
     min_step: float = _DEFAULT_MIN_STEP,
+    dim: int = -1,
 ) -> tuple[Tensor, Tensor]:
-    """Unit heading vectors ``(cos, sin)`` (..., T) of :func:`trajectory_headings`, no atan2.
+    """Unit heading vectors ``(cos, sin)`` of :func:`trajectory_headings`, no atan2.
 
-    Same rule from coordinates ``x, y`` (..., T) and the start (...): each step's
-    direction is its normalised offset; short or non-finite offsets keep the previous
-    direction, starting from ``start_heading``. Used for masks (no gradient needed).
+    Same rule from coordinates ``x, y`` (time on ``dim``) and the start (the other dims):
+    each step's direction is its normalised offset; short or non-finite offsets keep the
+    previous direction, starting from ``start_heading``. Used for masks (no gradient
+    needed).
     """
-    ox, oy, len2, valid = _step_offsets(x, y, start_x, start_y, min_step)
+    ox, oy, len2, valid = _step_offsets(x, y, start_x, start_y, min_step, dim)
     inv = torch.rsqrt(torch.where(valid, len2, 1.0))
-    idx = _last_valid_step(valid)
-    c = torch.cat([torch.cos(start_heading).unsqueeze(-1), torch.where(valid, ox * inv, 1.0)], -1)
-    s = torch.cat([torch.sin(start_heading).unsqueeze(-1), torch.where(valid, oy * inv, 0.0)], -1)
-    return torch.gather(c, -1, idx), torch.gather(s, -1, idx)
+    idx = _last_valid_step(valid, dim)
+    c = torch.cat([torch.cos(start_heading).unsqueeze(dim), torch.where(valid, ox * inv, 1.0)], dim)
+    s = torch.cat([torch.sin(start_heading).unsqueeze(dim), torch.where(valid, oy * inv, 0.0)], dim)
+    return torch.gather(c, dim, idx), torch.gather(s, dim, idx)
+
+
+def _trajectory_overlap_eager(
+    ax: Tensor,
+    ay: Tensor,
+    ex: Tensor,
+    ey: Tensor,
+    a_start: Tensor,
+    e_start: Tensor,
+    a_size: Tensor,
+    e_size: Tensor,
+) -> tuple[Tensor]:
+    """Step-wise overlap of the ego's and the agents' trajectory boxes, time-major.
+
+    Args:
+        ax: (T, B, M, A) agent centres, x (non-finite steps never overlap; the steps
+            after them keep the last good heading).
+        ay: (T, B, M, A) agent centres, y.
+        ex: (T, B) ego centres, x (non-finite steps never overlap).
+        ey: (T, B) ego centres, y.
+        a_start: (3, B, M, A) agent start ``x, y, heading``.
+        e_start: (3, B) ego start ``x, y, heading``.
+        a_size: (2, B, A) agent ``length, width`` (finite, non-negative).
+        e_size: (2, B) ego ``length, width``.
+
+    Returns:
+        ``(overlap,)``, (T, B, M, A) bool: the boxes of :func:`trajectory_boxes` intersect.
+    """
+    agent_ok = torch.isfinite(ax) & torch.isfinite(ay)
+    ego_ok = torch.isfinite(ex) & torch.isfinite(ey)
+    ac, as_ = _trajectory_directions(ax, ay, a_start[0], a_start[1], a_start[2], dim=0)
+    ex0, ey0 = torch.nan_to_num(ex), torch.nan_to_num(ey)
+    ec, es = _trajectory_directions(ex0, ey0, e_start[0], e_start[1], e_start[2], dim=0)
+    dx = torch.where(agent_ok, ax, 0.0) - ex0[:, :, None, None]
+    dy = torch.where(agent_ok, ay, 0.0) - ey0[:, :, None, None]
+    sep = _box_sep_dirs(
+        dx,
+        dy,
+        e_size[0, None, :, None, None],  # (1, B, 1, 1)
+        e_size[1, None, :, None, None],
+        ec[:, :, None, None],  # (T, B, 1, 1)
+        es[:, :, None, None],
+        a_size[0, None, :, None],  # (1, B, 1, A)
+        a_size[1, None, :, None],
+        ac,
+        as_,
+    )
+    return ((sep <= 0) & agent_ok & ego_ok[:, :, None, None],)
+
+
+_KERNELS["trajectory_overlap"] = _trajectory_overlap_eager
+_AUTO_DYNAMIC.add("trajectory_overlap")
+
+
+def _trajectory_overlap(
+    ax: Tensor,
+    ay: Tensor,
+    ex: Tensor,
+    ey: Tensor,
+    a_start: Tensor,
+    e_start: Tensor,
+    a_size: Tensor,
+    e_size: Tensor,
+) -> Tensor:
+    """:func:`_trajectory_overlap_eager`, compiled for large CPU inputs (see the module doc).
+
+    At VAD scale (57,600 box pairs) the eager version is ~40 small kernels, each bound by
+    reading and writing its operands; compiled, it is one fused loop (measured 3.6 ms ->
+    0.6 ms, one thread). The compiled kernel is specialised to the first shape and made
+    dynamic on the first other shape (``torch.compile``'s automatic dynamic shapes).
+    """
+    args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
+    if _use_fast_path(ax.numel(), ax.device):
+        return _kernel("trajectory_overlap", *args)[0]
+    return _trajectory_overlap_eager(*args)[0]
 
 
 def trajectory_boxes(

@@ -161,21 +161,28 @@ def _segment_nearest(query: Tensor, poly: Tensor, poly_mask: Tensor) -> tuple[Te
         ``(distance (..., Q), location (..., Q, 2))``; +inf distance and the query point
         itself where the polyline has no valid vertex.
     """
-    # Segments (i, i+1) with both ends valid, plus every valid vertex as (i, i).
-    start = torch.cat([poly[..., :-1, :], poly], dim=-2)  # (..., 2P-1, 2)
-    end = torch.cat([poly[..., 1:, :], poly], dim=-2)
+    # Segments (i, i+1) with both ends valid, plus every valid vertex as (i, i). Separate
+    # contiguous x / y components: on (..., 2)-last tensors every elementwise kernel runs
+    # an inner loop of length 2 (measured 3-5x slower at B=32 x 3 lanes).
+    px, py = poly[..., 0].contiguous(), poly[..., 1].contiguous()  # (..., P)
+    sx, sy = torch.cat([px[..., :-1], px], dim=-1), torch.cat([py[..., :-1], py], dim=-1)
+    ux = torch.cat([px[..., 1:], px], dim=-1) - sx  # segment vectors (..., S), S = 2P - 1
+    uy = torch.cat([py[..., 1:], py], dim=-1) - sy
     seg_valid = torch.cat([poly_mask[..., :-1] & poly_mask[..., 1:], poly_mask], dim=-1)
-    seg = end - start  # (..., S, 2)
-    rel = query.unsqueeze(-2) - start.unsqueeze(-3)  # (..., Q, S, 2)
-    seg_len2 = (seg * seg).sum(-1).unsqueeze(-2)  # (..., 1, S)
-    tproj = (rel * seg.unsqueeze(-3)).sum(-1) / seg_len2.clamp(min=1e-12)
-    tproj = tproj.clamp(0.0, 1.0)
-    loc = start.unsqueeze(-3) + tproj.unsqueeze(-1) * seg.unsqueeze(-3)  # (..., Q, S, 2)
-    dist = torch.linalg.vector_norm(query.unsqueeze(-2) - loc, dim=-1)
+    qx, qy = query[..., 0:1], query[..., 1:2]  # (..., Q, 1)
+    sx, sy, ux, uy = sx.unsqueeze(-2), sy.unsqueeze(-2), ux.unsqueeze(-2), uy.unsqueeze(-2)
+    rx, ry = qx - sx, qy - sy  # (..., Q, S)
+    seg_len2 = (ux * ux + uy * uy).clamp(min=1e-12)
+    tproj = ((rx * ux + ry * uy) / seg_len2).clamp(0.0, 1.0)
+    dist = torch.hypot(rx - tproj * ux, ry - tproj * uy)  # |query - location|
     best, arg = _masked_argmin(dist, seg_valid.unsqueeze(-2).expand_as(dist), dim=-1)
-    if loc.shape[-2] == 0:
+    if dist.shape[-1] == 0:
         return best, query.clone()
-    nearest = loc.gather(-2, arg[..., None, None].expand(*arg.shape, 1, 2)).squeeze(-2)
+    pick = arg.unsqueeze(-1)  # (..., Q, 1)
+    t = tproj.gather(-1, pick)
+    loc_x = sx.expand_as(dist).gather(-1, pick) + t * ux.expand_as(dist).gather(-1, pick)
+    loc_y = sy.expand_as(dist).gather(-1, pick) + t * uy.expand_as(dist).gather(-1, pick)
+    nearest = torch.cat([loc_x, loc_y], dim=-1)
     return best, nearest
 
 
@@ -272,8 +279,11 @@ def filter_relevant_lanes(
 
     # One pass over the (B, L, P) points: squared distances are non-finite exactly where a
     # coordinate is, so they double as the finiteness test; the sqrt is taken per lane.
-    rel = pts - ego[:, None, None, :]  # (B, L, P, 2)
-    dist2 = rel.square().sum(-1)  # (B, L, P)
+    # Separate x / y components: kernels on (..., 2)-last tensors run inner loops of
+    # length 2 (3-4x slower here, measured at B=32, L=100, P=20).
+    rel_x = pts[..., 0] - ego[:, None, None, 0]  # (B, L, P)
+    rel_y = pts[..., 1] - ego[:, None, None, 1]
+    dist2 = rel_x * rel_x + rel_y * rel_y
     valid = torch.isfinite(dist2)
     if point_mask is not None:
         valid = valid & point_mask
@@ -282,11 +292,12 @@ def filter_relevant_lanes(
     d2, arg = _masked_argmin(dist2, valid, dim=-1)  # (B, L)
     d = d2.sqrt()
     if num_points > 0:
-        nearest = rel.gather(2, arg[..., None, None].expand(batch, num_lanes, 1, 2)).squeeze(2)
+        near_x = rel_x.gather(2, arg.unsqueeze(-1)).squeeze(2)  # (B, L)
+        near_y = rel_y.gather(2, arg.unsqueeze(-1)).squeeze(2)
     else:
-        nearest = torch.zeros(batch, num_lanes, 2, dtype=dtype, device=dev)
+        near_x = near_y = torch.zeros(batch, num_lanes, dtype=dtype, device=dev)
     cos_h, sin_h = torch.cos(heading)[:, None], torch.sin(heading)[:, None]
-    phi = nearest[..., 0] * sin_h - nearest[..., 1] * cos_h  # (B, L)
+    phi = near_x * sin_h - near_y * cos_h  # (B, L)
 
     candidate = torch.isfinite(d)
     if max_heading_diff is not None and num_points > 0:
