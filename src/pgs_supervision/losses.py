@@ -27,7 +27,7 @@ from ._validation import (
     compute_dtype,
     reduce_loss,
 )
-from .sat import _trajectory_overlap
+from .sat import _AUTO_DYNAMIC, _KERNELS, _kernel, _trajectory_overlap, _use_fast_path
 from .targets import (
     IGNORE_INDEX,
     NUM_SLOTS,
@@ -322,6 +322,33 @@ def _default_start(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return start_x, start_y, torch.atan2(sy, sx)
 
 
+def _top1_time_major(agents: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
+    """X and y of each agent's best-scoring mode, time-major.
+
+    Args:
+        agents: (B, A, K, T, 2) multi-modal agent trajectories.
+        scores: (B, A, K) mode scores (the first maximum wins, as ``argmax``).
+
+    Returns:
+        ``(x, y)``, each (T, B, 1, A), contiguous; differentiable in ``agents``.
+    """
+    batch, num_agents, num_modes = scores.shape
+    best = scores.argmax(dim=-1)  # (B, A)
+    # One row per (b, a): index_select on the flattened modes is ~3x faster than gather
+    # or advanced indexing here, and differentiable like them.
+    rows = torch.arange(batch * num_agents, device=scores.device) * num_modes + best.reshape(-1)
+    flat = agents.reshape(batch * num_agents * num_modes, *agents.shape[3:])
+    sel = flat.index_select(0, rows).view(batch, num_agents, 1, *agents.shape[3:])
+    x, y = (sel[..., i].permute(3, 0, 2, 1).contiguous() for i in (0, 1))
+    return x, y
+
+
+# Compiled for large CPU inputs without gradient: fused, the argmax, the row gather and
+# the two transposing copies become one pass over the modes.
+_KERNELS["ntps_top1"] = _top1_time_major
+_AUTO_DYNAMIC.add("ntps_top1")
+
+
 def _ntps_terms(
     ego_traj: Tensor,
     agent_traj: Tensor,
@@ -392,27 +419,26 @@ def _ntps_terms(
         agents = agents.unsqueeze(2)  # (B, A, 1, T, 2)
     num_modes = agents.shape[2]
 
-    # Mode selection: "top1" keeps one mode per agent before any geometry is built.
+    # Mode selection: "top1" keeps one mode per agent before any geometry is built; the
+    # geometry is time-major (T, B, M, A): per-agent operands broadcast over outer dims
+    # and per-step ego operands over the inner ones, so every elementwise kernel runs long
+    # contiguous (vectorised) inner loops. On (B, A, M, T) the inner loop is T = 6 long and
+    # a broadcast operand made each kernel ~10x slower (78 vs 8 us per op, B=32, A=300).
     mode_weight: Tensor | None = None
     if agent_modes == "top1" and num_modes > 1:
         assert scores is not None
-        best = scores.argmax(dim=-1)  # (B, A)
-        # One row per (b, a): index_select on the flattened modes is ~3x faster than
-        # gather or advanced indexing here, and differentiable like them.
-        rows = torch.arange(batch * num_agents, device=dev) * num_modes + best.reshape(-1)
-        flat = agents.reshape(batch * num_agents * num_modes, *agents.shape[3:])
-        agents = flat.index_select(0, rows).view(batch, num_agents, 1, *agents.shape[3:])
-    elif agent_modes == "weighted" and num_modes > 1:
-        assert scores is not None
-        mode_weight = torch.softmax(scores, dim=-1).transpose(1, 2).contiguous()  # (B, K, A)
-    modes_used = agents.shape[2]
-
-    # Time-major layout (T, B, M, A): per-agent operands broadcast over outer dims and
-    # per-step ego operands over the inner ones, so every elementwise kernel runs long
-    # contiguous (vectorised) inner loops. On (B, A, M, T) the inner loop is T = 6 long and
-    # a broadcast operand made each kernel ~10x slower (78 vs 8 us per op, B=32, A=300).
-    ax_raw = agents[..., 0].permute(3, 0, 2, 1).contiguous()  # (T, B, M, A)
-    ay_raw = agents[..., 1].permute(3, 0, 2, 1).contiguous()
+        needs_grad = torch.is_grad_enabled() and agents.requires_grad
+        if not needs_grad and _use_fast_path(agents.numel() // 2, dev):
+            ax_raw, ay_raw = _kernel("ntps_top1", agents, scores)  # one fused pass
+        else:
+            ax_raw, ay_raw = _top1_time_major(agents, scores)
+    else:
+        if agent_modes == "weighted" and num_modes > 1:
+            assert scores is not None
+            mode_weight = torch.softmax(scores, dim=-1).transpose(1, 2).contiguous()
+        ax_raw = agents[..., 0].permute(3, 0, 2, 1).contiguous()  # (T, B, M, A)
+        ay_raw = agents[..., 1].permute(3, 0, 2, 1).contiguous()
+    modes_used = ax_raw.shape[2]
     ex = ego[..., 0].t().contiguous()  # (T, B)
     ey = ego[..., 1].t().contiguous()
     agent_ok = torch.isfinite(ax_raw) & torch.isfinite(ay_raw)  # non-finite steps: invalid
