@@ -401,8 +401,8 @@ def test_compiled_overlap_equals_eager(monkeypatch: pytest.MonkeyPatch, modes: s
     scores = torch.randn(3, 40, 4, generator=g)
     mask = torch.rand(3, 40, generator=g) > 0.2
     results = []
-    for min_pairs in (1, 1 << 62):
-        monkeypatch.setattr(sat._CONFIG, "min_pairs", min_pairs)
+    for min_fused in (1, 1 << 62):
+        monkeypatch.setattr(sat._CONFIG, "min_fused", min_fused)
         e = ego.clone().requires_grad_()
         out = ntps_loss(e, agents, size, agent_modes=modes, agent_scores=scores, agent_mask=mask)
         out.backward()

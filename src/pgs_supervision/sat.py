@@ -70,8 +70,11 @@ __all__ = [
 class _FastPathConfig:
     """Switches of the fast path (private; tests and benchmarks change them).
 
-    ``min_pairs``: below it the eager reference runs (a call to the fast path costs at least
-    one full chunk, ~0.4 ms; the eager closed form takes that long at ~8e3 pairs).
+    ``min_pairs``: below it the eager reference runs. A fast-path call costs at least one
+    full (padded) chunk, ~0.5-0.6 ms; the eager closed form takes that long at ~2e4 pairs
+    (measured 0.54 ms at 16,384 and 1.16 ms at 32,768 pairs).
+    ``min_fused``: the same for the fused NTPS kernels (no padding, one call of ~0.08 ms):
+    at 1,800 trajectory steps eager took 0.52 ms.
     ``chunk``: the static pair count of one compiled call. 2**16 pairs (2.6 MB of float32
     boxes per operand) amortise the ~25 us cost of a compiled call; 2**15 lost ~10 %,
     2**17 gained nothing (measured on the 2-core AMD EPYC dev machine, float32, one thread:
@@ -84,7 +87,8 @@ class _FastPathConfig:
         "no",
         "off",
     )
-    min_pairs: int = 4096
+    min_pairs: int = 24_576
+    min_fused: int = 1024
     chunk: int = 1 << 16
     compile_failed: bool = False
 
@@ -112,9 +116,9 @@ def _broadcast(name_a: str, a_shape: torch.Size, name_b: str, b_shape: torch.Siz
         ) from None
 
 
-def _use_fast_path(num_pairs: int, device: torch.device) -> bool:
+def _use_fast_path(num_pairs: int, device: torch.device, *, fused: bool = False) -> bool:
     return (
-        num_pairs >= _CONFIG.min_pairs
+        num_pairs >= (_CONFIG.min_fused if fused else _CONFIG.min_pairs)
         and device.type == "cpu"
         and not torch.compiler.is_compiling()
         and not torch.jit.is_tracing()
@@ -933,7 +937,7 @@ def _trajectory_overlap(
     dynamic on the first other shape (``torch.compile``'s automatic dynamic shapes).
     """
     args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
-    if _use_fast_path(ax.numel(), ax.device):
+    if _use_fast_path(ax.numel(), ax.device, fused=True):
         return _kernel("trajectory_overlap", *args)[0]
     return _trajectory_overlap_eager(*args)[0]
 
