@@ -332,6 +332,7 @@ def main() -> None:
         "git_commit": git_commit(),
         "compile": sat._CONFIG.compile,
         "min_pairs": sat._CONFIG.min_pairs,
+        "min_poly_pairs": sat._CONFIG.min_poly_pairs,
         "chunk": sat._CONFIG.chunk,
         "bandwidth_bytes_per_s": {str(k): v for k, v in bw.items()},
         "command": " ".join([Path(sys.executable).name, *sys.argv]),

@@ -379,7 +379,13 @@ def _random_boxes(shape: tuple[int, ...], seed: int, dtype: torch.dtype) -> torc
 
 
 def _eager(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(sat._CONFIG, "min_pairs", 1 << 62)
+    for name in ("min_pairs", "min_poly_pairs", "min_fused"):
+        monkeypatch.setattr(sat._CONFIG, name, 1 << 62)
+
+
+def _fast(monkeypatch: pytest.MonkeyPatch) -> None:
+    for name in ("min_pairs", "min_poly_pairs", "min_fused"):
+        monkeypatch.setattr(sat._CONFIG, name, 1)
 
 
 @pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.slow)])
@@ -395,7 +401,7 @@ def test_fast_path_equals_eager(
         (_random_boxes((2, 1, 3), 4, dtype), _random_boxes((1, 2000, 3), 5, dtype)),
     ]
     for a, b in cases:
-        monkeypatch.setattr(sat._CONFIG, "min_pairs", 1)
+        _fast(monkeypatch)
         fast = box_separation(a, b)
         mask = box_overlap(a, b)
         ag, bg = a.clone().requires_grad_(), b.clone().requires_grad_()
@@ -422,7 +428,7 @@ def test_polygon_fast_path_equals_eager(monkeypatch: pytest.MonkeyPatch, compile
     monkeypatch.setattr(sat._CONFIG, "chunk", 700)
     a = box_corners(_random_boxes((2, 1500), 6, torch.float32))[..., :3, :]  # triangles
     b = box_corners(_random_boxes((1, 1500), 7, torch.float32))[..., :2, :]  # segments
-    monkeypatch.setattr(sat._CONFIG, "min_pairs", 1)
+    _fast(monkeypatch)
     fast, mask = sat_separation(a, b), sat_overlap(a, b)
     _eager(monkeypatch)
     ref = sat_separation(a, b)
@@ -455,7 +461,7 @@ def test_compile_cache_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_runs_under_torch_compile_fullgraph(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(sat._CONFIG, "min_pairs", 1)  # must not take the fast path inside
+    _fast(monkeypatch)  # must not take the fast path inside
     a, b = _random_boxes((64,), 10, torch.float32), _random_boxes((64,), 11, torch.float32)
     fn = torch.compile(box_overlap, fullgraph=True, backend="eager")
     assert torch.equal(fn(a, b), box_overlap(a, b))

@@ -428,7 +428,7 @@ def _ntps_terms(
     if agent_modes == "top1" and num_modes > 1:
         assert scores is not None
         needs_grad = torch.is_grad_enabled() and agents.requires_grad
-        if not needs_grad and _use_fast_path(agents.numel() // 2, dev, fused=True):
+        if not needs_grad and _use_fast_path(agents.numel() // 2, dev, kind="fused"):
             ax_raw, ay_raw = _kernel("ntps_top1", agents, scores)  # one fused pass
         else:
             ax_raw, ay_raw = _top1_time_major(agents, scores)

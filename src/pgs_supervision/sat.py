@@ -73,6 +73,8 @@ class _FastPathConfig:
     ``min_pairs``: below it the eager reference runs. A fast-path call costs at least one
     full (padded) chunk, ~0.5-0.6 ms; the eager closed form takes that long at ~2e4 pairs
     (measured 0.54 ms at 16,384 and 1.16 ms at 32,768 pairs).
+    ``min_poly_pairs``: the same for polygons, whose eager path is ~20x slower than their
+    kernel (padded chunk ~2.5 ms; eager 1.2 ms at 1e3 and 10 ms at 1e4 pairs of 4-gons).
     ``min_fused``: the same for the fused NTPS kernels (no padding, one call of ~0.08 ms):
     at 1,800 trajectory steps eager took 0.52 ms.
     ``chunk``: the static pair count of one compiled call. 2**16 pairs (2.6 MB of float32
@@ -88,6 +90,7 @@ class _FastPathConfig:
         "off",
     )
     min_pairs: int = 24_576
+    min_poly_pairs: int = 2048
     min_fused: int = 1024
     chunk: int = 1 << 16
     compile_failed: bool = False
@@ -116,9 +119,12 @@ def _broadcast(name_a: str, a_shape: torch.Size, name_b: str, b_shape: torch.Siz
         ) from None
 
 
-def _use_fast_path(num_pairs: int, device: torch.device, *, fused: bool = False) -> bool:
+def _use_fast_path(num_pairs: int, device: torch.device, *, kind: str = "box") -> bool:
+    threshold = {"box": _CONFIG.min_pairs, "poly": _CONFIG.min_poly_pairs}.get(
+        kind, _CONFIG.min_fused
+    )
     return (
-        num_pairs >= (_CONFIG.min_fused if fused else _CONFIG.min_pairs)
+        num_pairs >= threshold
         and device.type == "cpu"
         and not torch.compiler.is_compiling()
         and not torch.jit.is_tracing()
@@ -703,7 +709,7 @@ def sat_separation(poly_a: Tensor, poly_b: Tensor) -> Tensor:
     """
     a, b, batch = _prepare_polygons(poly_a, poly_b)
     needs_grad = torch.is_grad_enabled() and (a.requires_grad or b.requires_grad)
-    if not needs_grad and _use_fast_path(math.prod(batch), a.device):
+    if not needs_grad and _use_fast_path(math.prod(batch), a.device, kind="poly"):
         with torch.no_grad():
             return _chunked_pairs("poly_sep", a, b, batch, 2, 2)
     sep = _poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1])
@@ -725,7 +731,7 @@ def sat_overlap(poly_a: Tensor, poly_b: Tensor) -> Tensor:
     """
     a, b, batch = _prepare_polygons(poly_a, poly_b)
     with torch.no_grad():
-        if _use_fast_path(math.prod(batch), a.device):
+        if _use_fast_path(math.prod(batch), a.device, kind="poly"):
             return _chunked_pairs("poly_mask", a, b, batch, 2, 2)
         return _poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1]).expand(batch) <= 0
 
@@ -937,7 +943,7 @@ def _trajectory_overlap(
     dynamic on the first other shape (``torch.compile``'s automatic dynamic shapes).
     """
     args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
-    if _use_fast_path(ax.numel(), ax.device, fused=True):
+    if _use_fast_path(ax.numel(), ax.device, kind="fused"):
         return _kernel("trajectory_overlap", *args)[0]
     return _trajectory_overlap_eager(*args)[0]
 
