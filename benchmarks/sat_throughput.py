@@ -334,6 +334,7 @@ def main() -> None:
         "min_pairs": sat._CONFIG.min_pairs,
         "min_poly_pairs": sat._CONFIG.min_poly_pairs,
         "chunk": sat._CONFIG.chunk,
+        "poly_chunk": sat._CONFIG.poly_chunk,
         "bandwidth_bytes_per_s": {str(k): v for k, v in bw.items()},
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,

@@ -425,7 +425,7 @@ def test_fast_path_equals_eager(
 @pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_polygon_fast_path_equals_eager(monkeypatch: pytest.MonkeyPatch, compiled: bool) -> None:
     monkeypatch.setattr(sat._CONFIG, "compile", compiled)
-    monkeypatch.setattr(sat._CONFIG, "chunk", 700)
+    monkeypatch.setattr(sat._CONFIG, "poly_chunk", 700)
     a = box_corners(_random_boxes((2, 1500), 6, torch.float32))[..., :3, :]  # triangles
     b = box_corners(_random_boxes((1, 1500), 7, torch.float32))[..., :2, :]  # segments
     _fast(monkeypatch)

@@ -28,16 +28,18 @@ them). ``*_overlap`` is ``separation <= 0``: touching counts as overlapping, as 
 
 Fast path: for large inputs on CPU (at least ``_CONFIG.min_pairs`` pairs, outside
 ``torch.compile`` tracing) the rectangle and polygon tests run in chunks of
-``_CONFIG.chunk`` pairs, one call per chunk to a kernel that ``torch.compile`` builds once
-for that static chunk size: a tiled transposition of the interleaved chunk to field-major
-rows, then one vectorised loop over the pairs (for float32 boxes with its own pointwise
-``sin``/``cos``, see ``_box_axis``). Memory stays linear in the number of pairs.
-``box_separation`` with gradients goes through a closed-form autograd Function chunked the
-same way. The eager path is the reference: the fast path gives the same masks and
-separations to 1e-7 relative to the scene's extent (polynomial ``sin``/``cos``, fused
-multiply-adds). If compilation fails, a warning is emitted once and the same chunk
-kernels run eagerly. Set the environment variable ``PGS_SAT_COMPILE=0`` (or
-``pgs_supervision.sat._CONFIG.compile = False``) to disable the compiled kernels.
+``_CONFIG.chunk`` pairs (``_CONFIG.poly_chunk`` for polygons), one call per chunk to a
+kernel that ``torch.compile`` builds once for that static chunk size: a tiled
+transposition of the interleaved chunk to field-major rows, then one vectorised loop over
+the pairs (for float32 boxes with its own pointwise ``sin``/``cos``, see ``_box_axis``).
+Memory stays linear in the number of pairs. ``box_separation`` with gradients goes through
+a closed-form autograd Function chunked the same way. The eager path is the reference: the
+fast path gives the same masks and separations to 1e-7 relative to the scene's extent
+(polynomial ``sin``/``cos``, fused multiply-adds). If compilation fails, a warning is
+emitted once and the same chunk kernels run eagerly. Set the environment variable
+``PGS_SAT_COMPILE=0`` (or ``pgs_supervision.sat._CONFIG.compile = False``) to disable the
+compiled kernels. The same switch covers the fused kernels of NTPS (the step-wise
+trajectory overlap mask and the top-1 mode selection, from ``_CONFIG.min_fused`` steps).
 """
 
 from __future__ import annotations
@@ -73,8 +75,9 @@ class _FastPathConfig:
     ``min_pairs``: below it the eager reference runs. A fast-path call costs at least one
     full (padded) chunk, ~0.5-0.6 ms; the eager closed form takes that long at ~2e4 pairs
     (measured 0.54 ms at 16,384 and 1.16 ms at 32,768 pairs).
-    ``min_poly_pairs``: the same for polygons, whose eager path is ~20x slower than their
-    kernel (padded chunk ~2.5 ms; eager 1.2 ms at 1e3 and 10 ms at 1e4 pairs of 4-gons).
+    ``min_poly_pairs``, ``poly_chunk``: the same for polygons. Their kernel costs ~40 ns a
+    pair, so 2**13-pair chunks amortise the call as well and pad less; their eager path is
+    ~3-20x slower (1.9 vs 0.57 ms at 1e3, 16 vs 0.87 ms at 1e4 pairs of 4-gons).
     ``min_fused``: the same for the fused NTPS kernels (no padding, one call of ~0.08 ms):
     at 1,800 trajectory steps eager took 0.52 ms.
     ``chunk``: the static pair count of one compiled call. 2**16 pairs (2.6 MB of float32
@@ -90,7 +93,8 @@ class _FastPathConfig:
         "off",
     )
     min_pairs: int = 24_576
-    min_poly_pairs: int = 2048
+    min_poly_pairs: int = 1024
+    poly_chunk: int = 1 << 13
     min_fused: int = 1024
     chunk: int = 1 << 16
     compile_failed: bool = False
@@ -533,14 +537,15 @@ def _flat_operands(
 class _Stage:
     """Presents blocks of ``x`` (``(..., *tail)``) as static ``(chunk, *tail)`` chunks."""
 
-    def __init__(self, x: Tensor, tail: int) -> None:
+    def __init__(self, x: Tensor, tail: int, size: int) -> None:
         self.x = x.detach()  # a tensor that requires grad would be a second compiled graph
         self.tail = tuple(x.shape[x.dim() - tail :])
+        self.size = size
         self.buffer: Tensor | None = None
 
     def chunk(self, index: tuple[int | slice, ...], n: int) -> Tensor:
         block = self.x[index]
-        size = _CONFIG.chunk
+        size = self.size
         if n == size and block.is_contiguous():
             return block.view(size, *self.tail)
         if self.buffer is None:  # zeros: the padding rows are computed, then dropped
@@ -560,8 +565,9 @@ def _chunked_pairs(
     mask = kernel.endswith("_mask")
     out = torch.empty(shape, dtype=torch.bool if mask else a.dtype, device=a.device)
     target = out.view(torch.uint8) if mask else out
-    stage_a, stage_b = _Stage(a, tail_a), _Stage(b, tail_b)
-    for index in _blocks(shape, _CONFIG.chunk):
+    size = _CONFIG.poly_chunk if kernel.startswith("poly") else _CONFIG.chunk
+    stage_a, stage_b = _Stage(a, tail_a, size), _Stage(b, tail_b, size)
+    for index in _blocks(shape, size):
         dst = target[index]
         n = dst.numel()
         if n == 0:
@@ -591,8 +597,9 @@ class _BoxSeparationFn(torch.autograd.Function):
         g = grad.reshape(shape)
         grad_a = torch.empty((*shape, 5), dtype=a.dtype, device=a.device)
         grad_b = torch.empty((*shape, 5), dtype=a.dtype, device=a.device)
-        stage_a, stage_b, stage_g = _Stage(ea, 1), _Stage(eb, 1), _Stage(g, 0)
-        for index in _blocks(shape, _CONFIG.chunk):
+        size = _CONFIG.chunk
+        stage_a, stage_b, stage_g = _Stage(ea, 1, size), _Stage(eb, 1, size), _Stage(g, 0, size)
+        for index in _blocks(shape, size):
             dst_a, dst_b = grad_a[index], grad_b[index]
             n = dst_a.numel() // 5
             if n == 0:
