@@ -475,3 +475,20 @@ def test_benchmark_quick_smoke(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr[-2000:]
     assert (tmp_path / "sat_throughput.json").exists()
     assert (tmp_path / "sat_throughput.md").read_text().count("|") > 10
+
+
+def test_box_axis_is_cos_sin_up_to_sign() -> None:
+    """The kernels' polynomial (cos, sin): within 2.5e-7 of float64 for |h| <= 1e4 rad."""
+    h = torch.cat([torch.linspace(-10, 10, 200_001), torch.linspace(-1e4, 1e4, 200_001)])
+    c, s = sat._box_axis(h.float())
+    hd = h.float().double()
+    sign = torch.where(c.double() * torch.cos(hd) + s.double() * torch.sin(hd) < 0, -1.0, 1.0)
+    assert (c.double() * sign - torch.cos(hd)).abs().max() < 2.5e-7
+    assert (s.double() * sign - torch.sin(hd)).abs().max() < 2.5e-7
+    assert torch.allclose(c.double().square() + s.double().square(), torch.ones(()).double())
+    # other dtypes: the library functions
+    c64, s64 = sat._box_axis(hd)
+    assert torch.equal(c64, torch.cos(hd)) and torch.equal(s64, torch.sin(hd))
+    # non-finite headings stay non-finite (the box's separation is NaN, as in eager)
+    bad = sat._box_axis(torch.tensor([float("nan"), float("inf")]))
+    assert not torch.isfinite(torch.stack(bad)).any()
