@@ -391,7 +391,7 @@ def test_last_valid_step_matches_cummax_in_any_dim(steps: int, seed: int) -> Non
 @pytest.mark.parametrize("modes", ["top1", "all", "weighted"])
 def test_compiled_overlap_equals_eager(monkeypatch: pytest.MonkeyPatch, modes: str) -> None:
     """The compiled mask kernel (large CPU inputs) gives the eager masks, losses, gradients."""
-    from pgs_supervision import sat
+    from pgs_supervision import _compiled, sat
 
     g = torch.Generator().manual_seed(1)
     ego = torch.cumsum(torch.rand(3, 6, 2, generator=g) * 2, 1)
@@ -407,8 +407,8 @@ def test_compiled_overlap_equals_eager(monkeypatch: pytest.MonkeyPatch, modes: s
         out = ntps_loss(e, agents, size, agent_modes=modes, agent_scores=scores, agent_mask=mask)
         out.backward()
         results.append((out.detach(), e.grad))
-    assert "trajectory_overlap" in sat._COMPILED
-    assert modes != "top1" or "ntps_top1" in sat._COMPILED
+    assert "trajectory_overlap" in _compiled._COMPILED
+    assert modes != "top1" or "ntps_top1" in _compiled._COMPILED
     torch.testing.assert_close(results[0][0], results[1][0])
     torch.testing.assert_close(results[0][1], results[1][1])
     assert results[1][0] > 0  # the case has collisions

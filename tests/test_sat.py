@@ -14,7 +14,7 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Point, Polygon
 
-from pgs_supervision import sat
+from pgs_supervision import _compiled, sat
 from pgs_supervision.sat import (
     box_corners,
     box_overlap,
@@ -442,14 +442,14 @@ def test_compile_cache_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(sat._CONFIG, "min_pairs", 1)
     a, b = _random_boxes((3000,), 8, torch.float32), _random_boxes((3000,), 9, torch.float32)
     first = box_separation(a, b)
-    cached = sat._COMPILED["box_sep"]
+    cached = _compiled._COMPILED["box_sep"]
     assert torch.equal(box_separation(a[:2500], b[:2500]), first[:2500])
-    assert sat._COMPILED["box_sep"] is cached
+    assert _compiled._COMPILED["box_sep"] is cached
 
     def broken(*args: torch.Tensor) -> torch.Tensor:
         raise RuntimeError("no compiler")
 
-    monkeypatch.setitem(sat._COMPILED, "box_sep", broken)
+    monkeypatch.setitem(_compiled._COMPILED, "box_sep", broken)
     monkeypatch.setattr(sat._CONFIG, "compile_failed", False)
     with pytest.warns(RuntimeWarning, match="torch.compile failed"):
         fallback = box_separation(a, b)

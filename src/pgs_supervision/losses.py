@@ -19,6 +19,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
+from ._compiled import _AUTO_DYNAMIC, _KERNELS, _kernel, _use_fast_path
 from ._validation import (
     Dims,
     check_floating,
@@ -27,7 +28,7 @@ from ._validation import (
     compute_dtype,
     reduce_loss,
 )
-from .sat import _AUTO_DYNAMIC, _KERNELS, _kernel, _trajectory_overlap, _use_fast_path
+from .sat import _trajectory_overlap
 from .targets import (
     IGNORE_INDEX,
     NUM_SLOTS,
@@ -699,6 +700,35 @@ class PGSLossOutput(NamedTuple):
     num_ignored: Tensor
 
 
+def _pgs_targets(
+    lanes: RelevantLanes,
+    gt_traj: Tensor,
+    gt_mask: Tensor | None,
+    horizon: int | None,
+    terminal: int,
+    snap: bool,
+    radius: float | Tensor,
+    mode: str,
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """The no-gradient part of :func:`pgs_loss`: target lane and (``snap``) STPS target.
+
+    Returns ``(target_lane, stps_target, stps_snapped)``, the last two None without
+    ``snap``. Compiled for large CPU inputs: at B = 32 (3 lanes x 20 points, T = 6) the
+    ~60 eager kernels take 0.9-1.0 ms, the fused ones 0.2-0.26 ms (one thread).
+    """
+    target_lane = label_target_lane(
+        lanes, gt_traj, gt_mask=gt_mask, horizon=horizon, terminal=terminal
+    )
+    if not snap:
+        return target_lane, None, None
+    snapped = stps_targets(lanes, target_lane, gt_traj, radius, gt_mask=gt_mask, mode=mode)
+    return target_lane, snapped.points, snapped.snapped
+
+
+# Static shapes: with automatic dynamic shapes its float arguments would turn symbolic.
+_KERNELS["pgs_targets"] = _pgs_targets
+
+
 def _check_weights(**weights: float) -> None:
     for name, w in weights.items():
         if not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
@@ -826,10 +856,16 @@ def pgs_loss(
     dev = ego_traj.device
     zero = torch.zeros((), dtype=dtype, device=dev)
 
+    snap = w_stps > 0 and lanes is not None
+    stps_target: Tensor | None = None
+    stps_snapped: Tensor | None = None
     if lanes is not None:
-        target_lane = label_target_lane(
-            lanes, gt_traj, gt_mask=gt_mask, horizon=label_horizon, terminal=label_terminal
-        )
+        args = (lanes, gt_traj, gt_mask, label_horizon, label_terminal, snap, stps_radius)
+        work = lanes.points.numel() // 2 * steps  # (B, 3, P) points x T steps
+        if _use_fast_path(work, dev, kind="fused"):
+            target_lane, stps_target, stps_snapped = _kernel("pgs_targets", *args, stps_mode)
+        else:
+            target_lane, stps_target, stps_snapped = _pgs_targets(*args, stps_mode)
     else:
         target_lane = torch.full((batch,), IGNORE_INDEX, dtype=torch.long, device=dev)
     ignored = (target_lane < 0) | (target_lane >= NUM_SLOTS)
@@ -840,12 +876,7 @@ def pgs_loss(
     else:
         plan = ego_traj
 
-    if w_stps > 0 and lanes is not None:
-        snapped = stps_targets(
-            lanes, target_lane, gt_traj, stps_radius, gt_mask=gt_mask, mode=stps_mode
-        )
-        stps_target, stps_snapped = snapped.points, snapped.snapped
-    else:
+    if stps_target is None or stps_snapped is None:
         stps_target = gt_traj.detach().to(dtype)
         stps_snapped = torch.zeros(batch, steps, dtype=torch.bool, device=dev)
 

@@ -46,15 +46,13 @@ from __future__ import annotations
 
 import itertools
 import math
-import os
-import warnings
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from collections.abc import Iterator
 from typing import Any
 
 import torch
 from torch import Tensor
 
+from ._compiled import _AUTO_DYNAMIC, _CONFIG, _KERNELS, _kernel, _use_fast_path
 from ._validation import Dims, check_floating, check_same_device, compute_dtype
 
 __all__ = [
@@ -66,42 +64,6 @@ __all__ = [
     "trajectory_boxes",
     "trajectory_headings",
 ]
-
-
-@dataclass
-class _FastPathConfig:
-    """Switches of the fast path (private; tests and benchmarks change them).
-
-    ``min_pairs``: below it the eager reference runs. A fast-path call costs at least one
-    full (padded) chunk, ~0.5-0.6 ms; the eager closed form takes that long at ~2e4 pairs
-    (measured 0.54 ms at 16,384 and 1.16 ms at 32,768 pairs).
-    ``min_poly_pairs``, ``poly_chunk``: the same for polygons. Their kernel costs ~40 ns a
-    pair, so 2**13-pair chunks amortise the call as well and pad less; their eager path is
-    ~3-20x slower (1.9 vs 0.57 ms at 1e3, 16 vs 0.87 ms at 1e4 pairs of 4-gons).
-    ``min_fused``: the same for the fused NTPS kernels (no padding, one call of ~0.08 ms):
-    at 1,800 trajectory steps eager took 0.52 ms.
-    ``chunk``: the static pair count of one compiled call. 2**16 pairs (2.6 MB of float32
-    boxes per operand) amortise the ~25 us cost of a compiled call; 2**15 lost ~10 %,
-    2**17 gained nothing (measured on the 2-core AMD EPYC dev machine, float32, one thread:
-    see benchmarks/RESULTS.md).
-    """
-
-    compile: bool = os.environ.get("PGS_SAT_COMPILE", "1").strip().lower() not in (
-        "0",
-        "false",
-        "no",
-        "off",
-    )
-    min_pairs: int = 24_576
-    min_poly_pairs: int = 1024
-    poly_chunk: int = 1 << 13
-    min_fused: int = 1024
-    chunk: int = 1 << 16
-    compile_failed: bool = False
-
-
-_CONFIG = _FastPathConfig()
-_COMPILED: dict[str, Callable[..., object]] = {}
 
 
 # --------------------------------------------------------------------------- validation
@@ -121,18 +83,6 @@ def _broadcast(name_a: str, a_shape: torch.Size, name_b: str, b_shape: torch.Siz
             f"leading dimensions of `{name_a}` {tuple(a_shape)} and `{name_b}` "
             f"{tuple(b_shape)} do not broadcast"
         ) from None
-
-
-def _use_fast_path(num_pairs: int, device: torch.device, *, kind: str = "box") -> bool:
-    threshold = {"box": _CONFIG.min_pairs, "poly": _CONFIG.min_poly_pairs}.get(
-        kind, _CONFIG.min_fused
-    )
-    return (
-        num_pairs >= threshold
-        and device.type == "cpu"
-        and not torch.compiler.is_compiling()
-        and not torch.jit.is_tracing()
-    )
 
 
 # --------------------------------------------------------------------------- boxes
@@ -459,41 +409,13 @@ def _poly_mask_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return torch.where(sep <= 0, 1, 0).to(torch.uint8), ar, br
 
 
-_KERNELS: dict[str, Callable[..., tuple[Tensor, ...]]] = {
-    "box_grad": _box_grad_chunk,
-    "box_mask": _box_mask_chunk,
-    "box_sep": _box_sep_chunk,
-    "poly_mask": _poly_mask_chunk,
-    "poly_sep": _poly_sep_chunk,
-}
-#: Kernels compiled with automatic dynamic shapes (static first, dynamic after the first
-#: new shape) instead of one static chunk size.
-_AUTO_DYNAMIC: set[str] = set()
-
-
-def _kernel(name: str, *args: Tensor) -> tuple[Tensor, ...]:
-    """Run a chunk kernel compiled once and cached; fall back to eager if compiling fails."""
-    eager = _KERNELS[name]
-    if not _CONFIG.compile or _CONFIG.compile_failed:
-        return eager(*args)
-    fn = _COMPILED.get(name)
-    if fn is None:
-        dynamic = None if name in _AUTO_DYNAMIC else False
-        fn = torch.compile(eager, fullgraph=True, dynamic=dynamic)
-        _COMPILED[name] = fn
-    try:
-        result = fn(*args)
-        assert isinstance(result, tuple)
-        return result
-    except Exception as exc:  # any compiler/toolchain failure: stay correct, go eager
-        _CONFIG.compile_failed = True
-        warnings.warn(
-            f"pgs_supervision.sat: torch.compile failed ({type(exc).__name__}: {exc}); "
-            "using the eager kernels",
-            RuntimeWarning,
-            stacklevel=3,
-        )
-        return eager(*args)
+_KERNELS.update(
+    box_grad=_box_grad_chunk,
+    box_mask=_box_mask_chunk,
+    box_sep=_box_sep_chunk,
+    poly_mask=_poly_mask_chunk,
+    poly_sep=_poly_sep_chunk,
+)
 
 
 def _blocks(shape: tuple[int, ...], chunk: int) -> Iterator[tuple[int | slice, ...]]:
@@ -932,25 +854,15 @@ _KERNELS["trajectory_overlap"] = _trajectory_overlap_eager
 _AUTO_DYNAMIC.add("trajectory_overlap")
 
 
-def _trajectory_overlap(
-    ax: Tensor,
-    ay: Tensor,
-    ex: Tensor,
-    ey: Tensor,
-    a_start: Tensor,
-    e_start: Tensor,
-    a_size: Tensor,
-    e_size: Tensor,
-) -> Tensor:
-    """:func:`_trajectory_overlap_eager`, compiled for large CPU inputs (see the module doc).
+def _trajectory_overlap(*args: Tensor) -> Tensor:
+    """:func:`_trajectory_overlap_eager` (same arguments), compiled for large CPU inputs.
 
     At VAD scale (57,600 box pairs) the eager version is ~40 small kernels, each bound by
-    reading and writing its operands; compiled, it is one fused loop (measured 3.6 ms ->
-    0.6 ms, one thread). The compiled kernel is specialised to the first shape and made
+    reading and writing its operands; compiled, it is one fused loop (measured 2.3-2.5 ms
+    -> 0.6 ms, one thread). The compiled kernel is specialised to the first shape and made
     dynamic on the first other shape (``torch.compile``'s automatic dynamic shapes).
     """
-    args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
-    if _use_fast_path(ax.numel(), ax.device, kind="fused"):
+    if _use_fast_path(args[0].numel(), args[0].device, kind="fused"):
         return _kernel("trajectory_overlap", *args)[0]
     return _trajectory_overlap_eager(*args)[0]
 

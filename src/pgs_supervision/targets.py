@@ -32,6 +32,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from ._compiled import _KERNELS, _kernel, _use_fast_path
 from ._validation import (
     Dims,
     check_floating,
@@ -243,6 +244,24 @@ def filter_relevant_lanes(
         >>> filter_relevant_lanes(road).index
         tensor([[0, 1, 2]])
     """
+    args = (centerlines, ego_xy, ego_heading, lane_width, lane_mask, point_mask, max_heading_diff)
+    if isinstance(centerlines, Tensor) and _use_fast_path(
+        centerlines.numel() // 2, centerlines.device, kind="fused"
+    ):
+        return _kernel("lane_filter", *args)  # one fused kernel (large CPU inputs)
+    return _filter_relevant_lanes(*args)
+
+
+def _filter_relevant_lanes(
+    centerlines: Tensor,
+    ego_xy: Tensor | None,
+    ego_heading: Tensor | None,
+    lane_width: float | Tensor,
+    lane_mask: Tensor | None,
+    point_mask: Tensor | None,
+    max_heading_diff: float | None,
+) -> RelevantLanes:
+    """:func:`filter_relevant_lanes` with positional arguments (the eager kernel)."""
     dims = Dims()
     dims.check("centerlines", centerlines, "B L P 2", kind="float")
     batch, num_lanes, num_points, _ = centerlines.shape
@@ -323,6 +342,12 @@ def filter_relevant_lanes(
     slot_pmask = slot_pmask & slot_valid.unsqueeze(-1)
     slot_pts = torch.where(slot_pmask.unsqueeze(-1), slot_pts, torch.zeros_like(slot_pts))
     return RelevantLanes(index, slot_valid, slot_d, slot_pts, slot_pmask)
+
+
+# Compiled for large CPU inputs: at B = 32, L = 100, P = 20 the ~40 eager kernels take
+# 0.7-0.8 ms, the fused one 0.3-0.45 ms (one thread).
+# Static shapes: with automatic dynamic shapes its float arguments would turn symbolic.
+_KERNELS["lane_filter"] = _filter_relevant_lanes
 
 
 def _heading_ok(

@@ -1,0 +1,99 @@
+"""Compiled kernels of the fast paths: the registry, the switches and the eager fallback.
+
+Every kernel is an eager function registered under a name in ``_KERNELS``; ``_kernel``
+compiles it with ``torch.compile(fullgraph=True)`` on first use (static shapes, or
+automatic dynamic shapes for the names in ``_AUTO_DYNAMIC``), caches it in ``_COMPILED``
+and runs it. If the compiled call fails while the eager function succeeds on the same
+arguments (a missing C++ compiler, an inductor bug), a warning is emitted once and the
+eager kernels are used from then on; if the eager function fails too, its error (bad
+input) propagates. ``PGS_SAT_COMPILE=0`` in the environment disables compilation.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+
+@dataclass
+class _FastPathConfig:
+    """Switches of the fast path (private; tests and benchmarks change them).
+
+    ``min_pairs``: below it the eager reference runs. A fast-path call costs at least one
+    full (padded) chunk, ~0.5-0.6 ms; the eager closed form takes that long at ~2e4 pairs
+    (measured 0.54 ms at 16,384 and 1.16 ms at 32,768 pairs).
+    ``min_poly_pairs``, ``poly_chunk``: the same for polygons. Their kernel costs ~40 ns a
+    pair, so 2**13-pair chunks amortise the call as well and pad less; their eager path is
+    ~3-20x slower (1.9 vs 0.57 ms at 1e3, 16 vs 0.87 ms at 1e4 pairs of 4-gons).
+    ``min_fused``: the same for the fused NTPS kernels (no padding, one call of ~0.08 ms):
+    at 1,800 trajectory steps eager took 0.52 ms.
+    ``chunk``: the static pair count of one compiled call. 2**16 pairs (2.6 MB of float32
+    boxes per operand) amortise the ~25 us cost of a compiled call; 2**15 lost ~10 %,
+    2**17 gained nothing (measured on the 2-core AMD EPYC dev machine, float32, one thread:
+    see benchmarks/RESULTS.md).
+    """
+
+    compile: bool = os.environ.get("PGS_SAT_COMPILE", "1").strip().lower() not in (
+        "0",
+        "false",
+        "no",
+        "off",
+    )
+    min_pairs: int = 24_576
+    min_poly_pairs: int = 1024
+    poly_chunk: int = 1 << 13
+    min_fused: int = 1024
+    chunk: int = 1 << 16
+    compile_failed: bool = False
+
+
+_CONFIG = _FastPathConfig()
+_COMPILED: dict[str, Callable[..., object]] = {}
+
+
+#: Eager kernels by name (registered by the modules that define them).
+_KERNELS: dict[str, Callable[..., Any]] = {}
+#: Kernels compiled with automatic dynamic shapes (static first, dynamic after the first
+#: new shape) instead of one static chunk size.
+_AUTO_DYNAMIC: set[str] = set()
+
+
+def _use_fast_path(num_pairs: int, device: torch.device, *, kind: str = "box") -> bool:
+    threshold = {"box": _CONFIG.min_pairs, "poly": _CONFIG.min_poly_pairs}.get(
+        kind, _CONFIG.min_fused
+    )
+    return (
+        num_pairs >= threshold
+        and device.type == "cpu"
+        and not torch.compiler.is_compiling()
+        and not torch.jit.is_tracing()
+    )
+
+
+def _kernel(name: str, *args: Any) -> Any:
+    """Run a registered kernel compiled once and cached; fall back to eager if that fails."""
+    eager = _KERNELS[name]
+    if not _CONFIG.compile or _CONFIG.compile_failed:
+        return eager(*args)
+    fn = _COMPILED.get(name)
+    if fn is None:
+        dynamic = None if name in _AUTO_DYNAMIC else False
+        fn = torch.compile(eager, fullgraph=True, dynamic=dynamic)
+        _COMPILED[name] = fn
+    try:
+        return fn(*args)
+    except Exception as exc:  # compiler/toolchain failure, or an input error
+        result = eager(*args)  # an input error raises here, from the reference path
+        _CONFIG.compile_failed = True
+        warnings.warn(
+            f"pgs_supervision: torch.compile failed ({type(exc).__name__}: {exc}); "
+            "using the eager kernels",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return result
