@@ -76,7 +76,12 @@ def _use_fast_path(num_pairs: int, device: torch.device, *, kind: str = "box") -
 
 
 def _kernel(name: str, *args: Any) -> Any:
-    """Run a registered kernel compiled once and cached; fall back to eager if that fails."""
+    """Run a registered kernel compiled once and cached; fall back to eager if that fails.
+
+    Python scalars among ``args`` (widths, radii, flags) are guarded constants of the
+    compiled code; tensors may change shape (automatic dynamic shapes for the names in
+    ``_AUTO_DYNAMIC``).
+    """
     eager = _KERNELS[name]
     if not _CONFIG.compile or _CONFIG.compile_failed:
         return eager(*args)
@@ -86,7 +91,10 @@ def _kernel(name: str, *args: Any) -> Any:
         fn = torch.compile(eager, fullgraph=True, dynamic=dynamic)
         _COMPILED[name] = fn
     try:
-        return fn(*args)
+        # Floats stay constants (guarded) when dynamic shapes kick in: the validation code
+        # branches on them in Python.
+        with torch._dynamo.config.patch(specialize_float=True):
+            return fn(*args)
     except Exception as exc:  # compiler/toolchain failure, or an input error
         result = eager(*args)  # an input error raises here, from the reference path
         _CONFIG.compile_failed = True

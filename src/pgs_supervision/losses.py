@@ -704,10 +704,10 @@ def _pgs_targets(
     lanes: RelevantLanes,
     gt_traj: Tensor,
     gt_mask: Tensor | None,
+    radius: float | Tensor,
     horizon: int | None,
     terminal: int,
     snap: bool,
-    radius: float | Tensor,
     mode: str,
 ) -> tuple[Tensor, Tensor | None, Tensor | None]:
     """The no-gradient part of :func:`pgs_loss`: target lane and (``snap``) STPS target.
@@ -725,8 +725,8 @@ def _pgs_targets(
     return target_lane, snapped.points, snapped.snapped
 
 
-# Static shapes: with automatic dynamic shapes its float arguments would turn symbolic.
 _KERNELS["pgs_targets"] = _pgs_targets
+_AUTO_DYNAMIC.add("pgs_targets")
 
 
 def _check_weights(**weights: float) -> None:
@@ -860,7 +860,7 @@ def pgs_loss(
     stps_target: Tensor | None = None
     stps_snapped: Tensor | None = None
     if lanes is not None:
-        args = (lanes, gt_traj, gt_mask, label_horizon, label_terminal, snap, stps_radius)
+        args = (lanes, gt_traj, gt_mask, stps_radius, label_horizon, label_terminal, snap)
         work = lanes.points.numel() // 2 * steps  # (B, 3, P) points x T steps
         if _use_fast_path(work, dev, kind="fused"):
             target_lane, stps_target, stps_snapped = _kernel("pgs_targets", *args, stps_mode)

@@ -32,7 +32,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from ._compiled import _KERNELS, _kernel, _use_fast_path
+from ._compiled import _AUTO_DYNAMIC, _KERNELS, _kernel, _use_fast_path
 from ._validation import (
     Dims,
     check_floating,
@@ -244,7 +244,7 @@ def filter_relevant_lanes(
         >>> filter_relevant_lanes(road).index
         tensor([[0, 1, 2]])
     """
-    args = (centerlines, ego_xy, ego_heading, lane_width, lane_mask, point_mask, max_heading_diff)
+    args = (centerlines, ego_xy, ego_heading, lane_mask, point_mask, lane_width, max_heading_diff)
     if isinstance(centerlines, Tensor) and _use_fast_path(
         centerlines.numel() // 2, centerlines.device, kind="fused"
     ):
@@ -256,9 +256,9 @@ def _filter_relevant_lanes(
     centerlines: Tensor,
     ego_xy: Tensor | None,
     ego_heading: Tensor | None,
-    lane_width: float | Tensor,
     lane_mask: Tensor | None,
     point_mask: Tensor | None,
+    lane_width: float | Tensor,
     max_heading_diff: float | None,
 ) -> RelevantLanes:
     """:func:`filter_relevant_lanes` with positional arguments (the eager kernel)."""
@@ -346,8 +346,8 @@ def _filter_relevant_lanes(
 
 # Compiled for large CPU inputs: at B = 32, L = 100, P = 20 the ~40 eager kernels take
 # 0.7-0.8 ms, the fused one 0.3-0.45 ms (one thread).
-# Static shapes: with automatic dynamic shapes its float arguments would turn symbolic.
 _KERNELS["lane_filter"] = _filter_relevant_lanes
+_AUTO_DYNAMIC.add("lane_filter")
 
 
 def _heading_ok(
