@@ -14,10 +14,13 @@ A = 300 agents x K = 6 modes x T = 6 steps), for B = 8 and 32:
   subprocess that has already built its inputs.
 
 Timings are medians (and IQR) from ``torch.utils.benchmark.Timer.blocked_autorange``.
+The library's fused CPU kernels are compiled for the first batch size they see and
+recompiled with dynamic shapes for the next, so a later batch size in the same process
+measures the (slower) dynamic kernels: run one ``--batch`` per process for clean figures.
 
 Usage::
 
-    python benchmarks/loss_overhead.py                 # 1 thread, B = 8 and 32
+    python benchmarks/loss_overhead.py                 # 1 thread, B = 32 then 8
     python benchmarks/loss_overhead.py --threads 0     # all threads
     python benchmarks/loss_overhead.py --quick --json out.json
 """
@@ -154,7 +157,9 @@ print((after - before) / 1024)
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--batch", type=int, nargs="+", default=[8, 32])
+    # The fused kernels specialise to the first shape and go dynamic (slower) on the next:
+    # largest batch first, as in training; pass one --batch per process for clean figures.
+    parser.add_argument("--batch", type=int, nargs="+", default=[32, 8])
     parser.add_argument("--threads", type=int, default=1, help="0 = all threads")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile(PGSLoss)")
     parser.add_argument("--quick", action="store_true", help="B = 8 only, small planner")
