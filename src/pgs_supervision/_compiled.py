@@ -91,6 +91,8 @@ def _kernel(name: str, *args: Any) -> Any:
         fn = torch.compile(eager, fullgraph=True, dynamic=dynamic)
         _COMPILED[name] = fn
     try:
+        if name not in _AUTO_DYNAMIC:  # static chunk kernels: no patching (15 us a call)
+            return fn(*args)
         # Floats stay constants (guarded) when dynamic shapes kick in: the validation code
         # branches on them in Python.
         with torch._dynamo.config.patch(specialize_float=True):
