@@ -492,3 +492,60 @@ def test_box_axis_is_cos_sin_up_to_sign() -> None:
     # non-finite headings stay non-finite (the box's separation is NaN, as in eager)
     bad = sat._box_axis(torch.tensor([float("nan"), float("inf")]))
     assert not torch.isfinite(torch.stack(bad)).any()
+
+
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(1, 40),
+    st.lists(st.integers(1, 6), min_size=1, max_size=3),
+    st.lists(st.booleans(), min_size=3, max_size=3),
+    st.sampled_from([torch.float32, torch.float64]),
+)
+def test_chunked_path_equals_eager_on_random_layouts(
+    seed: int, chunk: int, batch: list[int], broadcast: list[bool], dtype: torch.dtype
+) -> None:
+    """Chunking, staging, padding and broadcasting of the fast path change nothing.
+
+    The chunk kernels run uncompiled here (every chunk size would be a new compile); the
+    compiled kernels are checked on fixed layouts above.
+    """
+    a_shape = [1 if broadcast[i] else n for i, n in enumerate(batch)]
+    b_shape = [
+        n if broadcast[i] else (1 if broadcast[(i + 1) % 3] else n) for i, n in enumerate(batch)
+    ]
+    a = _random_boxes(tuple(a_shape), seed, dtype)
+    b = _random_boxes(tuple(b_shape), seed + 1, dtype)
+    a[..., 4] += 40.0 * (
+        torch.rand(a.shape[:-1], generator=torch.Generator().manual_seed(seed)) - 0.5
+    )
+    config = sat._CONFIG
+    saved = (
+        config.compile,
+        config.chunk,
+        config.poly_chunk,
+        config.min_pairs,
+        config.min_poly_pairs,
+    )
+    try:
+        config.compile, config.chunk, config.poly_chunk = False, chunk, chunk
+        config.min_pairs = config.min_poly_pairs = 1
+        fast = (
+            box_separation(a, b),
+            box_overlap(a, b),
+            sat_overlap(box_corners(a), box_corners(b)),
+        )
+        config.min_pairs = config.min_poly_pairs = 1 << 62
+        ref = box_separation(a, b)
+    finally:
+        (
+            config.compile,
+            config.chunk,
+            config.poly_chunk,
+            config.min_pairs,
+            config.min_poly_pairs,
+        ) = saved
+    assert fast[0].shape == ref.shape
+    torch.testing.assert_close(fast[0], ref, atol=1e-5, rtol=0)
+    clear = ref.abs() > 1e-5
+    assert torch.equal(fast[1][clear], (ref <= 0)[clear])
+    assert torch.equal(fast[2][clear], (ref <= 0)[clear])
