@@ -64,9 +64,17 @@ _AUTO_DYNAMIC: set[str] = set()
 
 
 def _use_fast_path(num_pairs: int, device: torch.device, *, kind: str = "box") -> bool:
-    threshold = {"box": _CONFIG.min_pairs, "poly": _CONFIG.min_poly_pairs}.get(
-        kind, _CONFIG.min_fused
-    )
+    """Whether ``num_pairs`` work items take the compiled path; ``kind`` picks the threshold.
+
+    ``kind``: ``"box"`` (``min_pairs``), ``"poly"`` (``min_poly_pairs``) or ``"fused"``
+    (``min_fused``).
+    """
+    if kind == "box":
+        threshold = _CONFIG.min_pairs
+    elif kind == "poly":
+        threshold = _CONFIG.min_poly_pairs
+    else:
+        threshold = _CONFIG.min_fused
     return (
         num_pairs >= threshold
         and device.type == "cpu"
@@ -107,3 +115,10 @@ def _kernel(name: str, *args: Any) -> Any:
             stacklevel=3,
         )
         return result
+
+
+def _fused(name: str, work: int, device: torch.device, *args: Any) -> Any:
+    """A registered no-gradient kernel: compiled for ``work >= min_fused`` on CPU, else eager."""
+    if _use_fast_path(work, device, kind="fused"):
+        return _kernel(name, *args)
+    return _KERNELS[name](*args)

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._compiled import _AUTO_DYNAMIC, _KERNELS, _kernel, _use_fast_path
+from ._compiled import _AUTO_DYNAMIC, _KERNELS, _fused
 from ._validation import (
     Dims,
     check_floating,
@@ -428,11 +428,10 @@ def _ntps_terms(
     mode_weight: Tensor | None = None
     if agent_modes == "top1" and num_modes > 1:
         assert scores is not None
-        needs_grad = torch.is_grad_enabled() and agents.requires_grad
-        if not needs_grad and _use_fast_path(agents.numel() // 2, dev, kind="fused"):
-            ax_raw, ay_raw = _kernel("ntps_top1", agents, scores)  # one fused pass
-        else:
+        if torch.is_grad_enabled() and agents.requires_grad:
             ax_raw, ay_raw = _top1_time_major(agents, scores)
+        else:  # one fused pass for large CPU inputs
+            ax_raw, ay_raw = _fused("ntps_top1", agents.numel() // 2, dev, agents, scores)
     else:
         if agent_modes == "weighted" and num_modes > 1:
             assert scores is not None
@@ -442,9 +441,10 @@ def _ntps_terms(
     modes_used = ax_raw.shape[2]
     ex = ego[..., 0].t().contiguous()  # (T, B)
     ey = ego[..., 1].t().contiguous()
-    agent_ok = torch.isfinite(ax_raw) & torch.isfinite(ay_raw)  # non-finite steps: invalid
-    dx = torch.where(agent_ok, ax_raw, 0.0) - ex[:, :, None, None]  # (T, B, M, A), agent - ego
-    dy = torch.where(agent_ok, ay_raw, 0.0) - ey[:, :, None, None]
+    # Centre offsets agent - ego (T, B, M, A). Non-finite agent steps never overlap (the
+    # mask below tests them); zeroed here only so that their hinge and gradient are finite.
+    dx = torch.nan_to_num(ax_raw, nan=0.0, posinf=0.0, neginf=0.0) - ex[:, :, None, None]
+    dy = torch.nan_to_num(ay_raw, nan=0.0, posinf=0.0, neginf=0.0) - ey[:, :, None, None]
 
     with torch.no_grad():
         ego_det = ego.detach()
@@ -862,10 +862,7 @@ def pgs_loss(
     if lanes is not None:
         args = (lanes, gt_traj, gt_mask, stps_radius, label_horizon, label_terminal, snap)
         work = lanes.points.numel() // 2 * steps  # (B, 3, P) points x T steps
-        if _use_fast_path(work, dev, kind="fused"):
-            target_lane, stps_target, stps_snapped = _kernel("pgs_targets", *args, stps_mode)
-        else:
-            target_lane, stps_target, stps_snapped = _pgs_targets(*args, stps_mode)
+        target_lane, stps_target, stps_snapped = _fused("pgs_targets", work, dev, *args, stps_mode)
     else:
         target_lane = torch.full((batch,), IGNORE_INDEX, dtype=torch.long, device=dev)
     ignored = (target_lane < 0) | (target_lane >= NUM_SLOTS)

@@ -52,7 +52,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from ._compiled import _AUTO_DYNAMIC, _CONFIG, _KERNELS, _kernel, _use_fast_path
+from ._compiled import _AUTO_DYNAMIC, _CONFIG, _KERNELS, _fused, _kernel, _use_fast_path
 from ._validation import Dims, check_floating, check_same_device, compute_dtype
 
 __all__ = [
@@ -862,9 +862,7 @@ def _trajectory_overlap(*args: Tensor) -> Tensor:
     -> 0.6 ms, one thread). The compiled kernel is specialised to the first shape and made
     dynamic on the first other shape (``torch.compile``'s automatic dynamic shapes).
     """
-    if _use_fast_path(args[0].numel(), args[0].device, kind="fused"):
-        return _kernel("trajectory_overlap", *args)[0]
-    return _trajectory_overlap_eager(*args)[0]
+    return _fused("trajectory_overlap", args[0].numel(), args[0].device, *args)[0]
 
 
 def trajectory_boxes(

@@ -32,7 +32,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from ._compiled import _AUTO_DYNAMIC, _KERNELS, _kernel, _use_fast_path
+from ._compiled import _AUTO_DYNAMIC, _KERNELS, _fused
 from ._validation import (
     Dims,
     check_floating,
@@ -245,11 +245,10 @@ def filter_relevant_lanes(
         tensor([[0, 1, 2]])
     """
     args = (centerlines, ego_xy, ego_heading, lane_mask, point_mask, lane_width, max_heading_diff)
-    if isinstance(centerlines, Tensor) and _use_fast_path(
-        centerlines.numel() // 2, centerlines.device, kind="fused"
-    ):
-        return _kernel("lane_filter", *args)  # one fused kernel (large CPU inputs)
-    return _filter_relevant_lanes(*args)
+    if not isinstance(centerlines, Tensor):
+        return _filter_relevant_lanes(*args)  # raises the argument's error
+    # One fused kernel for large CPU inputs.
+    return _fused("lane_filter", centerlines.numel() // 2, centerlines.device, *args)
 
 
 def _filter_relevant_lanes(
