@@ -494,6 +494,17 @@ def test_box_axis_is_cos_sin_up_to_sign() -> None:
     assert not torch.isfinite(torch.stack(bad)).any()
 
 
+@pytest.mark.parametrize("chunk", [256, 320, 7])
+def test_tiles_are_the_field_rows_of_each_tile(chunk: int) -> None:
+    """``_tiles``: pair ``q * T + t`` of field ``f`` is ``rows[f, q, t]`` (T = gcd(C, 64))."""
+    x = torch.arange(chunk * 5, dtype=torch.float32).view(chunk, 5)
+    tiles, rows = sat._tiles(x)
+    t = math.gcd(chunk, sat._TILE)
+    assert tiles.is_contiguous() and tiles.shape == (chunk // t, 5, t)
+    assert torch.equal(rows.reshape(5, chunk), x.t())
+    assert torch.equal(rows.flatten(1).t(), x)
+
+
 @given(
     st.integers(0, 2**31 - 1),
     st.integers(1, 40),

@@ -56,6 +56,10 @@ _CONFIG = _FastPathConfig()
 _COMPILED: dict[str, Callable[..., object]] = {}
 
 
+#: Inductor options of every kernel: let the C++ compiler contract ``a * b + c`` into one
+#: fused multiply-add (the box kernels are mostly such products; ~10 % faster measured, and
+#: each contraction rounds once instead of twice).
+_INDUCTOR_OPTIONS: dict[str, Any] = {"cpp.enable_floating_point_contract_flag": "fast"}
 #: Eager kernels by name (registered by the modules that define them).
 _KERNELS: dict[str, Callable[..., Any]] = {}
 #: Kernels compiled with automatic dynamic shapes (static first, dynamic after the first
@@ -96,7 +100,7 @@ def _kernel(name: str, *args: Any) -> Any:
     fn = _COMPILED.get(name)
     if fn is None:
         dynamic = None if name in _AUTO_DYNAMIC else False
-        fn = torch.compile(eager, fullgraph=True, dynamic=dynamic)
+        fn = torch.compile(eager, fullgraph=True, dynamic=dynamic, options=_INDUCTOR_OPTIONS)
         _COMPILED[name] = fn
     try:
         if name not in _AUTO_DYNAMIC:  # static chunk kernels: no patching (15 us a call)

@@ -195,7 +195,7 @@ def _box_axis(heading: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def _box_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
-    """Kernel on field-major rows: ``ar``, ``br`` (5, n) -> (n,)."""
+    """Kernel on field-major rows: ``ar``, ``br`` (5, ...) -> (...)."""
     xa, ya, la, wa, ha = ar.unbind(0)
     xb, yb, lb, wb, hb = br.unbind(0)
     ca, sa = _box_axis(ha)
@@ -204,7 +204,7 @@ def _box_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
 
 
 def _box_grad_rows(ar: Tensor, br: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
-    """Closed-form gradient of ``_box_sep_rows``: (5, n), (5, n), (n,) -> (5, n), (5, n).
+    """Closed-form gradient of ``_box_sep_rows``: (5, ...), (5, ...), (...) -> 2 x (5, ...).
 
     The gradient flows through the first axis attaining the maximum gap; ``|x|`` has the
     derivative ``sign(x)`` (0 at 0, as in torch's ``abs``). Every term is even in the sign
@@ -316,7 +316,7 @@ def _poly_sep_core(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
 
 
 def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
-    """Kernel on vertex-major chunks: ``ar`` (2N, n), ``br`` (2M, n) -> (n,).
+    """Kernel on vertex-major rows: ``ar`` (2N, ...), ``br`` (2M, ...) -> (...).
 
     The same computation as :func:`_poly_sep_core`, unrolled over the (static) vertices so
     that the compiler emits one vectorised pointwise loop over the pairs.
@@ -372,22 +372,42 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
 # Each kernel takes one chunk of ``_CONFIG.chunk`` pairs in the caller's interleaved
 # layout and is compiled once for that static size (per dtype and vertex count), so a
 # chunk costs one compiled call. Inside, the compiler transposes the chunk to field-major
-# rows with tiled 16 x 16 transposes and then runs one vectorised loop over the pairs. The
-# field-major rows are also returned, only so that they are materialised: inlined into the
-# loop, the interleaved loads become per-lane gathers, 2.5x slower (measured). Partial and
+# rows with 16 x 16 register transposes and then runs one vectorised loop over the pairs.
+# The rows are also returned, only so that they are materialised: inlined into the loop,
+# the interleaved loads become per-lane gathers, 2.5x slower (measured). Partial and
 # broadcast blocks are copied into a zero-initialised staging chunk.
+#
+# The box separation and mask kernels transpose tile by tile, ``(C, 5) -> (C / T, 5, T)``
+# with ``T = _TILE`` pairs, so the five rows of a tile lie next to each other. Whole-chunk
+# rows ``(5, C)`` start 256 KB apart, in the same cache sets, and the ten input streams of
+# the pair loop evict each other: the tiled kernels are 1.2-1.3x faster from memory
+# (paired A/B in one process, 1e6 float32 pairs, one thread). The gradient and polygon
+# kernels measured no gain (gradient 0.8x, polygons 0.86x), so they keep whole rows.
+
+_TILE = 64
+
+
+def _tiles(x: Tensor) -> tuple[Tensor, Tensor]:
+    """A chunk ``(C, F)`` as contiguous tiles ``(C / T, F, T)`` and their rows ``(F, C / T, T)``.
+
+    ``T`` is ``_TILE``, or its largest divisor that divides ``C`` (tests use odd chunks).
+    """
+    c, f = x.shape
+    t = math.gcd(c, _TILE)
+    tiles = x.view(c // t, t, f).transpose(1, 2).contiguous()
+    return tiles, tiles.transpose(0, 1)
 
 
 def _box_sep_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Signed separation of one chunk: ``a``, ``b`` (C, 5) -> (C,), plus the rows."""
-    ar, br = a.t().contiguous(), b.t().contiguous()
-    return _box_sep_rows(ar, br), ar, br
+    """Signed separation of one chunk: ``a``, ``b`` (C, 5) -> (C,), plus the tiles."""
+    (at, ar), (bt, br) = _tiles(a), _tiles(b)
+    return _box_sep_rows(ar, br).flatten(), at, bt
 
 
 def _box_mask_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``_box_sep_chunk <= 0`` as uint8 (C,) (0/1; a bool store is ~3x slower there)."""
-    sep, ar, br = _box_sep_chunk(a, b)
-    return torch.where(sep <= 0, 1, 0).to(torch.uint8), ar, br
+    sep, at, bt = _box_sep_chunk(a, b)
+    return torch.where(sep <= 0, 1, 0).to(torch.uint8), at, bt
 
 
 def _box_grad_chunk(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
