@@ -494,6 +494,19 @@ def test_box_axis_is_cos_sin_up_to_sign() -> None:
     assert not torch.isfinite(torch.stack(bad)).any()
 
 
+@given(st.lists(st.integers(0, 9), min_size=1, max_size=3), st.integers(1, 50))
+def test_blocks_partition_the_pairs(shape: list[int], chunk: int) -> None:
+    """Every pair is written exactly once; 1-D blocks are full windows when they can be."""
+    seen = torch.zeros(shape, dtype=torch.int64)
+    for index, skip in sat._blocks(tuple(shape), chunk):
+        block = seen[index].view(-1)
+        assert block.numel() <= chunk
+        if len(shape) == 1 and shape[0] >= chunk:
+            assert block.numel() == chunk
+        block[skip:] += 1
+    assert torch.equal(seen, torch.ones_like(seen))
+
+
 @pytest.mark.parametrize("chunk", [256, 320, 7])
 def test_tiles_are_the_field_rows_of_each_tile(chunk: int) -> None:
     """``_tiles``: pair ``q * T + t`` of field ``f`` is ``rows[f, q, t]`` (T = gcd(C, 64))."""

@@ -438,15 +438,22 @@ _KERNELS.update(
 )
 
 
-def _blocks(shape: tuple[int, ...], chunk: int) -> Iterator[tuple[int | slice, ...]]:
-    """Index tuples covering ``shape`` in row-major order, each <= ``chunk`` elements.
+def _blocks(shape: tuple[int, ...], chunk: int) -> Iterator[tuple[tuple[int | slice, ...], int]]:
+    """``(index, skip)`` pairs covering ``shape`` in row-major order, each <= ``chunk`` elements.
 
     Each index is a prefix of integers and one slice, so a block of an expanded view is a
-    view (copied only into the staging chunk).
+    view (copied only into the staging chunk). The first ``skip`` elements of a block were
+    covered by the previous one: a 1-D ``shape`` of at least ``chunk`` elements ends with
+    the last full ``chunk`` window instead of a short block, so no pair needs staging.
     """
     numel = math.prod(shape)
     if numel <= chunk or not shape:
-        yield ()
+        yield (), 0
+        return
+    if len(shape) == 1:
+        for r0 in range(0, numel, chunk):
+            start = min(r0, numel - chunk)
+            yield (slice(start, start + chunk),), r0 - start
         return
     j = len(shape)
     while j > 0 and math.prod(shape[j - 1 :]) <= chunk:
@@ -456,7 +463,7 @@ def _blocks(shape: tuple[int, ...], chunk: int) -> Iterator[tuple[int | slice, .
     rows = max(1, chunk // inner)
     for prefix in itertools.product(*(range(n) for n in shape[: j - 1])):
         for r0 in range(0, shape[j - 1], rows):
-            yield (*prefix, slice(r0, min(r0 + rows, shape[j - 1])))
+            yield (*prefix, slice(r0, min(r0 + rows, shape[j - 1]))), 0
 
 
 def _flat_operands(
@@ -509,13 +516,13 @@ def _chunked_pairs(
     target = out.view(torch.uint8) if mask else out
     size = _CONFIG.poly_chunk if kernel.startswith("poly") else _CONFIG.chunk
     stage_a, stage_b = _Stage(a, tail_a, size), _Stage(b, tail_b, size)
-    for index in _blocks(shape, size):
+    for index, skip in _blocks(shape, size):
         dst = target[index]
         n = dst.numel()
         if n == 0:
             continue
         result = _kernel(kernel, stage_a.chunk(index, n), stage_b.chunk(index, n))[0]
-        dst.copy_(result[:n].view(dst.shape))
+        dst.view(-1)[skip:].copy_(result[skip:n])
     return out.view(batch)
 
 
@@ -541,15 +548,15 @@ class _BoxSeparationFn(torch.autograd.Function):
         grad_b = torch.empty((*shape, 5), dtype=a.dtype, device=a.device)
         size = _CONFIG.chunk
         stage_a, stage_b, stage_g = _Stage(ea, 1, size), _Stage(eb, 1, size), _Stage(g, 0, size)
-        for index in _blocks(shape, size):
+        for index, skip in _blocks(shape, size):
             dst_a, dst_b = grad_a[index], grad_b[index]
             n = dst_a.numel() // 5
             if n == 0:
                 continue
             chunks = (stage_a.chunk(index, n), stage_b.chunk(index, n), stage_g.chunk(index, n))
             ga, gb = _kernel("box_grad", *chunks)[:2]
-            dst_a.copy_(ga[:n].view(dst_a.shape))
-            dst_b.copy_(gb[:n].view(dst_b.shape))
+            dst_a.view(n, 5)[skip:].copy_(ga[skip:n])
+            dst_b.view(n, 5)[skip:].copy_(gb[skip:n])
         out_a = grad_a.view(*batch, 5).sum_to_size(a.shape) if need_a else None
         out_b = grad_b.view(*batch, 5).sum_to_size(b.shape) if need_b else None
         return out_a, out_b
