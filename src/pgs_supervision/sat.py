@@ -374,8 +374,9 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
 # chunk costs one compiled call. Inside, the compiler transposes the chunk to field-major
 # rows with 16 x 16 register transposes and then runs one vectorised loop over the pairs.
 # The rows are also returned, only so that they are materialised: inlined into the loop,
-# the interleaved loads become per-lane gathers, 2.5x slower (measured). Partial and
-# broadcast blocks are copied into a zero-initialised staging chunk.
+# the interleaved loads become per-lane gathers, 2.5x slower (measured). Blocks of
+# broadcast operands and the short last blocks of multi-dimensional batches are copied into
+# a zero-initialised staging chunk; a 1-D batch ends with its last full window instead.
 #
 # The box separation and mask kernels transpose tile by tile, ``(C, 5) -> (C / T, 5, T)``
 # with ``T = _TILE`` pairs, so the five rows of a tile lie next to each other. Whole-chunk
