@@ -383,7 +383,7 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
 # rows ``(5, C)`` start 256 KB apart, in the same cache sets, and the ten input streams of
 # the pair loop evict each other: the tiled kernels are 1.2-1.3x faster from memory
 # (paired A/B in one process, 1e6 float32 pairs, one thread). The gradient and polygon
-# kernels measured no gain (gradient 0.8x, polygons 0.86x), so they keep whole rows.
+# kernels were slower tiled (0.8x and 0.86x), so they keep whole rows.
 
 _TILE = 64
 
@@ -391,7 +391,7 @@ _TILE = 64
 def _tiles(x: Tensor) -> tuple[Tensor, Tensor]:
     """A chunk ``(C, F)`` as contiguous tiles ``(C / T, F, T)`` and their rows ``(F, C / T, T)``.
 
-    ``T`` is ``_TILE``, or its largest divisor that divides ``C`` (tests use odd chunks).
+    ``T = gcd(C, _TILE)``: ``_TILE`` for the configured chunks (tests also use odd ones).
     """
     c, f = x.shape
     t = math.gcd(c, _TILE)
