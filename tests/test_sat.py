@@ -436,6 +436,17 @@ def test_polygon_fast_path_equals_eager(monkeypatch: pytest.MonkeyPatch, compile
     torch.testing.assert_close(fast, ref, atol=1e-5, rtol=0)
 
 
+def test_inductor_options_drop_what_this_torch_lacks(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An option an older inductor lacks is not passed (it would fail every compile)."""
+    options = {
+        "cpp.enable_floating_point_contract_flag": "fast",
+        "cpp.no_such_flag": 1,
+        "no_such_section.flag": 2,
+    }
+    monkeypatch.setattr(_compiled, "_INDUCTOR_OPTIONS", options)
+    assert _compiled._inductor_options() == {"cpp.enable_floating_point_contract_flag": "fast"}
+
+
 @pytest.mark.slow
 def test_compile_cache_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(sat._CONFIG, "compile", True)

@@ -58,8 +58,26 @@ _COMPILED: dict[str, Callable[..., object]] = {}
 
 #: Inductor options of every kernel: let the C++ compiler contract ``a * b + c`` into one
 #: fused multiply-add (the box kernels are mostly such products; ~10 % faster measured, and
-#: each contraction rounds once instead of twice).
+#: each contraction rounds once instead of twice). Only options this torch knows are passed
+#: (see ``_inductor_options``): an unknown one would fail every compile.
 _INDUCTOR_OPTIONS: dict[str, Any] = {"cpp.enable_floating_point_contract_flag": "fast"}
+
+
+def _inductor_options() -> dict[str, Any]:
+    """The entries of ``_INDUCTOR_OPTIONS`` that this torch's inductor config has."""
+    from torch._inductor import config
+
+    known = {}
+    for key, value in _INDUCTOR_OPTIONS.items():
+        node: Any = config
+        for part in key.split("."):
+            node = getattr(node, part, _MISSING)
+        if node is not _MISSING:
+            known[key] = value
+    return known
+
+
+_MISSING = object()
 #: Eager kernels by name (registered by the modules that define them).
 _KERNELS: dict[str, Callable[..., Any]] = {}
 #: Kernels compiled with automatic dynamic shapes (static first, dynamic after the first
@@ -100,7 +118,8 @@ def _kernel(name: str, *args: Any) -> Any:
     fn = _COMPILED.get(name)
     if fn is None:
         dynamic = None if name in _AUTO_DYNAMIC else False
-        fn = torch.compile(eager, fullgraph=True, dynamic=dynamic, options=_INDUCTOR_OPTIONS)
+        options = _inductor_options()
+        fn = torch.compile(eager, fullgraph=True, dynamic=dynamic, options=options)
         _COMPILED[name] = fn
     try:
         if name not in _AUTO_DYNAMIC:  # static chunk kernels: no patching (15 us a call)
