@@ -405,10 +405,15 @@ def _box_sep_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return _box_sep_rows(ar, br).flatten(), at, bt
 
 
+def _mask_bytes(sep: Tensor) -> Tensor:
+    """``sep <= 0`` as uint8 0/1 (a bool store is ~3x slower in the compiled kernels)."""
+    return torch.where(sep <= 0, 1, 0).to(torch.uint8)
+
+
 def _box_mask_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """``_box_sep_chunk <= 0`` as uint8 (C,) (0/1; a bool store is ~3x slower there)."""
+    """``_box_sep_chunk <= 0`` as uint8 (C,)."""
     sep, at, bt = _box_sep_chunk(a, b)
-    return torch.where(sep <= 0, 1, 0).to(torch.uint8), at, bt
+    return _mask_bytes(sep), at, bt
 
 
 def _box_grad_chunk(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -427,7 +432,7 @@ def _poly_sep_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
 def _poly_mask_chunk(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``_poly_sep_chunk <= 0`` as uint8 (C,)."""
     sep, ar, br = _poly_sep_chunk(a, b)
-    return torch.where(sep <= 0, 1, 0).to(torch.uint8), ar, br
+    return _mask_bytes(sep), ar, br
 
 
 _KERNELS.update(
@@ -758,11 +763,14 @@ def trajectory_headings(
     return torch.gather(candidates, -1, _last_valid_step(valid))
 
 
-def _prepend(first: Tensor, x: Tensor, dim: int) -> Tensor:
-    """``[first, x_0, ..., x_{T-2}]`` along ``dim``: ``x`` shifted by one step."""
-    head = [slice(None)] * x.dim()
-    head[dim] = slice(None, -1)
-    return torch.cat([first.unsqueeze(dim), x[tuple(head)]], dim=dim)
+def _shift_in(head: Tensor, x: Tensor, dim: int) -> Tensor:
+    """``x`` moved ``k = head.shape[dim]`` steps later along ``dim``, ``head`` filling the start.
+
+    ``[head_0, ..., head_{k-1}, x_0, ..., x_{T-k-1}]``: the same length as ``x`` when
+    ``T >= k`` (just ``head`` otherwise, which broadcasts against an empty ``x``).
+    """
+    keep = max(x.shape[dim] - head.shape[dim], 0)
+    return torch.cat([head, x.narrow(dim, 0, keep)], dim=dim)
 
 
 def _step_offsets(
@@ -774,8 +782,8 @@ def _step_offsets(
     The outputs are contiguous: elementwise transcendental kernels run ~10x slower on
     strided views such as ``off[..., 0]`` than on contiguous tensors.
     """
-    ox = x - _prepend(start_x, x, dim)
-    oy = y - _prepend(start_y, y, dim)
+    ox = x - _shift_in(start_x.unsqueeze(dim), x, dim)
+    oy = y - _shift_in(start_y.unsqueeze(dim), y, dim)
     len2 = ox * ox + oy * oy
     valid = torch.isfinite(len2) & (len2 >= min_step * min_step) & (len2 > 0)
     return ox, oy, len2, valid
@@ -796,12 +804,9 @@ def _last_valid_step(valid: Tensor, dim: int = -1) -> Tensor:
     last = torch.where(valid, step_index, 0)
     shift = 1
     while shift < steps:
-        head = [slice(None)] * valid.dim()
-        head[dim] = slice(None, steps - shift)
         pad = list(last.shape)
         pad[dim] = shift
-        earlier = torch.cat([last.new_zeros(pad), last[tuple(head)]], dim=dim)
-        last = torch.maximum(last, earlier)
+        last = torch.maximum(last, _shift_in(last.new_zeros(pad), last, dim))
         shift *= 2
     return last
 
