@@ -35,7 +35,7 @@ from torch.utils import benchmark
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from pgs_supervision import sat  # noqa: E402
+from pgs_supervision import _native, sat  # noqa: E402
 
 
 def make_pairs(n: int, dtype: torch.dtype, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -88,6 +88,19 @@ def algorithm1_loop(a: np.ndarray, b: np.ndarray) -> list[bool]:
                     overlap = False
         out.append(overlap)
     return out
+
+
+def without_native(fn: Callable[[], object]) -> Callable[[], object]:
+    """``fn`` with the C box kernels switched off (the compiled chunk kernels run)."""
+
+    def run() -> object:
+        sat._CONFIG.native = False
+        try:
+            return fn()
+        finally:
+            sat._CONFIG.native = True
+
+    return run
 
 
 def measure(fn: Callable[[], object], min_run_time: float) -> dict[str, float]:
@@ -233,6 +246,7 @@ def main() -> None:
         sat._CONFIG.compile = False
     import shapely  # imported here: only the benchmark needs it
 
+    native = None if args.smoke else _native.library()  # the C kernels, built here if needed
     all_threads = os.cpu_count() or 1
     thread_list = [all_threads if t == "all" else int(t) for t in args.threads.split(",")]
     devices = ["cpu"] + (["cuda"] if args.cuda and torch.cuda.is_available() else [])
@@ -262,6 +276,12 @@ def main() -> None:
                         "box_separation fwd+bwd": (fwd_bwd, n),
                         "sat_overlap (corners)": (lambda pa=pa, pb=pb: sat.sat_overlap(pa, pb), n),
                     }
+                    if native is not None and device == "cpu" and dtype == torch.float32:
+                        # The torch.compile chunk kernels that the C kernels replace.
+                        methods["box_overlap (compiled chunks)"] = (
+                            without_native(lambda a=a, b=b: sat.box_overlap(a, b)),
+                            n,
+                        )
                     if n <= args.baseline_max:
                         methods["eager corner 8-axis"] = (lambda a=a, b=b: corner_baseline(a, b), n)
                         if device == "cpu" and dtype_name == args.dtypes.split(",")[0]:
@@ -331,6 +351,9 @@ def main() -> None:
         "cpu_count": all_threads,
         "git_commit": git_commit(),
         "compile": sat._CONFIG.compile,
+        "native": None
+        if native is None
+        else {"library": native._name, "vector_transpose": native.pgs_vector_transpose()},
         "min_pairs": sat._CONFIG.min_pairs,
         "min_poly_pairs": sat._CONFIG.min_poly_pairs,
         "chunk": sat._CONFIG.chunk,

@@ -379,21 +379,35 @@ def _random_boxes(shape: tuple[int, ...], seed: int, dtype: torch.dtype) -> torc
 
 
 def _eager(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name in ("min_pairs", "min_poly_pairs", "min_fused"):
+    for name in ("min_pairs", "min_native_pairs", "min_poly_pairs", "min_fused"):
         monkeypatch.setattr(sat._CONFIG, name, 1 << 62)
 
 
 def _fast(monkeypatch: pytest.MonkeyPatch) -> None:
-    for name in ("min_pairs", "min_poly_pairs", "min_fused"):
+    for name in ("min_pairs", "min_native_pairs", "min_poly_pairs", "min_fused"):
         monkeypatch.setattr(sat._CONFIG, name, 1)
 
 
-@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.slow)])
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize(
+    ("compiled", "native", "dtype"),
+    [
+        (False, False, torch.float32),
+        (False, False, torch.float64),
+        pytest.param(True, False, torch.float32, marks=pytest.mark.slow),
+        pytest.param(True, False, torch.float64, marks=pytest.mark.slow),
+        pytest.param(True, True, torch.float32, marks=pytest.mark.slow),  # float32 only
+    ],
+    ids=["eager-f32", "eager-f64", "compiled-f32", "compiled-f64", "native-f32"],
+)
 def test_fast_path_equals_eager(
-    monkeypatch: pytest.MonkeyPatch, compiled: bool, dtype: torch.dtype
+    monkeypatch: pytest.MonkeyPatch, compiled: bool, native: bool, dtype: torch.dtype
 ) -> None:
+    """Masks, separations and gradients of every fast path equal the eager reference.
+
+    ``native``: the C kernels compute the float32 forward (the backward stays compiled).
+    """
     monkeypatch.setattr(sat._CONFIG, "compile", compiled)
+    monkeypatch.setattr(sat._CONFIG, "native", native)
     monkeypatch.setattr(sat._CONFIG, "chunk", 1000)
     cases = [
         (_random_boxes((5003,), 0, dtype), _random_boxes((5003,), 1, dtype)),
@@ -450,6 +464,7 @@ def test_inductor_options_drop_what_this_torch_lacks(monkeypatch: pytest.MonkeyP
 @pytest.mark.slow
 def test_compile_cache_and_fallback(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(sat._CONFIG, "compile", True)
+    monkeypatch.setattr(sat._CONFIG, "native", False)  # the C kernels: test_native.py
     monkeypatch.setattr(sat._CONFIG, "min_pairs", 1)
     a, b = _random_boxes((3000,), 8, torch.float32), _random_boxes((3000,), 9, torch.float32)
     first = box_separation(a, b)
@@ -476,6 +491,26 @@ def test_runs_under_torch_compile_fullgraph(monkeypatch: pytest.MonkeyPatch) -> 
     a, b = _random_boxes((64,), 10, torch.float32), _random_boxes((64,), 11, torch.float32)
     fn = torch.compile(box_overlap, fullgraph=True, backend="eager")
     assert torch.equal(fn(a, b), box_overlap(a, b))
+
+
+def test_runs_under_torch_func_transforms(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Under ``torch.vmap`` and ``torch.func.grad`` the eager reference runs (no storage)."""
+    _fast(monkeypatch)
+    a, b = _random_boxes((3, 400), 12, torch.float32), _random_boxes((3, 400), 13, torch.float32)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no compile failure, no fallback warning
+        mask = torch.vmap(box_overlap)(a, b)
+        sep = torch.vmap(box_separation)(a, b)
+        poly = torch.vmap(sat_overlap)(box_corners(a), box_corners(b))
+        grad = torch.func.grad(lambda x: box_separation(x, b).sum())(a)
+    assert not sat._CONFIG.compile_failed
+    assert torch.equal(mask, box_overlap(a, b))
+    torch.testing.assert_close(sep, box_separation(a, b), atol=1e-5, rtol=0)
+    clear = sep.abs() > 1e-5
+    assert torch.equal(poly[clear], mask[clear])
+    ag = a.clone().requires_grad_()
+    box_separation(ag, b).sum().backward()
+    torch.testing.assert_close(grad, ag.grad, atol=1e-4, rtol=1e-4)
 
 
 def test_benchmark_quick_smoke(tmp_path: Path) -> None:

@@ -20,13 +20,24 @@ from typing import Any
 import torch
 
 
+def _env_flag(name: str) -> bool:
+    """An on/off environment switch, on unless set to 0/false/no/off."""
+    return os.environ.get(name, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
 @dataclass
 class _FastPathConfig:
     """Switches of the fast path (private; tests and benchmarks change them).
 
-    ``min_pairs``: below it the eager reference runs. A fast-path call costs at least one
-    full (padded) chunk, ~0.5-0.6 ms; the eager closed form takes that long at ~2e4 pairs
-    (measured 0.54 ms at 16,384 and 1.16 ms at 32,768 pairs).
+    ``native``: the float32 box forward runs in the C kernels of ``_native`` (needs
+    ``compile`` too); ``PGS_SAT_NATIVE=0`` turns them off.
+    ``min_native_pairs``: from it the C kernels run. A call costs ~20 us more than the
+    validation every path shares, against ~100 us for the eager closed form even at 64
+    pairs (measured on the dev machine), so they run from one pair.
+    ``min_pairs``: below it (where the C kernels do not apply) the eager reference runs.
+    A compiled-path call costs at least one full (padded) chunk, ~0.5-0.6 ms; the eager
+    closed form takes that long at ~2e4 pairs (measured 0.54 ms at 16,384 and 1.16 ms at
+    32,768 pairs).
     ``min_poly_pairs``, ``poly_chunk``: the same for polygons. Their kernel costs ~40 ns a
     pair, so 2**13-pair chunks amortise the call as well and pad less; their eager path is
     ~3-20x slower (1.9 vs 0.57 ms at 1e3, 16 vs 0.87 ms at 1e4 pairs of 4-gons).
@@ -38,12 +49,9 @@ class _FastPathConfig:
     see benchmarks/RESULTS.md).
     """
 
-    compile: bool = os.environ.get("PGS_SAT_COMPILE", "1").strip().lower() not in (
-        "0",
-        "false",
-        "no",
-        "off",
-    )
+    compile: bool = _env_flag("PGS_SAT_COMPILE")
+    native: bool = _env_flag("PGS_SAT_NATIVE")
+    min_native_pairs: int = 1
     min_pairs: int = 24_576
     min_poly_pairs: int = 1024
     poly_chunk: int = 1 << 13
@@ -86,13 +94,18 @@ _AUTO_DYNAMIC: set[str] = set()
 
 
 def _use_fast_path(num_pairs: int, device: torch.device, *, kind: str = "box") -> bool:
-    """Whether ``num_pairs`` work items take the compiled path; ``kind`` picks the threshold.
+    """Whether ``num_pairs`` work items take a fast path; ``kind`` picks the threshold.
 
-    ``kind``: ``"box"`` (``min_pairs``), ``"poly"`` (``min_poly_pairs``) or ``"fused"``
-    (``min_fused``).
+    Never on other devices, while ``torch.compile`` or ``torch.jit`` trace, or inside a
+    ``torch.func`` transform.
+
+    ``kind``: ``"box"`` (``min_pairs``), ``"native"`` (``min_native_pairs``), ``"poly"``
+    (``min_poly_pairs``) or ``"fused"`` (``min_fused``).
     """
     if kind == "box":
         threshold = _CONFIG.min_pairs
+    elif kind == "native":
+        threshold = _CONFIG.min_native_pairs
     elif kind == "poly":
         threshold = _CONFIG.min_poly_pairs
     else:
@@ -102,7 +115,18 @@ def _use_fast_path(num_pairs: int, device: torch.device, *, kind: str = "box") -
         and device.type == "cpu"
         and not torch.compiler.is_compiling()
         and not torch.jit.is_tracing()
+        and _functorch_level() is None
     )
+
+
+def _functorch_level() -> int | None:
+    """The innermost active ``torch.func`` transform (vmap, grad, ...), ``None`` outside.
+
+    Inside a transform the operands are wrapped tensors without storage, which neither the
+    C kernels nor a compiled graph called from eager code accept: the eager reference runs.
+    """
+    level = getattr(torch._C._functorch, "maybe_current_level", None)
+    return None if level is None else level()
 
 
 def _kernel(name: str, *args: Any) -> Any:

@@ -26,20 +26,33 @@ the value is a lower bound of their Euclidean distance; ``<= 0``: overlapping, a
 them). ``*_overlap`` is ``separation <= 0``: touching counts as overlapping, as in
 ``shapely.intersects``.
 
-Fast path: for large inputs on CPU (at least ``_CONFIG.min_pairs`` pairs, outside
-``torch.compile`` tracing) the rectangle and polygon tests run in chunks of
-``_CONFIG.chunk`` pairs (``_CONFIG.poly_chunk`` for polygons), one call per chunk to a
-kernel that ``torch.compile`` builds once for that static chunk size: a tiled
-transposition of the interleaved chunk to field-major rows, then one vectorised loop over
-the pairs (for float32 boxes with its own pointwise ``sin``/``cos``, see ``_box_axis``).
-Memory stays linear in the number of pairs. ``box_separation`` with gradients goes through
-a closed-form autograd Function chunked the same way. The eager path is the reference: the
-fast path gives the same masks and separations to 1e-7 relative to the scene's extent
-(polynomial ``sin``/``cos``, fused multiply-adds). If compilation fails, a warning is
-emitted once and the same chunk kernels run eagerly. Set the environment variable
-``PGS_SAT_COMPILE=0`` (or ``pgs_supervision.sat._CONFIG.compile = False``) to disable the
-compiled kernels. The same switch covers the fused kernels of NTPS (the step-wise
-trajectory overlap mask and the top-1 mode selection, from ``_CONFIG.min_fused`` steps).
+Fast paths (CPU, outside ``torch.compile`` tracing and ``torch.func`` transforms):
+
+- float32 ``box_overlap`` and ``box_separation`` (its forward, with or without gradients)
+  run in C kernels (``_box_kernels.c``, built once per machine with the system C compiler
+  and loaded with ctypes, see ``pgs_supervision._native``): per tile of 64 pairs the
+  interleaved boxes are transposed in registers and the separations computed in one
+  vectorised loop, so memory streams while the arithmetic runs (~75 % of the machine's
+  streaming-read bound at 1e6 pairs on one core). Any broadcasting layout of up to eight
+  strided dims runs without copies; the result is written once.
+- otherwise (float64, more dims, no C compiler, and the backward), from
+  ``_CONFIG.min_pairs`` pairs (``_CONFIG.min_poly_pairs`` for polygons) the tests run in
+  chunks of ``_CONFIG.chunk`` pairs (``_CONFIG.poly_chunk``), one call per chunk to a
+  kernel that ``torch.compile`` builds once for that static chunk size: a tiled
+  transposition of the interleaved chunk to field-major rows, then one vectorised loop
+  over the pairs (for float32 boxes with its own pointwise ``sin``/``cos``, see
+  ``_box_axis``). ``box_separation`` with gradients goes through a closed-form autograd
+  Function chunked the same way.
+
+Memory stays linear in the number of pairs. The eager path is the reference: both fast
+paths give the same masks and separations to 1e-7 relative to the scene's extent
+(polynomial ``sin``/``cos``, fused multiply-adds; the C kernels use the same polynomial).
+If building or compiling fails, a warning is emitted once and the next path runs. Set the
+environment variable ``PGS_SAT_COMPILE=0`` (or ``pgs_supervision.sat._CONFIG.compile =
+False``) to disable every compiled kernel, ``PGS_SAT_NATIVE=0`` (``_CONFIG.native``) for
+the C kernels only. The compile switch also covers the fused kernels of NTPS (the
+step-wise trajectory overlap mask and the top-1 mode selection, from
+``_CONFIG.min_fused`` steps).
 """
 
 from __future__ import annotations
@@ -52,6 +65,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from . import _native
 from ._compiled import _AUTO_DYNAMIC, _CONFIG, _KERNELS, _fused, _kernel, _use_fast_path
 from ._validation import Dims, check_floating, check_same_device, compute_dtype
 
@@ -369,6 +383,9 @@ def _poly_sep_rows(ar: Tensor, br: Tensor) -> Tensor:
 
 # --------------------------------------------------------------------------- fast path
 #
+# (The float32 box forward runs in the C kernels of ``_native`` where they apply; what
+# follows is the compiled chunk path for everything else.)
+#
 # Each kernel takes one chunk of ``_CONFIG.chunk`` pairs in the caller's interleaved
 # layout and is compiled once for that static size (per dtype and vertex count), so a
 # chunk costs one compiled call. Inside, the compiler transposes the chunk to field-major
@@ -540,7 +557,9 @@ class _BoxSeparationFn(torch.autograd.Function):
         batch = torch.broadcast_shapes(a.shape[:-1], b.shape[:-1])
         ctx.save_for_backward(a, b)
         with torch.no_grad():
-            return _chunked_pairs("box_sep", a, b, batch, 1, 1)
+            out = _fast_box_pairs(a, b, batch, mask=False)
+        assert out is not None  # applied only where the fast path runs
+        return out
 
     @staticmethod
     @torch.autograd.function.once_differentiable
@@ -566,6 +585,22 @@ class _BoxSeparationFn(torch.autograd.Function):
         out_a = grad_a.view(*batch, 5).sum_to_size(a.shape) if need_a else None
         out_b = grad_b.view(*batch, 5).sum_to_size(b.shape) if need_b else None
         return out_a, out_b
+
+
+def _fast_box_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor | None:
+    """Separations or masks by the fastest path that applies; ``None``: use the reference.
+
+    The C kernels (float32, layouts of up to two strided dims, from ``min_native_pairs``),
+    else the compiled chunk kernels (from ``min_pairs``).
+    """
+    n = math.prod(batch)
+    if _CONFIG.compile and _CONFIG.native and _use_fast_path(n, a.device, kind="native"):
+        out = _native.box_pairs(a, b, batch, mask=mask)
+        if out is not None:
+            return out
+    if _use_fast_path(n, a.device):
+        return _chunked_pairs("box_mask" if mask else "box_sep", a, b, batch, 1, 1)
+    return None
 
 
 def _prepare_boxes(boxes_a: Tensor, boxes_b: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
@@ -599,13 +634,16 @@ def box_separation(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
         boxes_a: (..., 5), boxes_b: (..., 5) -> broadcast(...).
     """
     a, b, batch = _prepare_boxes(boxes_a, boxes_b)
-    if _use_fast_path(math.prod(batch), a.device):
-        if torch.is_grad_enabled() and (a.requires_grad or b.requires_grad):
+    if torch.is_grad_enabled() and (a.requires_grad or b.requires_grad):
+        if _use_fast_path(math.prod(batch), a.device):
             out = _BoxSeparationFn.apply(a, b)
             assert isinstance(out, Tensor)
             return out
+    else:
         with torch.no_grad():
-            return _chunked_pairs("box_sep", a, b, batch, 1, 1)
+            fast = _fast_box_pairs(a, b, batch, mask=False)
+        if fast is not None:
+            return fast
     return _box_sep_fields(*a.unbind(-1), *b.unbind(-1)).expand(batch)
 
 
@@ -625,8 +663,9 @@ def box_overlap(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     """
     a, b, batch = _prepare_boxes(boxes_a, boxes_b)
     with torch.no_grad():
-        if _use_fast_path(math.prod(batch), a.device):
-            return _chunked_pairs("box_mask", a, b, batch, 1, 1)
+        fast = _fast_box_pairs(a, b, batch, mask=True)
+        if fast is not None:
+            return fast
         return _box_sep_fields(*a.unbind(-1), *b.unbind(-1)).expand(batch) <= 0
 
 
