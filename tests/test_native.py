@@ -216,3 +216,117 @@ def test_switches(monkeypatch: pytest.MonkeyPatch) -> None:
             mp.setattr(sat._CONFIG, name, False)
             box_overlap(a, b)
     assert calls == [1]
+
+
+# ----------------------------------------------------------------------------- NTPS masks
+
+
+def _trajectory_case(
+    seed: int, steps: int, batch: int, modes: int, agents: int
+) -> tuple[torch.Tensor, ...]:
+    """Random time-major NTPS geometry with gaps, stationary steps and odd start headings."""
+    g = torch.Generator().manual_seed(seed)
+    shape = (steps, batch, modes, agents)
+    ax = torch.cumsum(torch.randn(shape, generator=g) * 2, 0)
+    ay = torch.cumsum(torch.randn(shape, generator=g) * 2, 0)
+    ax = ax + torch.randn(1, batch, modes, agents, generator=g) * 6
+    still = torch.rand(shape, generator=g) < 0.2  # stationary: keep the previous heading
+    ax = torch.where(still, torch.roll(ax, 1, 0), ax)
+    ay = torch.where(still, torch.roll(ay, 1, 0), ay)
+    gaps = torch.rand(shape, generator=g)
+    ax = torch.where(gaps < 0.04, float("nan"), ax)
+    ay = torch.where(gaps > 0.98, float("inf"), ay)
+    ex = torch.cumsum(torch.rand(steps, batch, generator=g) * 2, 0)
+    ey = torch.randn(steps, batch, generator=g) * 0.5
+    ex = torch.where(torch.rand(steps, batch, generator=g) < 0.05, float("nan"), ex)
+    a_start = torch.stack(
+        [
+            ax[0].nan_to_num() - 1.0,
+            ay[0].nan_to_num(posinf=0.0),
+            (torch.rand(batch, modes, agents, generator=g) - 0.5) * 40,
+        ]
+    )
+    e_start = torch.stack([torch.zeros(batch), torch.zeros(batch), torch.randn(batch, generator=g)])
+    a_size = torch.rand(2, batch, agents, generator=g) * 3 + 1
+    e_size = torch.rand(2, batch, generator=g) * 2 + torch.tensor([[3.5], [1.5]])
+    return ax, ay, ex, ey, a_start, e_start, a_size, e_size
+
+
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(1, 8),
+    st.integers(1, 3),
+    st.integers(1, 3),
+    st.integers(1, 140),
+)
+def test_trajectory_overlap_equals_eager(
+    seed: int, steps: int, batch: int, modes: int, agents: int
+) -> None:
+    """The C NTPS mask kernel against ``sat._trajectory_overlap_eager``."""
+    args = _trajectory_case(seed, steps, batch, modes, agents)
+    out = _native.trajectory_overlap(*args, min_step=sat._DEFAULT_MIN_STEP)
+    assert out is not None and out.dtype == torch.bool and out.shape == args[0].shape
+    ref = sat._trajectory_overlap_eager(*args)[0]
+    # Compare where the eager separation is clear of touching (1e-4 m).
+    ax, ay, ex, ey, a_start, e_start, a_size, e_size = args
+    ac, as_ = sat._trajectory_directions(ax, ay, a_start[0], a_start[1], a_start[2], dim=0)
+    ex0, ey0 = ex.nan_to_num(), ey.nan_to_num()
+    ec, es = sat._trajectory_directions(ex0, ey0, e_start[0], e_start[1], e_start[2], dim=0)
+    sep = sat._box_sep_dirs(
+        ax.nan_to_num() - ex0[:, :, None, None],
+        ay.nan_to_num() - ey0[:, :, None, None],
+        e_size[0, None, :, None, None],
+        e_size[1, None, :, None, None],
+        ec[:, :, None, None],
+        es[:, :, None, None],
+        a_size[0, None, :, None],
+        a_size[1, None, :, None],
+        ac,
+        as_,
+    )
+    clear = sep.abs() > 1e-4
+    assert torch.equal(out[clear], ref[clear])
+    assert not out[~(ax.isfinite() & ay.isfinite())].any()
+
+
+def test_trajectory_overlap_rules(native: None) -> None:
+    """Hand-made: a stationary step keeps the heading, a gap never overlaps, min_step."""
+    # Ego: 4 x 2 m, standing at the origin facing +x (start heading 0).
+    ex = torch.zeros(3, 1)
+    ey = torch.zeros(3, 1)
+    e_start = torch.zeros(3, 1)
+    e_size = torch.tensor([[4.0], [2.0]])
+    # One agent, 4 x 1 m, heading +y from its start, then standing still (offsets 0).
+    ax = torch.full((3, 1, 1, 1), 2.6)
+    ay = torch.tensor([3.0, 3.0, float("nan")]).view(3, 1, 1, 1)
+    a_start = torch.tensor([2.6, 0.0, 0.0]).view(3, 1, 1, 1)  # start heading 0, moves +y
+    a_size = torch.tensor([[4.0], [1.0]]).view(2, 1, 1)
+    args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
+    out = _native.trajectory_overlap(*args, min_step=0.05)
+    assert out is not None
+    # Pointing along +y at (2.6, 3), the agent spans y 1..5 and x 2.1..3.1: the ego's
+    # x 2 m edge is clear by 0.1 m. Step 1 stands still and keeps +y; step 2 is a gap.
+    assert out.view(-1).tolist() == [False, False, False]
+    assert torch.equal(out, sat._trajectory_overlap_eager(*args)[0])
+    # With min_step above the first offset (3 m) the start heading (+x) stays: the agent
+    # spans x 0.6..4.6, y 2.5..3.5 and is clear of the ego (y up to 1) as well...
+    assert not _native.trajectory_overlap(*args, min_step=5.0).any()
+    # ... but 1.6 m lower it overlaps along +x and not along +y.
+    low = (ax, ay - 1.6, ex, ey, a_start, e_start, a_size, e_size)
+    assert _native.trajectory_overlap(*low, min_step=5.0).view(-1).tolist() == [True, True, False]
+    assert _native.trajectory_overlap(*low, min_step=0.05).view(-1).tolist() == [
+        False,
+        False,
+        False,
+    ]
+
+
+def test_trajectory_overlap_checks_shapes() -> None:
+    args = list(_trajectory_case(0, 3, 2, 1, 5))
+    args[6] = args[6][:, :, :4]  # a_size for 4 agents, not 5
+    with pytest.raises(ValueError, match="shapes"):
+        _native.trajectory_overlap(*args, min_step=0.05)
+    assert (
+        _native.trajectory_overlap(*(a.double() for a in args[:6]), *args[6:], min_step=0.05)
+        is None
+    )

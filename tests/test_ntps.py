@@ -388,10 +388,20 @@ def test_last_valid_step_matches_cummax_in_any_dim(steps: int, seed: int) -> Non
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("native", [False, True], ids=["compiled", "native"])
 @pytest.mark.parametrize("modes", ["top1", "all", "weighted"])
-def test_compiled_overlap_equals_eager(monkeypatch: pytest.MonkeyPatch, modes: str) -> None:
-    """The compiled mask kernel (large CPU inputs) gives the eager masks, losses, gradients."""
+def test_compiled_overlap_equals_eager(
+    monkeypatch: pytest.MonkeyPatch, modes: str, native: bool
+) -> None:
+    """The fused mask kernels (CPU) give the eager masks, losses and gradients.
+
+    ``native``: the C kernel computes the mask, else the ``torch.compile`` one.
+    """
     from pgs_supervision import _compiled, sat
+
+    monkeypatch.setattr(sat._CONFIG, "native", native)
+    if native:
+        monkeypatch.setattr(_compiled, "_COMPILED", {})  # must stay without the mask kernel
 
     g = torch.Generator().manual_seed(1)
     ego = torch.cumsum(torch.rand(3, 6, 2, generator=g) * 2, 1)
@@ -407,7 +417,7 @@ def test_compiled_overlap_equals_eager(monkeypatch: pytest.MonkeyPatch, modes: s
         out = ntps_loss(e, agents, size, agent_modes=modes, agent_scores=scores, agent_mask=mask)
         out.backward()
         results.append((out.detach(), e.grad))
-    assert "trajectory_overlap" in _compiled._COMPILED
+    assert ("trajectory_overlap" in _compiled._COMPILED) != native
     assert modes != "top1" or "ntps_top1" in _compiled._COMPILED
     torch.testing.assert_close(results[0][0], results[1][0])
     torch.testing.assert_close(results[0][1], results[1][1])

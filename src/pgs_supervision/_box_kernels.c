@@ -46,13 +46,10 @@ static inline void box_axis(float h, float *c, float *s) {
     *s = odd ? cos_r : sin_r;
 }
 
-/* Signed separation of two boxes over the four box axes (NaN if any gap is NaN). */
-static inline float box_sep(float xa, float ya, float la, float wa, float ha, float xb,
-                            float yb, float lb, float wb, float hb) {
-    float ca, sa, cb, sb;
-    box_axis(ha, &ca, &sa);
-    box_axis(hb, &cb, &sb);
-    float dx = xb - xa, dy = yb - ya;
+/* Separation of box a (centre offset dx, dy to b; unit axis ca, sa) and box b, over the
+ * four box axes (NaN if any gap is NaN); as sat._box_sep_dirs. */
+static inline float box_sep_dirs(float dx, float dy, float la, float wa, float ca, float sa,
+                                 float lb, float wb, float cb, float sb) {
     float c = __builtin_fabsf(ca * cb + sa * sb);
     float s = __builtin_fabsf(ca * sb - sa * cb);
     la *= 0.5f;
@@ -67,6 +64,15 @@ static inline float box_sep(float xa, float ya, float la, float wa, float ha, fl
     float m = m12 > m34 ? m12 : m34;
     int nan = (g1 != g1) | (g2 != g2) | (g3 != g3) | (g4 != g4);
     return nan ? __builtin_nanf("") : m;
+}
+
+/* Signed separation of two (x, y, length, width, heading) boxes. */
+static inline float box_sep(float xa, float ya, float la, float wa, float ha, float xb,
+                            float yb, float lb, float wb, float hb) {
+    float ca, sa, cb, sb;
+    box_axis(ha, &ca, &sa);
+    box_axis(hb, &cb, &sb);
+    return box_sep_dirs(xb - xa, yb - ya, la, wa, ca, sa, lb, wb, cb, sb);
 }
 
 typedef float rows_t[5][TILE];
@@ -188,6 +194,100 @@ int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
             for (int64_t t = 0; t < count; t++) o[t] = sep[t] <= 0.0f;
         } else {
             memcpy((float *)out + i, sep, (size_t)count * sizeof(float));
+        }
+    }
+    return 0;
+}
+
+/* x is finite (no NaN, no infinity), without -ffinite-math-only folding it away. */
+static inline int is_finite(float x) { return (x - x) == 0.0f; }
+
+/* c ? a : b, through the bits. A ternary that may keep a stored value becomes a
+ * conditional store, which GCC vectorises only with masked stores (AVX-512), not AVX2. */
+static inline float pick(int c, float a, float b) {
+    uint32_t m = 0u - (uint32_t)(c != 0), ua, ub;
+    memcpy(&ua, &a, sizeof ua);
+    memcpy(&ub, &b, sizeof ub);
+    ua = (ua & m) | (ub & ~m);
+    memcpy(&a, &ua, sizeof a);
+    return a;
+}
+
+/* torch.nan_to_num: NaN -> 0, +-inf -> +-FLT_MAX. */
+static inline float nan_to_num(float x) {
+    float big = 3.40282346638528859812e+38f;
+    float y = x > big ? big : x;
+    y = y < -big ? -big : y;
+    return x != x ? 0.0f : y;
+}
+
+/*
+ * Step-wise overlap of the ego's and the agents' trajectory boxes, time-major, as
+ * sat._trajectory_overlap_eager (see there for the rules): ax, ay (T, B, M, A) agent
+ * centres; ex, ey (T, B) ego centres; a_start (3, B, M, A) and e_start (3, B) start x, y,
+ * heading; a_size (2, B, A) and e_size (2, B) length, width; out (T, B, M, A) uint8 0/1.
+ * All contiguous. Each step's heading is its offset from the previous position when at
+ * least min_step long (and finite), else the previous heading, from the start heading on.
+ * Agents run in tiles of TILE along A, their heading state in registers, the steps in
+ * order. Returns 0.
+ */
+int pgs_trajectory_overlap(const float *ax, const float *ay, const float *ex,
+                           const float *ey, const float *a_start, const float *e_start,
+                           const float *a_size, const float *e_size, uint8_t *out,
+                           int64_t steps, int64_t batch, int64_t modes, int64_t agents,
+                           float min_step, int32_t threads) {
+    int64_t rows = batch * modes; /* (b, m) */
+    int64_t per_row = (agents + TILE - 1) / TILE;
+    int64_t plane = rows * agents; /* one step of (B, M, A) */
+    float min2 = min_step * min_step;
+#pragma omp parallel for if (threads > 1) num_threads(threads) schedule(static)
+    for (int64_t q = 0; q < rows * per_row; q++) {
+        int64_t row = q / per_row, a0 = (q % per_row) * TILE, b = row / modes;
+        int count = (int)(agents - a0 < TILE ? agents - a0 : TILE);
+        float pc[TILE], ps[TILE], px[TILE], py[TILE], al[TILE], aw[TILE], gap[TILE];
+        const float *as = a_start + row * agents + a0;
+        for (int k = 0; k < count; k++) {
+            px[k] = as[k];
+            py[k] = as[plane + k];
+            box_axis(as[2 * plane + k], &pc[k], &ps[k]);
+            al[k] = a_size[b * agents + a0 + k];
+            aw[k] = a_size[(batch + b) * agents + a0 + k];
+        }
+        float epx = e_start[b], epy = e_start[batch + b], ec, es;
+        box_axis(e_start[2 * batch + b], &ec, &es);
+        float el = e_size[b], ew = e_size[batch + b];
+        for (int64_t t = 0; t < steps; t++) {
+            float exr = ex[t * batch + b], eyr = ey[t * batch + b];
+            int ego_ok = is_finite(exr) & is_finite(eyr);
+            float ex0 = nan_to_num(exr), ey0 = nan_to_num(eyr);
+            float eox = ex0 - epx, eoy = ey0 - epy, elen2 = eox * eox + eoy * eoy;
+            if (is_finite(elen2) && elen2 >= min2 && elen2 > 0.0f) {
+                float inv = 1.0f / __builtin_sqrtf(elen2);
+                ec = eox * inv;
+                es = eoy * inv;
+            }
+            epx = ex0;
+            epy = ey0;
+            const float *xt = ax + t * plane + row * agents + a0;
+            const float *yt = ay + t * plane + row * agents + a0;
+            uint8_t *o = out + t * plane + row * agents + a0;
+#pragma omp simd
+            for (int k = 0; k < count; k++) {
+                float x = xt[k], y = yt[k];
+                float ox = x - px[k], oy = y - py[k], len2 = ox * ox + oy * oy;
+                int valid = is_finite(len2) & (len2 >= min2) & (len2 > 0.0f);
+                float inv = 1.0f / __builtin_sqrtf(len2); /* used only where valid */
+                pc[k] = pick(valid, ox * inv, pc[k]);
+                ps[k] = pick(valid, oy * inv, ps[k]);
+                px[k] = x;
+                py[k] = y;
+                /* Non-finite steps never overlap: their (NaN) separation is not used. */
+                int ok = is_finite(x) & is_finite(y) & ego_ok;
+                float sep = box_sep_dirs(x - ex0, y - ey0, el, ew, ec, es, al[k], aw[k], pc[k],
+                                         ps[k]);
+                gap[k] = ok ? sep : 1.0f;
+            }
+            for (int k = 0; k < count; k++) o[k] = gap[k] <= 0.0f;
         }
     }
     return 0;

@@ -1,9 +1,15 @@
-"""The C box kernels of the CPU fast path: built once per machine, loaded with ctypes.
+"""The C box kernels of the CPU fast paths: built once per machine, loaded with ctypes.
 
-``_box_kernels.c`` (shipped with the package) computes float32 box separations and overlap
-masks for a grid of pairs, with the tile transposition and the arithmetic fused per tile
-of 64 pairs, which ``torch.compile`` does not do (its kernels transpose a whole chunk,
-then compute; see ``benchmarks/RESULTS.md``). It includes no Python or torch header, so a
+``_box_kernels.c`` (shipped with the package) has two float32 kernels:
+
+- ``box_pairs``: box separations or overlap masks for a grid of pairs, with the tile
+  transposition and the arithmetic fused per tile of 64 pairs, which ``torch.compile``
+  does not do (its kernels transpose a whole chunk, then compute; see
+  ``benchmarks/RESULTS.md``);
+- ``trajectory_overlap``: the NTPS step-wise mask of the ego's and the agents' trajectory
+  boxes, headings carried from step to step in registers (5x the compiled kernel).
+
+The source includes no Python or torch header, so a
 build is one call of the system C compiler (``$CC``, else ``cc``, ``gcc`` or ``clang``),
 0.15 s on the dev machine, the first time a process needs it; the shared library is cached in
 ``$PGS_CACHE_DIR`` (default ``~/.cache/pgs_supervision``, or ``$XDG_CACHE_HOME``) under a
@@ -128,6 +134,9 @@ def _load() -> ctypes.CDLL:
     arr = ctypes.POINTER(i64)
     lib.pgs_box_pairs.argtypes = [ptr, ptr, ptr, i32, arr, arr, arr, i32, i32]
     lib.pgs_box_pairs.restype = ctypes.c_int
+    f32 = ctypes.c_float
+    lib.pgs_trajectory_overlap.argtypes = [ptr] * 9 + [i64] * 4 + [f32, i32]
+    lib.pgs_trajectory_overlap.restype = ctypes.c_int
     lib.pgs_vector_transpose.argtypes = []
     lib.pgs_vector_transpose.restype = ctypes.c_int
     # A self-check on two pairs: overlapping (-1 deep) and 6 m apart (sep 2).
@@ -220,4 +229,54 @@ def box_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor 
     if n:
         threads = max(1, min(torch.get_num_threads(), n // _PAIRS_PER_THREAD))
         _call(lib, a, b, out, grid, mask=mask, threads=threads)
+    return out
+
+
+def trajectory_overlap(
+    ax: Tensor,
+    ay: Tensor,
+    ex: Tensor,
+    ey: Tensor,
+    a_start: Tensor,
+    e_start: Tensor,
+    a_size: Tensor,
+    e_size: Tensor,
+    *,
+    min_step: float,
+) -> Tensor | None:
+    """``sat._trajectory_overlap_eager`` (same arguments, float32 on CPU) in one C pass.
+
+    Returns ``None`` where the kernel does not apply (another dtype) or cannot be built.
+
+    Shape:
+        ax, ay: (T, B, M, A); ex, ey: (T, B); a_start: (3, B, M, A); e_start: (3, B);
+        a_size: (2, B, A); e_size: (2, B) -> (T, B, M, A) bool.
+    """
+    args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
+    if any(t.dtype != torch.float32 for t in args):
+        return None
+    steps, batch, modes, agents = ax.shape
+    want = [
+        (steps, batch, modes, agents),
+        (steps, batch, modes, agents),
+        (steps, batch),
+        (steps, batch),
+        (3, batch, modes, agents),
+        (3, batch),
+        (2, batch, agents),
+        (2, batch),
+    ]
+    if [tuple(t.shape) for t in args] != want:  # the kernel trusts these sizes
+        raise ValueError(f"trajectory_overlap: shapes {[tuple(t.shape) for t in args]}")
+    lib = library()
+    if lib is None:
+        return None
+    dense = [t.detach().contiguous() for t in args]
+    out = torch.empty(ax.shape, dtype=torch.bool)
+    n = out.numel()
+    if n:
+        threads = max(1, min(torch.get_num_threads(), n // _PAIRS_PER_THREAD))
+        lib.pgs_trajectory_overlap(
+            *(t.data_ptr() for t in dense), out.data_ptr(), *ax.shape, min_step, threads
+        )
     return out

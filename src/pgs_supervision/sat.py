@@ -50,9 +50,9 @@ paths give the same masks and separations to 1e-7 relative to the scene's extent
 If building or compiling fails, a warning is emitted once and the next path runs. Set the
 environment variable ``PGS_SAT_COMPILE=0`` (or ``pgs_supervision.sat._CONFIG.compile =
 False``) to disable every compiled kernel, ``PGS_SAT_NATIVE=0`` (``_CONFIG.native``) for
-the C kernels only. The compile switch also covers the fused kernels of NTPS (the
-step-wise trajectory overlap mask and the top-1 mode selection, from
-``_CONFIG.min_fused`` steps).
+the C kernels only. The switches also cover the fused kernels of NTPS: the step-wise
+trajectory overlap mask (float32: a C kernel; otherwise compiled from
+``_CONFIG.min_fused`` steps) and the top-1 mode selection (compiled).
 """
 
 from __future__ import annotations
@@ -927,14 +927,21 @@ _AUTO_DYNAMIC.add("trajectory_overlap")
 
 
 def _trajectory_overlap(*args: Tensor) -> Tensor:
-    """:func:`_trajectory_overlap_eager` (same arguments), compiled for large CPU inputs.
+    """:func:`_trajectory_overlap_eager` (same arguments), fused for CPU inputs.
 
     At VAD scale (57,600 box pairs) the eager version is ~40 small kernels, each bound by
-    reading and writing its operands; compiled, it is one fused loop (measured 2.3-2.5 ms
-    -> 0.6 ms, one thread). The compiled kernel is specialised to the first shape and made
-    dynamic on the first other shape (``torch.compile``'s automatic dynamic shapes).
+    reading and writing its operands. float32 runs in one C pass (``_native``: agents in
+    tiles of 64, their headings carried from step to step in registers); otherwise, for
+    large inputs, in one loop compiled by ``torch.compile`` (measured 2.3-2.5 ms -> 0.6
+    ms, one thread), specialised to the first shape and made dynamic on the first other
+    shape (automatic dynamic shapes).
     """
-    return _fused("trajectory_overlap", args[0].numel(), args[0].device, *args)[0]
+    ax = args[0]
+    if _CONFIG.compile and _CONFIG.native and _use_fast_path(ax.numel(), ax.device, kind="native"):
+        out = _native.trajectory_overlap(*args, min_step=_DEFAULT_MIN_STEP)
+        if out is not None:
+            return out
+    return _fused("trajectory_overlap", ax.numel(), ax.device, *args)[0]
 
 
 def trajectory_boxes(
