@@ -9,12 +9,12 @@
 - ``trajectory_overlap``: the NTPS step-wise mask of the ego's and the agents' trajectory
   boxes, headings carried from step to step in registers (5x the compiled kernel).
 
-The source includes no Python or torch header, so a
-build is one call of the system C compiler (``$CC``, else ``cc``, ``gcc`` or ``clang``),
-0.15 s on the dev machine, the first time a process needs it; the shared library is cached in
-``$PGS_CACHE_DIR`` (default ``~/.cache/pgs_supervision``, or ``$XDG_CACHE_HOME``) under a
-name that hashes the source, the flags, the compiler and the CPU, so a home directory
-shared by different machines never loads a library built for another CPU.
+The source includes no Python or torch header, so a build is one call of the system C
+compiler (``$CC``, else ``cc``, ``gcc`` or ``clang``), 0.15 s on the dev machine, the
+first time a process needs it. The shared library is cached in ``$PGS_CACHE_DIR``
+(default ``~/.cache/pgs_supervision``, or under ``$XDG_CACHE_HOME``) under a name that
+hashes the source, the flags, the compiler and the CPU, so a home directory shared by
+different machines never loads a library built for another CPU.
 
 If no compiler works, a warning is emitted once and the ``torch.compile`` kernels (then
 eager) run instead: the kernels are an accelerator, never a requirement.
