@@ -148,15 +148,20 @@ def test_non_finite_boxes_match_eager(native: None) -> None:
 def test_threads_give_the_same_answer(native: None) -> None:
     n = 3 * _native._PAIRS_PER_THREAD + 17
     a, b = _random_boxes((n,), 9), _random_boxes((n,), 10)
+    traj = _trajectory_case(0, 6, 4, 1, 5000)  # 120,000 steps
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
         one = box_separation(a, b)
+        one_traj = _native.trajectory_overlap(*traj, min_step=0.05)
         torch.set_num_threads(3)
         three = box_separation(a, b)
+        three_traj = _native.trajectory_overlap(*traj, min_step=0.05)
     finally:
         torch.set_num_threads(threads)
     assert torch.equal(one, three)
+    assert one_traj is not None and three_traj is not None
+    assert torch.equal(one_traj, three_traj)
 
 
 def test_other_dtypes_and_devices_do_not_apply() -> None:

@@ -50,6 +50,11 @@ _OPTIONAL = (("-march=native", "-fopenmp"), ("-march=native",), ("-fopenmp",), (
 _PAIRS_PER_THREAD = 1 << 15
 
 
+def _threads(n: int) -> int:
+    """OpenMP threads for ``n`` pairs: torch's intra-op count, one per ``_PAIRS_PER_THREAD``."""
+    return max(1, min(torch.get_num_threads(), n // _PAIRS_PER_THREAD))
+
+
 class _State:
     library: ctypes.CDLL | None = None
     failed: bool = False
@@ -227,8 +232,7 @@ def box_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor 
     out = torch.empty(batch, dtype=torch.bool if mask else torch.float32)
     n = out.numel()
     if n:
-        threads = max(1, min(torch.get_num_threads(), n // _PAIRS_PER_THREAD))
-        _call(lib, a, b, out, grid, mask=mask, threads=threads)
+        _call(lib, a, b, out, grid, mask=mask, threads=_threads(n))
     return out
 
 
@@ -275,8 +279,7 @@ def trajectory_overlap(
     out = torch.empty(ax.shape, dtype=torch.bool)
     n = out.numel()
     if n:
-        threads = max(1, min(torch.get_num_threads(), n // _PAIRS_PER_THREAD))
         lib.pgs_trajectory_overlap(
-            *(t.data_ptr() for t in dense), out.data_ptr(), *ax.shape, min_step, threads
+            *(t.data_ptr() for t in dense), out.data_ptr(), *ax.shape, min_step, _threads(n)
         )
     return out
