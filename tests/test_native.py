@@ -182,6 +182,17 @@ def test_builds_into_the_cache_once(monkeypatch: pytest.MonkeyPatch, tmp_path: P
     assert lib.pgs_vector_transpose() == again.pgs_vector_transpose()
 
 
+def test_an_unwritable_cache_builds_in_a_temporary_directory(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    blocker = tmp_path / "not-a-directory"
+    blocker.write_text("")
+    monkeypatch.setenv("PGS_CACHE_DIR", str(blocker / "cache"))  # cannot be created
+    lib = _native._load()
+    assert Path(lib._name).parent.name.startswith("pgs_supervision-")
+    assert lib.pgs_vector_transpose() in (0, 1)
+
+
 def test_a_failing_build_warns_once_and_falls_back(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:

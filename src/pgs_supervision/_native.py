@@ -14,7 +14,8 @@ compiler (``$CC``, else ``cc``, ``gcc`` or ``clang``), 0.15 s on the dev machine
 first time a process needs it. The shared library is cached in ``$PGS_CACHE_DIR``
 (default ``~/.cache/pgs_supervision``, or under ``$XDG_CACHE_HOME``) under a name that
 hashes the source, the flags, the compiler and the CPU, so a home directory shared by
-different machines never loads a library built for another CPU.
+different machines never loads a library built for another CPU. Where that directory is
+not writable, the build goes to a fresh temporary directory (once per process).
 
 If no compiler works, a warning is emitted once and the ``torch.compile`` kernels (then
 eager) run instead: the kernels are an accelerator, never a requirement.
@@ -97,7 +98,12 @@ def _build(compiler: str, source: bytes) -> ctypes.CDLL:
         [compiler, "--version"], capture_output=True, text=True, timeout=60, check=False
     ).stdout
     cache = _cache_dir()
-    cache.mkdir(parents=True, exist_ok=True)
+    try:
+        cache.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=cache):  # writable?
+            pass
+    except OSError:  # a read-only home (containers, clusters): this process only
+        cache = Path(tempfile.mkdtemp(prefix="pgs_supervision-"))
     errors = []
     for optional in _OPTIONAL:
         flags = (*_FLAGS, *optional)
