@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import warnings
 from pathlib import Path
 
@@ -189,8 +190,12 @@ def test_an_unwritable_cache_builds_in_a_temporary_directory(
     blocker.write_text("")
     monkeypatch.setenv("PGS_CACHE_DIR", str(blocker / "cache"))  # cannot be created
     lib = _native._load()
-    assert Path(lib._name).parent.name.startswith("pgs_supervision-")
-    assert lib.pgs_vector_transpose() in (0, 1)
+    built = Path(lib._name).parent
+    try:
+        assert built.name.startswith("pgs_supervision-") and built.parent != tmp_path
+        assert lib.pgs_vector_transpose() in (0, 1)
+    finally:
+        shutil.rmtree(built)  # the loaded library stays mapped
 
 
 def test_a_failing_build_warns_once_and_falls_back(
