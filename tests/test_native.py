@@ -170,6 +170,26 @@ def test_other_dtypes_and_devices_do_not_apply() -> None:
     batch = torch.Size([100])
     assert _native.box_pairs(a.double(), a.double(), batch, mask=True) is None
     assert _native.box_pairs(a, a.double(), batch, mask=True) is None
+    meta = a.to("meta")
+    assert _native.box_pairs(meta, meta, batch, mask=True) is None
+    args = [t.to("meta") for t in _trajectory_case(0, 3, 2, 1, 5)]
+    assert _native.trajectory_overlap(*args, min_step=0.05) is None
+
+
+def test_another_default_device_does_not_matter(native: None) -> None:
+    """Outputs and the self-check live on the inputs' device (CPU), not the default one."""
+    a, b = _random_boxes((300,), 18), _random_boxes((300,), 19)
+    traj = _trajectory_case(1, 4, 2, 1, 70)
+    ref = _reference(a, b)
+    ref_traj = sat._trajectory_overlap_eager(*traj)[0]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(_native._State, "library", None)  # rebuilds (cached) and self-checks
+        with torch.device("meta"):
+            sep = box_separation(a, b)
+            mask = _native.trajectory_overlap(*traj, min_step=sat._DEFAULT_MIN_STEP)
+    assert sep.device.type == "cpu" and mask is not None and mask.device.type == "cpu"
+    torch.testing.assert_close(sep, ref, atol=1e-5, rtol=0)
+    assert torch.equal(mask, ref_traj)
 
 
 def test_builds_into_the_cache_once(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -151,11 +151,12 @@ def _load() -> ctypes.CDLL:
     lib.pgs_vector_transpose.argtypes = []
     lib.pgs_vector_transpose.restype = ctypes.c_int
     # A self-check on two pairs: overlapping (-1 deep) and 6 m apart (sep 2).
-    boxes = torch.tensor([[0.0, 0, 4, 2, 0], [0, 0, 4, 2, 0]])
-    other = torch.tensor([[3.0, 0, 4, 2, 0], [0, 4, 2, 2, 1.5707964]])
-    out = torch.empty(2)
+    cpu = torch.device("cpu")  # whatever the default device is
+    boxes = torch.tensor([[0.0, 0, 4, 2, 0], [0, 0, 4, 2, 0]], device=cpu)
+    other = torch.tensor([[3.0, 0, 4, 2, 0], [0, 4, 2, 2, 1.5707964]], device=cpu)
+    out = torch.empty(2, device=cpu)
     _call(lib, boxes, other, out, ((2,), (5,), (5,)), mask=False, threads=1)
-    if not torch.allclose(out, torch.tensor([-1.0, 2.0]), atol=1e-6):
+    if not torch.allclose(out, torch.tensor([-1.0, 2.0], device=cpu), atol=1e-6):
         raise RuntimeError(f"the built kernel gives {out.tolist()}, expected [-1, 2]")
     return lib
 
@@ -218,13 +219,15 @@ def _grid(shape: tuple[int, ...], stride_a: tuple[int, ...], stride_b: tuple[int
 def box_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor | None:
     """Separations (float32) or overlap masks (bool) of float32 boxes on CPU.
 
-    Returns ``None`` where the kernels do not apply (another dtype, a non-contiguous field
-    dim, a layout of more than eight strided dims) or cannot be built.
+    Returns ``None`` where the kernels do not apply (another dtype or device, a
+    non-contiguous field dim, a layout of more than eight strided dims) or cannot be built.
 
     Shape:
         a: (..., 5), b: (..., 5) -> batch, their broadcast leading dims.
     """
     if a.dtype != torch.float32 or b.dtype != torch.float32:
+        return None
+    if a.device.type != "cpu" or b.device.type != "cpu":  # the kernels take raw pointers
         return None
     a, b = a.detach().expand(*batch, 5), b.detach().expand(*batch, 5)
     if a.stride(-1) != 1 or b.stride(-1) != 1:
@@ -235,7 +238,7 @@ def box_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor 
     lib = library()
     if lib is None:
         return None
-    out = torch.empty(batch, dtype=torch.bool if mask else torch.float32)
+    out = torch.empty(batch, dtype=torch.bool if mask else torch.float32, device=a.device)
     n = out.numel()
     if n:
         _call(lib, a, b, out, grid, mask=mask, threads=_threads(n))
@@ -256,14 +259,15 @@ def trajectory_overlap(
 ) -> Tensor | None:
     """``sat._trajectory_overlap_eager`` (same arguments, float32 on CPU) in one C pass.
 
-    Returns ``None`` where the kernel does not apply (another dtype) or cannot be built.
+    Returns ``None`` where the kernel does not apply (another dtype or device) or cannot be
+    built.
 
     Shape:
         ax, ay: (T, B, M, A); ex, ey: (T, B); a_start: (3, B, M, A); e_start: (3, B);
         a_size: (2, B, A); e_size: (2, B) -> (T, B, M, A) bool.
     """
     args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
-    if any(t.dtype != torch.float32 for t in args):
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in args):
         return None
     steps, batch, modes, agents = ax.shape
     want = [
@@ -282,7 +286,7 @@ def trajectory_overlap(
     if lib is None:
         return None
     dense = [t.detach().contiguous() for t in args]
-    out = torch.empty(ax.shape, dtype=torch.bool)
+    out = torch.empty(ax.shape, dtype=torch.bool, device=ax.device)
     n = out.numel()
     if n:
         lib.pgs_trajectory_overlap(
