@@ -131,7 +131,10 @@ def _build(compiler: str, source: bytes) -> ctypes.CDLL:
             finally:
                 src.unlink(missing_ok=True)
                 Path(tmp).unlink(missing_ok=True)
-        return ctypes.CDLL(str(path))
+        try:
+            return ctypes.CDLL(str(path))
+        except OSError as exc:  # built but not loadable (e.g. its OpenMP runtime)
+            errors.append(f"{' '.join(optional) or 'no optional flags'}: {exc}")
     raise RuntimeError(f"`{compiler}` failed: " + " | ".join(e.strip()[-300:] for e in errors))
 
 
@@ -150,7 +153,7 @@ def _load() -> ctypes.CDLL:
     lib.pgs_trajectory_overlap.restype = ctypes.c_int
     lib.pgs_vector_transpose.argtypes = []
     lib.pgs_vector_transpose.restype = ctypes.c_int
-    # A self-check on two pairs: overlapping (-1 deep) and 6 m apart (sep 2).
+    # A self-check on two pairs: overlapping 1 m deep (separation -1) and 2 m apart.
     cpu = torch.device("cpu")  # whatever the default device is
     boxes = torch.tensor([[0.0, 0, 4, 2, 0], [0, 0, 4, 2, 0]], device=cpu)
     other = torch.tensor([[3.0, 0, 4, 2, 0], [0, 4, 2, 2, 1.5707964]], device=cpu)
