@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
 import shutil
@@ -201,6 +202,24 @@ def test_builds_into_the_cache_once(monkeypatch: pytest.MonkeyPatch, tmp_path: P
     again = _native._load()
     assert sorted(tmp_path.iterdir()) == built and built[0].stat().st_mtime_ns == stamp
     assert lib.pgs_vector_transpose() == again.pgs_vector_transpose()
+
+
+def test_a_library_that_does_not_load_tries_the_next_flags(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setenv("PGS_CACHE_DIR", str(tmp_path))
+    real, calls = ctypes.CDLL, []
+
+    def flaky(path: str) -> ctypes.CDLL:
+        calls.append(path)
+        if len(calls) == 1:
+            raise OSError("libgomp.so.1: cannot open shared object file")
+        return real(path)
+
+    monkeypatch.setattr(_native.ctypes, "CDLL", flaky)
+    lib = _native._load()
+    assert len(calls) == 2 and calls[0] != calls[1] and lib._name == calls[1]
+    assert len(list(tmp_path.glob("*.so"))) == 2  # one library per flag set
 
 
 def test_an_unwritable_cache_builds_in_a_temporary_directory(
