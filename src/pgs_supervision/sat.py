@@ -28,13 +28,14 @@ them). ``*_overlap`` is ``separation <= 0``: touching counts as overlapping, as 
 
 Fast paths (CPU, outside ``torch.compile`` tracing and ``torch.func`` transforms):
 
-- float32 ``box_overlap`` and ``box_separation`` (its forward, with or without gradients)
-  run in C kernels (``_box_kernels.c``, built once per machine with the system C compiler
-  and loaded with ctypes, see ``pgs_supervision._native``): per tile of 64 pairs the
-  interleaved boxes are transposed in registers and the separations computed in one
-  vectorised loop, so memory streams while the arithmetic runs (~75 % of the machine's
-  streaming-read bound at 1e6 pairs on one core). Any broadcasting layout of up to eight
-  strided dims runs without copies; the result is written once.
+- float32 ``box_overlap`` and ``box_separation`` (its forward; with gradients, from
+  ``_CONFIG.min_pairs`` pairs) run in C kernels (``_box_kernels.c``, built once per
+  machine with the system C compiler and loaded with ctypes, see
+  ``pgs_supervision._native``): per tile of 64 pairs the interleaved boxes are transposed
+  in registers and the separations computed in one vectorised loop, so memory streams
+  while the arithmetic runs (65-88 % of the machine's streaming-read bound at 1e6-1e7
+  pairs on one core). Any broadcasting layout of up to eight strided dims runs without
+  copies; the result is written once.
 - otherwise (float64, more dims, no C compiler, and the backward), from
   ``_CONFIG.min_pairs`` pairs (``_CONFIG.min_poly_pairs`` for polygons) the tests run in
   chunks of ``_CONFIG.chunk`` pairs (``_CONFIG.poly_chunk``), one call per chunk to a
