@@ -94,11 +94,11 @@ def without_native(fn: Callable[[], object]) -> Callable[[], object]:
     """``fn`` with the C box kernels switched off (the compiled chunk kernels run)."""
 
     def run() -> object:
-        sat._CONFIG.native = False
+        saved, sat._CONFIG.native = sat._CONFIG.native, False
         try:
             return fn()
         finally:
-            sat._CONFIG.native = True
+            sat._CONFIG.native = saved
 
     return run
 

@@ -99,12 +99,15 @@ def _use_fast_path(num_pairs: int, device: torch.device, *, kind: str = "box") -
     Never on other devices, while ``torch.compile`` or ``torch.jit`` trace, or inside a
     ``torch.func`` transform.
 
-    ``kind``: ``"box"`` (``min_pairs``), ``"native"`` (``min_native_pairs``), ``"poly"``
-    (``min_poly_pairs``) or ``"fused"`` (``min_fused``).
+    ``kind``: ``"box"`` (``min_pairs``), ``"native"`` (``min_native_pairs``; the C kernels,
+    so also only with ``compile`` and ``native`` on), ``"poly"`` (``min_poly_pairs``) or
+    ``"fused"`` (``min_fused``).
     """
     if kind == "box":
         threshold = _CONFIG.min_pairs
     elif kind == "native":
+        if not (_CONFIG.compile and _CONFIG.native):
+            return False
         threshold = _CONFIG.min_native_pairs
     elif kind == "poly":
         threshold = _CONFIG.min_poly_pairs

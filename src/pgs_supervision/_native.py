@@ -105,11 +105,10 @@ def _build(compiler: str, source: bytes) -> ctypes.CDLL:
     except OSError:  # a read-only home (containers, clusters): this process only
         cache = Path(tempfile.mkdtemp(prefix="pgs_supervision-"))
     errors = []
+    machine = b"\0".join([source, version.encode(), _cpu_identity().encode()])
     for optional in _OPTIONAL:
         flags = (*_FLAGS, *optional)
-        key = b"\0".join(
-            [source, " ".join(flags).encode(), version.encode(), _cpu_identity().encode()]
-        )
+        key = b"\0".join([machine, " ".join(flags).encode()])
         path = cache / f"box_kernels-{hashlib.sha256(key).hexdigest()[:20]}.so"
         if not path.exists():
             fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
@@ -228,10 +227,8 @@ def box_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor 
     Shape:
         a: (..., 5), b: (..., 5) -> batch, their broadcast leading dims.
     """
-    if a.dtype != torch.float32 or b.dtype != torch.float32:
-        return None
-    if a.device.type != "cpu" or b.device.type != "cpu":  # the kernels take raw pointers
-        return None
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (a, b)):
+        return None  # (CPU only: the kernels take raw pointers)
     a, b = a.detach().expand(*batch, 5), b.detach().expand(*batch, 5)
     if a.stride(-1) != 1 or b.stride(-1) != 1:
         return None

@@ -591,11 +591,11 @@ class _BoxSeparationFn(torch.autograd.Function):
 def _fast_box_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor | None:
     """Separations or masks by the fastest path that applies; ``None``: use the reference.
 
-    The C kernels (float32, layouts of up to two strided dims, from ``min_native_pairs``),
-    else the compiled chunk kernels (from ``min_pairs``).
+    The C kernels (float32, layouts of up to eight strided dims, from
+    ``min_native_pairs``), else the compiled chunk kernels (from ``min_pairs``).
     """
     n = math.prod(batch)
-    if _CONFIG.compile and _CONFIG.native and _use_fast_path(n, a.device, kind="native"):
+    if _use_fast_path(n, a.device, kind="native"):
         out = _native.box_pairs(a, b, batch, mask=mask)
         if out is not None:
             return out
@@ -938,7 +938,7 @@ def _trajectory_overlap(*args: Tensor) -> Tensor:
     shape (automatic dynamic shapes).
     """
     ax = args[0]
-    if _CONFIG.compile and _CONFIG.native and _use_fast_path(ax.numel(), ax.device, kind="native"):
+    if _use_fast_path(ax.numel(), ax.device, kind="native"):
         out = _native.trajectory_overlap(*args, min_step=_DEFAULT_MIN_STEP)
         if out is not None:
             return out
