@@ -1,0 +1,490 @@
+/*
+ * CPU kernels of pgs_supervision (float32), built when the package is installed.
+ *
+ * Plain C: no Python or torch header, so one build serves every Python and torch version.
+ * pgs_supervision._cpu loads the library with ctypes and passes data pointers; the torch
+ * ops of pgs_supervision._ops call it. The maths is that of the eager reference
+ * (pgs_supervision._reference): keep the two equal (tests/test_kernels.py checks).
+ *
+ * CPU features: on x86-64 Linux (GCC >= 11) every kernel body is compiled three times
+ * (x86-64-v4 = AVX-512, v3 = AVX2 + FMA, baseline) and the loader picks the best for the
+ * running CPU (target_clones, resolved once when the library is loaded). Threads: a call
+ * that asks for more than one thread starts them (pthreads) and joins them before it
+ * returns; nothing outlives a call, so a forked process (a DataLoader worker) inherits no
+ * thread pool and no lock.
+ *
+ * Pair layout: boxes are (x, y, length, width, heading), 5 contiguous floats. A call covers
+ * a grid of `ndim` (<= MAX_DIMS) dims `shape`; the box of operand a at grid index
+ * (i_0, ..., i_{ndim-1}) starts at a + sum_d i_d * sa[d] (strides in floats; 0 for a
+ * broadcast dim), likewise b. Outputs: one value (or 5 gradient values) per grid index,
+ * row-major.
+ *
+ * Headings: cos and sin come from a Cody-Waite reduction by quarter turns and minimax
+ * polynomials (exact to 1.5 ulp for |h| <= PGS_POLY_MAX_HEADING); larger finite headings
+ * take libm's cosf/sinf, which reduce exactly, so every finite heading agrees with the
+ * reference. NaN and infinite headings give NaN, as the reference.
+ */
+#include <math.h>
+#include <pthread.h>
+#include <stdint.h>
+#include <string.h>
+
+/* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
+#define PGS_ABI_VERSION 2
+
+#define TILE 64
+#define MAX_DIMS 8
+#define MAX_THREADS 256
+
+#if defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && !defined(__clang__) &&  \
+    __GNUC__ >= 11
+#define CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
+#define PGS_CLONES 1
+#else
+#define CLONES
+#define PGS_CLONES 0
+#endif
+
+/* Cody-Waite split of pi / 2 (the first two parts have trailing zero bits, so k * part is
+ * exact for |k| < 2**12) and the Cephes sinf/cosf coefficients on [-pi/4, pi/4]. */
+#define PIO2_A 1.5703125f
+#define PIO2_B 4.837512969970703125e-4f
+#define PIO2_C 7.54978995489188216e-8f
+#define TWO_OVER_PI 0.636619772367581343f
+#define SIN_0 -1.6666654611e-1f
+#define SIN_1 8.3321608736e-3f
+#define SIN_2 -1.9515295891e-4f
+#define COS_0 4.166664568298827e-2f
+#define COS_1 -1.388731625493765e-3f
+#define COS_2 2.443315711809948e-5f
+/* Largest |heading| for the polynomial path: 4096 rad < 2**12 quarter turns. */
+#define PGS_POLY_MAX_HEADING 4096.0f
+
+int pgs_abi_version(void) { return PGS_ABI_VERSION; }
+
+/* 1 if the kernels were compiled per CPU feature level (target_clones). */
+int pgs_cpu_dispatch(void) { return PGS_CLONES; }
+
+/* --------------------------------------------------------------------------- maths */
+
+typedef float rows_t[5][TILE];
+
+/* (cos h, sin h) up to a common sign (every formula below is even in the sign of a
+ * box's axis: a box is unchanged by a half turn): k = rint(2 h / pi) quarter turns, odd
+ * k swaps. Valid for |h| <= PGS_POLY_MAX_HEADING; NaN for non-finite h. */
+static inline void axis_poly(float h, float *c, float *s) {
+    float k = __builtin_rintf(h * TWO_OVER_PI);
+    float r = h - k * PIO2_A - k * PIO2_B - k * PIO2_C;
+    float r2 = r * r;
+    float sin_r = r + r * r2 * (SIN_0 + r2 * (SIN_1 + r2 * SIN_2));
+    float cos_r = 1.0f - 0.5f * r2 + r2 * r2 * (COS_0 + r2 * (COS_1 + r2 * COS_2));
+    float half = 0.5f * k;
+    int odd = __builtin_rintf(half) != half; /* NaN counts as odd: NaN either way */
+    *c = odd ? -sin_r : cos_r;
+    *s = odd ? cos_r : sin_r;
+}
+
+/* The axis of any heading: the polynomial, or libm beyond its range. */
+static inline void axis_any(float h, float *c, float *s) {
+    if (__builtin_fabsf(h) > PGS_POLY_MAX_HEADING) {
+        *c = cosf(h);
+        *s = sinf(h);
+    } else {
+        axis_poly(h, c, s);
+    }
+}
+
+/* Axes of a tile's headings: one vectorised polynomial pass, then libm for the (rare)
+ * headings beyond the polynomial's range. */
+static inline void tile_axes(const float *h, float *c, float *s) {
+#pragma omp simd
+    for (int t = 0; t < TILE; t++) axis_poly(h[t], &c[t], &s[t]);
+    for (int t = 0; t < TILE; t++)
+        if (__builtin_expect(__builtin_fabsf(h[t]) > PGS_POLY_MAX_HEADING, 0)) {
+            c[t] = cosf(h[t]);
+            s[t] = sinf(h[t]);
+        }
+}
+
+/* Signed separation of box a (unit axis ca, sa) and box b (cb, sb), centre offset
+ * dx, dy = b - a, over the four box axes; NaN if any gap is NaN. */
+static inline float box_sep_dirs(float dx, float dy, float la, float wa, float ca, float sa,
+                                 float lb, float wb, float cb, float sb) {
+    float c = __builtin_fabsf(ca * cb + sa * sb);
+    float s = __builtin_fabsf(ca * sb - sa * cb);
+    la *= 0.5f;
+    wa *= 0.5f;
+    lb *= 0.5f;
+    wb *= 0.5f;
+    float g1 = __builtin_fabsf(dx * ca + dy * sa) - la - lb * c - wb * s;
+    float g2 = __builtin_fabsf(dy * ca - dx * sa) - wa - lb * s - wb * c;
+    float g3 = __builtin_fabsf(dx * cb + dy * sb) - lb - la * c - wa * s;
+    float g4 = __builtin_fabsf(dy * cb - dx * sb) - wb - la * s - wa * c;
+    float m12 = g1 > g2 ? g1 : g2, m34 = g3 > g4 ? g3 : g4;
+    float m = m12 > m34 ? m12 : m34;
+    int nan = (g1 != g1) | (g2 != g2) | (g3 != g3) | (g4 != g4);
+    return nan ? __builtin_nanf("") : m;
+}
+
+static inline float sign(float x) { return x > 0.0f ? 1.0f : (x < 0.0f ? -1.0f : 0.0f); }
+
+/* Gradient of g * box_sep_dirs with respect to both boxes' five fields. The gradient
+ * flows through the first axis attaining the maximum gap (g1 before g2, g3, g4), and
+ * d|x|/dx = sign(x) (0 at 0), as torch's autograd of the reference. */
+static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
+                                 float lb_, float wb_, float cb, float sb, float g, rows_t ga,
+                                 rows_t gb, int t) {
+    float cs = ca * cb + sa * sb, ss = ca * sb - sa * cb;
+    float c = __builtin_fabsf(cs), s = __builtin_fabsf(ss);
+    float la = 0.5f * la_, wa = 0.5f * wa_, lb = 0.5f * lb_, wb = 0.5f * wb_;
+    float p1 = dx * ca + dy * sa, p2 = dy * ca - dx * sa;
+    float p3 = dx * cb + dy * sb, p4 = dy * cb - dx * sb;
+    float g1 = __builtin_fabsf(p1) - la - lb * c - wb * s;
+    float g2 = __builtin_fabsf(p2) - wa - lb * s - wb * c;
+    float g3 = __builtin_fabsf(p3) - lb - la * c - wa * s;
+    float g4 = __builtin_fabsf(p4) - wb - la * s - wa * c;
+    int s1 = (g1 >= g2) & (g1 >= g3) & (g1 >= g4);
+    int s2 = !s1 & (g2 >= g3) & (g2 >= g4);
+    int s3 = !s1 & !s2 & (g3 >= g4);
+    int s4 = !(s1 | s2 | s3);
+    float w1 = s1 ? g : 0.0f, w2 = s2 ? g : 0.0f, w3 = s3 ? g : 0.0f, w4 = s4 ? g : 0.0f;
+    float q1 = w1 * sign(p1), q2 = w2 * sign(p2), q3 = w3 * sign(p3), q4 = w4 * sign(p4);
+    float gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb;
+    float gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb;
+    float g_c = -(w1 * lb + w2 * wb + w3 * la + w4 * wa);
+    float g_s = -(w1 * wb + w2 * lb + w3 * wa + w4 * la);
+    float g_phi = -g_c * sign(cs) * ss + g_s * sign(ss) * cs; /* d / d(hb - ha) */
+    ga[0][t] = -gdx;
+    ga[1][t] = -gdy;
+    ga[2][t] = -0.5f * (w1 + w3 * c + w4 * s);
+    ga[3][t] = -0.5f * (w2 + w3 * s + w4 * c);
+    ga[4][t] = q1 * p2 - q2 * p1 - g_phi;
+    gb[0][t] = gdx;
+    gb[1][t] = gdy;
+    gb[2][t] = -0.5f * (w1 * c + w2 * s + w3);
+    gb[3][t] = -0.5f * (w1 * s + w2 * c + w4);
+    gb[4][t] = q3 * p4 - q4 * p3 + g_phi;
+}
+
+/* --------------------------------------------------------------------------- threads */
+
+typedef void (*range_fn)(const void *ctx, int64_t lo, int64_t hi);
+
+typedef struct {
+    range_fn fn;
+    const void *ctx;
+    int64_t lo, hi;
+} job_t;
+
+static void *run_job(void *p) {
+    const job_t *j = (const job_t *)p;
+    j->fn(j->ctx, j->lo, j->hi);
+    return NULL;
+}
+
+/* fn(ctx, lo, hi) over [0, n) in `threads` contiguous parts; the calling thread runs the
+ * first. A thread that cannot be started runs its part in the caller. */
+static void parallel_for(range_fn fn, const void *ctx, int64_t n, int32_t threads) {
+    if (threads > MAX_THREADS) threads = MAX_THREADS;
+    if (threads > n) threads = (int32_t)n;
+    if (threads <= 1) {
+        if (n > 0) fn(ctx, 0, n);
+        return;
+    }
+    pthread_t tid[MAX_THREADS];
+    job_t jobs[MAX_THREADS];
+    int started[MAX_THREADS];
+    for (int32_t i = 1; i < threads; i++) {
+        jobs[i] = (job_t){fn, ctx, n * i / threads, n * (i + 1) / threads};
+        started[i] = pthread_create(&tid[i], NULL, run_job, &jobs[i]) == 0;
+        if (!started[i]) run_job(&jobs[i]);
+    }
+    fn(ctx, 0, n / threads);
+    for (int32_t i = 1; i < threads; i++)
+        if (started[i]) pthread_join(tid[i], NULL);
+}
+
+/* --------------------------------------------------------------------------- pair grids */
+
+/* Fields [0, nf) of the `count` grid elements from flat index i on, as rows; zeros after. */
+static inline void gather(const float *p, int64_t i, int64_t count, int32_t ndim,
+                          const int64_t *shape, const int64_t *stride, int nf, rows_t rows) {
+    int64_t index[MAX_DIMS];
+    int64_t offset = 0;
+    for (int32_t d = ndim - 1; d >= 0; d--) {
+        index[d] = i % shape[d];
+        i /= shape[d];
+        offset += index[d] * stride[d];
+    }
+    for (int64_t t = 0; t < count; t++) {
+        for (int f = 0; f < nf; f++) rows[f][t] = p[offset + f];
+        for (int32_t d = ndim - 1; d >= 0; d--) { /* next index, odometer order */
+            offset += stride[d];
+            if (++index[d] < shape[d]) break;
+            offset -= index[d] * stride[d];
+            index[d] = 0;
+        }
+    }
+    for (int f = 0; f < nf; f++)
+        for (int64_t t = count; t < TILE; t++) rows[f][t] = 0.0f;
+}
+
+#if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
+typedef float v16 __attribute__((vector_size(64)));
+
+static inline v16 load16(const float *p) {
+    v16 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+/* Lane j of field F is float 5 j + F of the 80: from v0|v1 (< 32), v2|v3 (< 64), v4. */
+#define LO(J, F) ((5 * (J) + (F)) & 31)
+#define SEL1(J, F) ((5 * (J) + (F)) < 32 ? (J) : 16 + (J))
+#define SEL2(J, F) ((5 * (J) + (F)) < 64 ? (J) : 16 + (5 * (J) + (F) - 64))
+#define LANES(M, F)                                                                      \
+    M(0, F), M(1, F), M(2, F), M(3, F), M(4, F), M(5, F), M(6, F), M(7, F), M(8, F),     \
+        M(9, F), M(10, F), M(11, F), M(12, F), M(13, F), M(14, F), M(15, F)
+#define FIELD(F)                                                                         \
+    do {                                                                                 \
+        v16 lo = __builtin_shufflevector(v0, v1, LANES(LO, F));                          \
+        v16 mid = __builtin_shufflevector(v2, v3, LANES(LO, F));                         \
+        v16 both = __builtin_shufflevector(lo, mid, LANES(SEL1, F));                     \
+        v16 row = __builtin_shufflevector(both, v4, LANES(SEL2, F));                     \
+        memcpy(&rows[F][t], &row, sizeof row);                                           \
+    } while (0)
+
+/* Rows of TILE consecutive interleaved boxes, 16 at a time in vector registers. */
+static inline void transpose(const float *p, rows_t rows) {
+    for (int t = 0; t < TILE; t += 16) {
+        const float *q = p + 5 * t;
+        v16 v0 = load16(q), v1 = load16(q + 16), v2 = load16(q + 32);
+        v16 v3 = load16(q + 48), v4 = load16(q + 64);
+        FIELD(0);
+        FIELD(1);
+        FIELD(2);
+        FIELD(3);
+        FIELD(4);
+    }
+}
+#else
+static inline void transpose(const float *p, rows_t rows) {
+    for (int t = 0; t < TILE; t++)
+        for (int f = 0; f < 5; f++) rows[f][t] = p[5 * t + f];
+}
+#endif
+
+typedef struct {
+    const float *a, *b, *grad;
+    void *out, *out_b;
+    int64_t n;
+    int32_t ndim, mask;
+    const int64_t *shape, *sa, *sb, *sg;
+} pairs_t;
+
+/* Rows of both operands of tile q (its first pair index i, `count` pairs). */
+static inline void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
+                             rows_t rb) {
+    if (p->ndim == 1 && p->sa[0] == 5 && count == TILE)
+        transpose(p->a + 5 * i, ra);
+    else
+        gather(p->a, i, count, p->ndim, p->shape, p->sa, 5, ra);
+    if (p->ndim == 1 && p->sb[0] == 5 && count == TILE)
+        transpose(p->b + 5 * i, rb);
+    else
+        gather(p->b, i, count, p->ndim, p->shape, p->sb, 5, rb);
+}
+
+CLONES static void box_pairs_range(const void *ctx, int64_t q0, int64_t q1) {
+    const pairs_t *p = (const pairs_t *)ctx;
+    for (int64_t q = q0; q < q1; q++) {
+        rows_t ra __attribute__((aligned(64)));
+        rows_t rb __attribute__((aligned(64)));
+        float ca[TILE], sa[TILE], cb[TILE], sb[TILE], sep[TILE];
+        int64_t i = q * TILE;
+        int64_t count = p->n - i < TILE ? p->n - i : TILE;
+        load_tile(p, i, count, ra, rb);
+        tile_axes(ra[4], ca, sa);
+        tile_axes(rb[4], cb, sb);
+#pragma omp simd
+        for (int t = 0; t < TILE; t++)
+            sep[t] = box_sep_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
+                                  ca[t], sa[t], rb[2][t], rb[3][t], cb[t], sb[t]);
+        if (p->mask) {
+            uint8_t *o = (uint8_t *)p->out + i;
+            for (int64_t t = 0; t < count; t++) o[t] = sep[t] <= 0.0f;
+        } else {
+            memcpy((float *)p->out + i, sep, (size_t)count * sizeof(float));
+        }
+    }
+}
+
+/*
+ * Separations (mask = 0: float out) or overlap masks (mask = 1: uint8 0/1 out) of a grid of
+ * box pairs (see the layout above). Returns 0, or -1 if ndim is out of range.
+ */
+int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
+                  const int64_t *shape, const int64_t *sa, const int64_t *sb, int32_t mask,
+                  int32_t threads) {
+    if (ndim < 1 || ndim > MAX_DIMS) return -1;
+    int64_t n = 1;
+    for (int32_t d = 0; d < ndim; d++) n *= shape[d];
+    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL};
+    parallel_for(box_pairs_range, &p, (n + TILE - 1) / TILE, threads);
+    return 0;
+}
+
+CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
+    const pairs_t *p = (const pairs_t *)ctx;
+    for (int64_t q = q0; q < q1; q++) {
+        rows_t ra __attribute__((aligned(64)));
+        rows_t rb __attribute__((aligned(64)));
+        rows_t rg __attribute__((aligned(64)));
+        float ca[TILE], sa[TILE], cb[TILE], sb[TILE];
+        rows_t ga __attribute__((aligned(64)));
+        rows_t gb __attribute__((aligned(64)));
+        int64_t i = q * TILE;
+        int64_t count = p->n - i < TILE ? p->n - i : TILE;
+        load_tile(p, i, count, ra, rb);
+        gather(p->grad, i, count, p->ndim, p->shape, p->sg, 1, rg);
+        tile_axes(ra[4], ca, sa);
+        tile_axes(rb[4], cb, sb);
+#pragma omp simd
+        for (int t = 0; t < TILE; t++)
+            box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t], ca[t],
+                          sa[t], rb[2][t], rb[3][t], cb[t], sb[t], rg[0][t], ga, gb, t);
+        float *oa = (float *)p->out + 5 * i, *ob = (float *)p->out_b + 5 * i;
+        for (int64_t t = 0; t < count; t++)
+            for (int f = 0; f < 5; f++) {
+                oa[5 * t + f] = ga[f][t];
+                ob[5 * t + f] = gb[f][t];
+            }
+    }
+}
+
+/*
+ * Gradients of sum(grad * separation) with respect to both operands of a grid of box
+ * pairs (layout as pgs_box_pairs; grad has its own strides sg, in floats): out_a and
+ * out_b get 5 contiguous floats per grid index, row-major. Returns 0, or -1 if ndim is
+ * out of range.
+ */
+int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a,
+                 float *out_b, int32_t ndim, const int64_t *shape, const int64_t *sa,
+                 const int64_t *sb, const int64_t *sg, int32_t threads) {
+    if (ndim < 1 || ndim > MAX_DIMS) return -1;
+    int64_t n = 1;
+    for (int32_t d = 0; d < ndim; d++) n *= shape[d];
+    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg};
+    parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
+    return 0;
+}
+
+/* --------------------------------------------------------------------------- NTPS mask */
+
+/* x is finite (no NaN, no infinity), without -ffinite-math-only folding it away. */
+static inline int is_finite(float x) { return (x - x) == 0.0f; }
+
+/* c ? a : b, through the bits. A ternary that may keep a stored value becomes a
+ * conditional store, which GCC vectorises only with masked stores (AVX-512), not AVX2. */
+static inline float pick(int c, float a, float b) {
+    uint32_t m = 0u - (uint32_t)(c != 0), ua, ub;
+    memcpy(&ua, &a, sizeof ua);
+    memcpy(&ub, &b, sizeof ub);
+    ua = (ua & m) | (ub & ~m);
+    memcpy(&a, &ua, sizeof a);
+    return a;
+}
+
+/* torch.nan_to_num: NaN -> 0, +-inf -> +-FLT_MAX. */
+static inline float nan_to_num(float x) {
+    float big = 3.40282346638528859812e+38f;
+    float y = x > big ? big : x;
+    y = y < -big ? -big : y;
+    return x != x ? 0.0f : y;
+}
+
+typedef struct {
+    const float *ax, *ay, *ex, *ey, *a_start, *e_start, *a_size, *e_size;
+    uint8_t *out;
+    int64_t steps, batch, modes, agents;
+    float min_step;
+} traj_t;
+
+CLONES static void trajectory_range(const void *ctx, int64_t q0, int64_t q1) {
+    const traj_t *p = (const traj_t *)ctx;
+    int64_t agents = p->agents, batch = p->batch;
+    int64_t per_row = (agents + TILE - 1) / TILE;
+    int64_t plane = batch * p->modes * agents; /* one step of (B, M, A) */
+    float min2 = p->min_step * p->min_step;
+    for (int64_t q = q0; q < q1; q++) {
+        int64_t row = q / per_row, a0 = (q % per_row) * TILE, b = row / p->modes;
+        int count = (int)(agents - a0 < TILE ? agents - a0 : TILE);
+        float pc[TILE], ps[TILE], px[TILE], py[TILE], al[TILE], aw[TILE], gap[TILE];
+        const float *as = p->a_start + row * agents + a0;
+        for (int k = 0; k < count; k++) {
+            px[k] = as[k];
+            py[k] = as[plane + k];
+            axis_any(as[2 * plane + k], &pc[k], &ps[k]);
+            al[k] = p->a_size[b * agents + a0 + k];
+            aw[k] = p->a_size[(batch + b) * agents + a0 + k];
+        }
+        float epx = p->e_start[b], epy = p->e_start[batch + b], ec, es;
+        axis_any(p->e_start[2 * batch + b], &ec, &es);
+        float el = p->e_size[b], ew = p->e_size[batch + b];
+        for (int64_t t = 0; t < p->steps; t++) {
+            float exr = p->ex[t * batch + b], eyr = p->ey[t * batch + b];
+            int ego_ok = is_finite(exr) & is_finite(eyr);
+            float ex0 = nan_to_num(exr), ey0 = nan_to_num(eyr);
+            float eox = ex0 - epx, eoy = ey0 - epy, elen2 = eox * eox + eoy * eoy;
+            if (is_finite(elen2) && elen2 >= min2 && elen2 > 0.0f) {
+                float inv = 1.0f / sqrtf(elen2);
+                ec = eox * inv;
+                es = eoy * inv;
+            }
+            epx = ex0;
+            epy = ey0;
+            const float *xt = p->ax + t * plane + row * agents + a0;
+            const float *yt = p->ay + t * plane + row * agents + a0;
+            uint8_t *o = p->out + t * plane + row * agents + a0;
+#pragma omp simd
+            for (int k = 0; k < count; k++) {
+                float x = xt[k], y = yt[k];
+                float ox = x - px[k], oy = y - py[k], len2 = ox * ox + oy * oy;
+                int valid = is_finite(len2) & (len2 >= min2) & (len2 > 0.0f);
+                float inv = 1.0f / sqrtf(len2); /* used only where valid */
+                pc[k] = pick(valid, ox * inv, pc[k]);
+                ps[k] = pick(valid, oy * inv, ps[k]);
+                px[k] = x;
+                py[k] = y;
+                /* Non-finite steps never overlap: their (NaN) separation is not used. */
+                int ok = is_finite(x) & is_finite(y) & ego_ok;
+                float sep = box_sep_dirs(x - ex0, y - ey0, el, ew, ec, es, al[k], aw[k], pc[k],
+                                         ps[k]);
+                gap[k] = ok ? sep : 1.0f;
+            }
+            for (int k = 0; k < count; k++) o[k] = gap[k] <= 0.0f;
+        }
+    }
+}
+
+/*
+ * Step-wise overlap of the ego's and the agents' trajectory boxes, time-major, as
+ * pgs_supervision._reference.trajectory_overlap (see there for the rules): ax, ay
+ * (T, B, M, A) agent centres; ex, ey (T, B) ego centres; a_start (3, B, M, A) and e_start
+ * (3, B) start x, y, heading; a_size (2, B, A) and e_size (2, B) length, width; out
+ * (T, B, M, A) uint8 0/1. All contiguous. Each step's heading is its offset from the
+ * previous position when at least min_step long (and finite), else the previous heading,
+ * from the start heading on. Agents run in tiles of TILE along A, their heading state in
+ * registers, the steps in order. Returns 0.
+ */
+int pgs_trajectory_overlap(const float *ax, const float *ay, const float *ex,
+                           const float *ey, const float *a_start, const float *e_start,
+                           const float *a_size, const float *e_size, uint8_t *out,
+                           int64_t steps, int64_t batch, int64_t modes, int64_t agents,
+                           float min_step, int32_t threads) {
+    traj_t p = {ax,  ay,    ex,    ey,    a_start, e_start, a_size, e_size,
+                out, steps, batch, modes, agents,  min_step};
+    int64_t tiles = batch * modes * ((agents + TILE - 1) / TILE);
+    parallel_for(trajectory_range, &p, tiles, threads);
+    return 0;
+}

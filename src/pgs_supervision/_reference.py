@@ -1,0 +1,289 @@
+"""The eager reference of every kernel: device-neutral PyTorch, chunked, the tests' oracle.
+
+Each function here is the definition that the fast kernels (``_cpu_kernels.c`` on CPU,
+``_triton.py`` on CUDA) implement; ``_ops`` runs it on devices and dtypes without a fast
+kernel, and when ``PGS_KERNELS=reference`` is set. Work is split into blocks of at most
+``_BLOCK`` outputs, so the temporaries of a call stay a small, fixed multiple of one block
+(a few MB) instead of ~20 float temporaries per pair of the whole input.
+
+The formulas (see :mod:`pgs_supervision.sat` for the conventions):
+
+- box separation: the largest of the four interval gaps over the two rectangles' axes,
+  from the centre offset, the unit heading vectors and the half extents (no corners);
+  NaN if any gap is NaN. Its gradient, here by autograd, flows through the *first* axis
+  attaining the maximum (the fast kernels use the same rule), and ``d|x|/dx = sign(x)``.
+- headings of trajectory steps: each step's offset from the previous point (the first
+  from the start position) when finite and at least ``min_step`` long, else the previous
+  heading, from the start heading on.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterator
+
+import torch
+from torch import Tensor
+
+#: Outputs per block of the chunked reference (2**16: ~6 MB of float32 temporaries).
+_BLOCK = 1 << 16
+
+
+def blocks(shape: tuple[int, ...], size: int = _BLOCK) -> Iterator[tuple[int | slice, ...]]:
+    """Index tuples covering ``shape`` in row-major order, each at most ``size`` elements.
+
+    Each index is a prefix of integers and one slice, so a block of an expanded
+    (broadcast) view is a view too: nothing is copied to form it.
+    """
+    if math.prod(shape) <= size or not shape:
+        yield (slice(None),) * len(shape)
+        return
+    j = len(shape)
+    while j > 0 and math.prod(shape[j - 1 :]) <= size:
+        j -= 1
+    # shape[j:] fits in a block, shape[j - 1:] does not (j >= 1).
+    rows = max(1, size // math.prod(shape[j:]))
+    for prefix in itertools.product(*(range(n) for n in shape[: j - 1])):
+        for r0 in range(0, shape[j - 1], rows):
+            yield (*prefix, slice(r0, min(r0 + rows, shape[j - 1])))
+
+
+# --------------------------------------------------------------------------- boxes
+
+
+def box_sep_dirs(
+    dx: Tensor,
+    dy: Tensor,
+    la: Tensor,
+    wa: Tensor,
+    ca: Tensor,
+    sa: Tensor,
+    lb: Tensor,
+    wb: Tensor,
+    cb: Tensor,
+    sb: Tensor,
+) -> Tensor:
+    """Signed separation of rectangles from the centre offset ``b - a`` and unit axes.
+
+    The half-extent of box b on a unit axis u is ``l_b/2 |u . dir_b| + w_b/2 |u . n_b|``;
+    the dot products between the two boxes' axes are ``+-cos`` and ``+-sin`` of the
+    relative heading, so no corner is formed. Broadcasting, elementwise.
+    """
+    c = (ca * cb + sa * sb).abs()  # |cos(hb - ha)|
+    s = (ca * sb - sa * cb).abs()  # |sin(hb - ha)|
+    la, wa, lb, wb = 0.5 * la, 0.5 * wa, 0.5 * lb, 0.5 * wb
+    g1 = (dx * ca + dy * sa).abs() - la - lb * c - wb * s
+    g2 = (dy * ca - dx * sa).abs() - wa - lb * s - wb * c
+    g3 = (dx * cb + dy * sb).abs() - lb - la * c - wa * s
+    g4 = (dy * cb - dx * sb).abs() - wb - la * s - wa * c
+    top = torch.maximum(torch.maximum(g1, g2), torch.maximum(g3, g4))  # NaN if any is NaN
+    # The same value, selected so that autograd takes the first maximal gap only
+    # (torch.maximum would split a tie's gradient in halves).
+    first = torch.where(g1 >= top, g1, torch.where(g2 >= top, g2, torch.where(g3 >= top, g3, g4)))
+    return torch.where(torch.isnan(top), top, first)
+
+
+def box_sep_fields(a: Tensor, b: Tensor) -> Tensor:
+    """Signed separation of ``(x, y, length, width, heading)`` boxes, broadcasting, unchunked."""
+    xa, ya, la, wa, ha = a.unbind(-1)
+    xb, yb, lb, wb, hb = b.unbind(-1)
+    return box_sep_dirs(
+        xb - xa, yb - ya, la, wa, torch.cos(ha), torch.sin(ha), lb, wb, torch.cos(hb), torch.sin(hb)
+    )
+
+
+def _expanded(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, tuple[int, ...]]:
+    batch = tuple(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]))
+    return a.expand(*batch, a.shape[-1]), b.expand(*batch, b.shape[-1]), batch
+
+
+def box_separation(a: Tensor, b: Tensor) -> Tensor:
+    """Separations of box pairs (no gradient), in blocks: (..., 5), (..., 5) -> broadcast(...)."""
+    a, b, batch = _expanded(a, b)
+    out = torch.empty(batch, dtype=a.dtype, device=a.device)
+    with torch.no_grad():
+        for index in blocks(batch):
+            out[index] = box_sep_fields(a[index], b[index])
+    return out
+
+
+def box_overlap(a: Tensor, b: Tensor) -> Tensor:
+    """``box_separation <= 0`` (touching overlaps; NaN does not), in blocks."""
+    a, b, batch = _expanded(a, b)
+    out = torch.empty(batch, dtype=torch.bool, device=a.device)
+    with torch.no_grad():
+        for index in blocks(batch):
+            out[index] = box_sep_fields(a[index], b[index]) <= 0
+    return out
+
+
+def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
+    """Gradients of ``sum(grad * box_separation(a, b))`` per pair, by autograd, in blocks.
+
+    Shape:
+        a: (..., 5), b: (..., 5), grad: broadcast(...) -> 2 x (*broadcast(...), 5); the
+        caller sums over the dims that ``a`` and ``b`` were broadcast along.
+    """
+    a, b, batch = _expanded(a.detach(), b.detach())
+    grad = grad.detach().expand(batch)
+    grad_a = torch.empty((*batch, 5), dtype=a.dtype, device=a.device)
+    grad_b = torch.empty_like(grad_a)
+    for index in blocks(batch):
+        with torch.enable_grad():
+            ca = a[index].clone().requires_grad_()
+            cb = b[index].clone().requires_grad_()
+            ga, gb = torch.autograd.grad(box_sep_fields(ca, cb), (ca, cb), grad[index])
+        grad_a[index] = ga
+        grad_b[index] = gb
+    return grad_a, grad_b
+
+
+# --------------------------------------------------------------------------- trajectories
+
+
+def shift_in(head: Tensor, x: Tensor, dim: int) -> Tensor:
+    """``x`` moved ``k = head.shape[dim]`` steps later along ``dim``, ``head`` filling the start.
+
+    ``[head_0, ..., head_{k-1}, x_0, ..., x_{T-k-1}]``: the same length as ``x`` when
+    ``T >= k`` (just ``head`` otherwise, which broadcasts against an empty ``x``).
+    """
+    keep = max(x.shape[dim] - head.shape[dim], 0)
+    return torch.cat([head, x.narrow(dim, 0, keep)], dim=dim)
+
+
+def step_offsets(
+    x: Tensor, y: Tensor, start_x: Tensor, start_y: Tensor, min_step: float, dim: int = -1
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Per-step offsets from coordinates (time on ``dim``) and the start: ``ox, oy, len2, valid``.
+
+    ``valid`` marks the offsets that define a heading (finite, at least ``min_step`` long):
+    the one heading rule of the library.
+    """
+    ox = x - shift_in(start_x.unsqueeze(dim), x, dim)
+    oy = y - shift_in(start_y.unsqueeze(dim), y, dim)
+    len2 = ox * ox + oy * oy
+    valid = torch.isfinite(len2) & (len2 >= min_step * min_step) & (len2 > 0)
+    return ox, oy, len2, valid
+
+
+def last_valid_step(valid: Tensor, dim: int = -1) -> Tensor:
+    """Index into ``[start, step 1, ..., step T]`` (along ``dim``) of the last valid step so far.
+
+    A forward fill: 0 (the start) until the first valid step. An inclusive prefix maximum
+    of ``t * valid_t`` by doubling (``ceil(log2 T)`` shift-and-max passes, no loop over
+    the steps).
+    """
+    steps = valid.shape[dim]
+    shape = [1] * valid.dim()
+    shape[dim] = steps
+    step_index = torch.arange(1, steps + 1, device=valid.device).view(shape)
+    last = torch.where(valid, step_index, 0)
+    shift = 1
+    while shift < steps:
+        pad = list(last.shape)
+        pad[dim] = shift
+        last = torch.maximum(last, shift_in(last.new_zeros(pad), last, dim))
+        shift *= 2
+    return last
+
+
+def trajectory_directions(
+    x: Tensor,
+    y: Tensor,
+    start_x: Tensor,
+    start_y: Tensor,
+    start_heading: Tensor,
+    min_step: float,
+    dim: int = -1,
+) -> tuple[Tensor, Tensor]:
+    """Unit heading vectors ``(cos, sin)`` of each step (the heading rule above), no atan2."""
+    ox, oy, len2, valid = step_offsets(x, y, start_x, start_y, min_step, dim)
+    inv = torch.rsqrt(torch.where(valid, len2, 1.0))
+    idx = last_valid_step(valid, dim)
+    c = torch.cat([torch.cos(start_heading).unsqueeze(dim), torch.where(valid, ox * inv, 1.0)], dim)
+    s = torch.cat([torch.sin(start_heading).unsqueeze(dim), torch.where(valid, oy * inv, 0.0)], dim)
+    return torch.gather(c, dim, idx), torch.gather(s, dim, idx)
+
+
+def _trajectory_overlap_block(
+    ax: Tensor,
+    ay: Tensor,
+    ex: Tensor,
+    ey: Tensor,
+    a_start: Tensor,
+    e_start: Tensor,
+    a_size: Tensor,
+    e_size: Tensor,
+    min_step: float,
+) -> Tensor:
+    agent_ok = torch.isfinite(ax) & torch.isfinite(ay)
+    ego_ok = torch.isfinite(ex) & torch.isfinite(ey)
+    ac, as_ = trajectory_directions(ax, ay, a_start[0], a_start[1], a_start[2], min_step, 0)
+    ex0, ey0 = torch.nan_to_num(ex), torch.nan_to_num(ey)
+    ec, es = trajectory_directions(ex0, ey0, e_start[0], e_start[1], e_start[2], min_step, 0)
+    dx = torch.where(agent_ok, ax, 0.0) - ex0[:, :, None, None]
+    dy = torch.where(agent_ok, ay, 0.0) - ey0[:, :, None, None]
+    sep = box_sep_dirs(
+        dx,
+        dy,
+        e_size[0, None, :, None, None],  # (1, B, 1, 1)
+        e_size[1, None, :, None, None],
+        ec[:, :, None, None],  # (T, B, 1, 1)
+        es[:, :, None, None],
+        a_size[0, None, :, None],  # (1, B, 1, A)
+        a_size[1, None, :, None],
+        ac,
+        as_,
+    )
+    return (sep <= 0) & agent_ok & ego_ok[:, :, None, None]
+
+
+def trajectory_overlap(
+    ax: Tensor,
+    ay: Tensor,
+    ex: Tensor,
+    ey: Tensor,
+    a_start: Tensor,
+    e_start: Tensor,
+    a_size: Tensor,
+    e_size: Tensor,
+    min_step: float,
+) -> Tensor:
+    """Step-wise overlap of the ego's and the agents' trajectory boxes, time-major.
+
+    Args:
+        ax: (T, B, M, A) agent centres, x (non-finite steps never overlap; the steps
+            after them keep the last good heading).
+        ay: (T, B, M, A) agent centres, y.
+        ex: (T, B) ego centres, x (non-finite steps never overlap).
+        ey: (T, B) ego centres, y.
+        a_start: (3, B, M, A) agent start ``x, y, heading``.
+        e_start: (3, B) ego start ``x, y, heading``.
+        a_size: (2, B, A) agent ``length, width`` (finite, non-negative).
+        e_size: (2, B) ego ``length, width``.
+        min_step: shortest offset (metres) that defines a heading.
+
+    Returns:
+        (T, B, M, A) bool: the step's boxes of :func:`~pgs_supervision.sat.trajectory_boxes`
+        intersect. Computed in blocks of samples.
+    """
+    steps, batch, modes, agents = ax.shape
+    out = torch.empty(ax.shape, dtype=torch.bool, device=ax.device)
+    per_sample = max(1, steps * modes * agents)
+    rows = max(1, _BLOCK // per_sample)
+    with torch.no_grad():
+        for b0 in range(0, batch, rows):
+            s = slice(b0, min(b0 + rows, batch))
+            out[:, s] = _trajectory_overlap_block(
+                ax[:, s],
+                ay[:, s],
+                ex[:, s],
+                ey[:, s],
+                a_start[:, s],
+                e_start[:, s],
+                a_size[:, s],
+                e_size[:, s],
+                min_step,
+            )
+    return out
