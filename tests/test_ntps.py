@@ -418,7 +418,6 @@ def test_compiled_overlap_equals_eager(
         out.backward()
         results.append((out.detach(), e.grad))
     assert ("trajectory_overlap" in _compiled._COMPILED) != native
-    assert modes != "top1" or "ntps_top1" in _compiled._COMPILED
     torch.testing.assert_close(results[0][0], results[1][0])
     torch.testing.assert_close(results[0][1], results[1][1])
     assert results[1][0] > 0  # the case has collisions

@@ -630,23 +630,21 @@ def test_compile_fullgraph_matches_eager() -> None:
         torch.testing.assert_close(a, b)
 
 
-@pytest.mark.slow
-def test_fused_filter_equals_eager_and_keeps_input_errors(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """Large CPU inputs run a compiled kernel: same lanes; bad input still raises clearly."""
+def test_targets_never_start_torch_compile(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Large CPU inputs run the eager code: no hidden ``torch.compile`` (issue 13)."""
     from pgs_supervision import _compiled
 
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("torch.compile was called")
+
+    monkeypatch.setattr(torch, "compile", refuse)
+    monkeypatch.setattr(_compiled._CONFIG, "min_fused", 1)
     g = torch.Generator().manual_seed(3)
     lines = torch.randn(4, 30, 10, 2, generator=g) * 8
     mask = torch.rand(4, 30, generator=g) > 0.2
-    eager = filter_relevant_lanes(lines, lane_mask=mask)
-    monkeypatch.setattr(_compiled._CONFIG, "min_fused", 1)
-    monkeypatch.setattr(_compiled._CONFIG, "compile_failed", False)
-    fused = filter_relevant_lanes(lines, lane_mask=mask)
-    assert "lane_filter" in _compiled._COMPILED
-    for got, want in zip(fused, eager, strict=True):
-        assert torch.equal(got, want)
+    lanes = filter_relevant_lanes(lines, lane_mask=mask)
+    gt = torch.cumsum(torch.rand(4, 6, 2, generator=g), 1)
+    label = label_target_lane(lanes, gt)
+    stps_targets(lanes, label, gt, 1.75)
     with pytest.raises(ValueError, match="lane_width"):
         filter_relevant_lanes(lines, lane_mask=mask, lane_width=-1.0)
-    assert not _compiled._CONFIG.compile_failed  # an input error is not a compiler failure

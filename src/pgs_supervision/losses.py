@@ -19,7 +19,6 @@ from typing import NamedTuple
 import torch
 from torch import Tensor, nn
 
-from ._compiled import _AUTO_DYNAMIC, _KERNELS, _fused
 from ._validation import (
     Dims,
     check_floating,
@@ -344,12 +343,6 @@ def _top1_time_major(agents: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
     return x, y
 
 
-# Compiled for large CPU inputs without gradient: fused, the argmax, the row gather and
-# the two transposing copies become one pass over the modes.
-_KERNELS["ntps_top1"] = _top1_time_major
-_AUTO_DYNAMIC.add("ntps_top1")
-
-
 def _ntps_terms(
     ego_traj: Tensor,
     agent_traj: Tensor,
@@ -428,10 +421,7 @@ def _ntps_terms(
     mode_weight: Tensor | None = None
     if agent_modes == "top1" and num_modes > 1:
         assert scores is not None
-        if torch.is_grad_enabled() and agents.requires_grad:
-            ax_raw, ay_raw = _top1_time_major(agents, scores)
-        else:  # one fused pass for large CPU inputs
-            ax_raw, ay_raw = _fused("ntps_top1", agents.numel() // 2, dev, agents, scores)
+        ax_raw, ay_raw = _top1_time_major(agents, scores)
     else:
         if agent_modes == "weighted" and num_modes > 1:
             assert scores is not None
@@ -713,8 +703,7 @@ def _pgs_targets(
     """The no-gradient part of :func:`pgs_loss`: target lane and (``snap``) STPS target.
 
     Returns ``(target_lane, stps_target, stps_snapped)``, the last two None without
-    ``snap``. Compiled for large CPU inputs: at B = 32 (3 lanes x 20 points, T = 6) the
-    ~60 eager kernels take 0.9-1.0 ms, the fused ones 0.2-0.26 ms (one thread).
+    ``snap``.
     """
     target_lane = label_target_lane(
         lanes, gt_traj, gt_mask=gt_mask, horizon=horizon, terminal=terminal
@@ -723,10 +712,6 @@ def _pgs_targets(
         return target_lane, None, None
     snapped = stps_targets(lanes, target_lane, gt_traj, radius, gt_mask=gt_mask, mode=mode)
     return target_lane, snapped.points, snapped.snapped
-
-
-_KERNELS["pgs_targets"] = _pgs_targets
-_AUTO_DYNAMIC.add("pgs_targets")
 
 
 def _check_weights(**weights: float) -> None:
@@ -861,8 +846,7 @@ def pgs_loss(
     stps_snapped: Tensor | None = None
     if lanes is not None:
         args = (lanes, gt_traj, gt_mask, stps_radius, label_horizon, label_terminal, snap)
-        work = lanes.points.numel() // 2 * steps  # (B, 3, P) points x T steps
-        target_lane, stps_target, stps_snapped = _fused("pgs_targets", work, dev, *args, stps_mode)
+        target_lane, stps_target, stps_snapped = _pgs_targets(*args, stps_mode)
     else:
         target_lane = torch.full((batch,), IGNORE_INDEX, dtype=torch.long, device=dev)
     ignored = (target_lane < 0) | (target_lane >= NUM_SLOTS)

@@ -32,7 +32,6 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from ._compiled import _AUTO_DYNAMIC, _KERNELS, _fused
 from ._validation import (
     Dims,
     check_floating,
@@ -244,11 +243,9 @@ def filter_relevant_lanes(
         >>> filter_relevant_lanes(road).index
         tensor([[0, 1, 2]])
     """
-    args = (centerlines, ego_xy, ego_heading, lane_mask, point_mask, lane_width, max_heading_diff)
-    if not isinstance(centerlines, Tensor):
-        return _filter_relevant_lanes(*args)  # raises the argument's error
-    # One fused kernel for large CPU inputs.
-    return _fused("lane_filter", centerlines.numel() // 2, centerlines.device, *args)
+    return _filter_relevant_lanes(
+        centerlines, ego_xy, ego_heading, lane_mask, point_mask, lane_width, max_heading_diff
+    )
 
 
 def _filter_relevant_lanes(
@@ -341,12 +338,6 @@ def _filter_relevant_lanes(
     slot_pmask = slot_pmask & slot_valid.unsqueeze(-1)
     slot_pts = torch.where(slot_pmask.unsqueeze(-1), slot_pts, torch.zeros_like(slot_pts))
     return RelevantLanes(index, slot_valid, slot_d, slot_pts, slot_pmask)
-
-
-# Compiled for large CPU inputs: at B = 32, L = 100, P = 20 the ~40 eager kernels take
-# 0.7-0.8 ms, the fused one 0.3-0.45 ms (one thread).
-_KERNELS["lane_filter"] = _filter_relevant_lanes
-_AUTO_DYNAMIC.add("lane_filter")
 
 
 def _heading_ok(
