@@ -24,6 +24,7 @@ class BuildKernels(build_ext):
     """``build_ext`` that retries without optional flags and never fails the install."""
 
     def build_extension(self, ext: Extension) -> None:
+        """Build ``ext``; warn instead of failing (unless ``PGS_REQUIRE_KERNELS=1``)."""
         if self.compiler.compiler_type == "msvc":
             self.warn("pgs_supervision: no CPU kernels on MSVC; the eager reference will run")
             return
@@ -33,8 +34,8 @@ class BuildKernels(build_ext):
             try:
                 super().build_extension(ext)
                 return
-            except Exception as err:  # noqa: BLE001 - any compiler failure
-                self.warn(f"pgs_supervision: building the CPU kernels with {extra} failed: {err}")
+            except Exception as err:  # any compiler failure: retry, then install without
+                self.warn(f"pgs_supervision: the CPU kernels failed to build with {extra}: {err}")
         if os.environ.get("PGS_REQUIRE_KERNELS") == "1":
             sys.exit("pgs_supervision: PGS_REQUIRE_KERNELS=1 and the CPU kernels did not build")
         self.warn("pgs_supervision: installing without CPU kernels; the eager reference will run")

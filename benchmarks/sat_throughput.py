@@ -35,7 +35,7 @@ from torch.utils import benchmark
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "src"))
 
-from pgs_supervision import _native, sat  # noqa: E402
+from pgs_supervision import _cpu, sat  # noqa: E402
 
 
 def make_pairs(n: int, dtype: torch.dtype, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,30 +90,35 @@ def algorithm1_loop(a: np.ndarray, b: np.ndarray) -> list[bool]:
     return out
 
 
-def without_native(fn: Callable[[], object]) -> Callable[[], object]:
-    """``fn`` with the C box kernels switched off (the compiled chunk kernels run)."""
+def on_reference(fn: Callable[[], object]) -> Callable[[], object]:
+    """``fn`` with ``PGS_KERNELS=reference``: the chunked eager reference instead of a kernel."""
 
     def run() -> object:
-        saved, sat._CONFIG.native = sat._CONFIG.native, False
+        saved = os.environ.get("PGS_KERNELS")
+        os.environ["PGS_KERNELS"] = "reference"
         try:
             return fn()
         finally:
-            sat._CONFIG.native = saved
+            if saved is None:
+                del os.environ["PGS_KERNELS"]
+            else:
+                os.environ["PGS_KERNELS"] = saved
 
     return run
 
 
 def measure(fn: Callable[[], object], min_run_time: float) -> dict[str, float]:
-    fn()  # warm-up (compiles)
+    fn()  # warm-up
     m = benchmark.Timer(stmt="fn()", globals={"fn": fn}).blocked_autorange(
         min_run_time=min_run_time
     )
     return {"median_s": m.median, "iqr_s": m.iqr}
 
 
-def bandwidth(threads: int) -> float:
+def bandwidth(threads: int, device: str = "cpu") -> float:
+    """Streaming-read bound (bytes/s): a 256 MiB (CPU) or 2 GiB (CUDA) float32 sum."""
     torch.set_num_threads(threads)
-    x = torch.ones(64 * 1024 * 1024)  # 256 MiB
+    x = torch.ones((512 if device == "cuda" else 64) * 1024 * 1024, device=device)
     m = benchmark.Timer(stmt="x.sum()", globals={"x": x}).blocked_autorange(min_run_time=0.5)
     return x.numel() * 4 / m.median
 
@@ -162,7 +167,7 @@ def peak_memory_child(n: int, method: str) -> None:
         "box_separation": sat.box_separation,
         "box_separation_fwd_bwd": _fwd_bwd,
     }[method]
-    fn(a[:100000].clone(), b[:100000].clone())  # compile outside the measured window
+    fn(a[:100000].clone(), b[:100000].clone())  # first-call allocations outside the window
     before = reset_peak_rss()
     t0 = time.perf_counter()
     fn(a, b)
@@ -242,16 +247,17 @@ def main() -> None:
         args.min_run_time = 0.02 if args.smoke else 0.2
         args.loop_n = 200 if args.smoke else 1000
         args.baseline_max = min(args.baseline_max, 1e5)
-    if args.smoke:
-        sat._CONFIG.compile = False
     import shapely  # imported here: only the benchmark needs it
 
-    native = None if args.smoke else _native.library()  # the C kernels, built here if needed
     all_threads = os.cpu_count() or 1
     thread_list = [all_threads if t == "all" else int(t) for t in args.threads.split(",")]
     devices = ["cpu"] + (["cuda"] if args.cuda and torch.cuda.is_available() else [])
     rows: list[dict[str, object]] = []
     bw: dict[int, float] = {}
+    bw_dev = math.nan  # the accelerator's bound (one device)
+    for device in devices[1:]:
+        bw_dev = bandwidth(1, device)
+        print(f"{device}: streaming read {bw_dev / 1e9:.1f} GB/s", flush=True)
     for threads in thread_list:
         bw[threads] = bandwidth(threads)
         print(f"threads={threads}: streaming read {bw[threads] / 1e9:.1f} GB/s", flush=True)
@@ -276,10 +282,9 @@ def main() -> None:
                         "box_separation fwd+bwd": (fwd_bwd, n),
                         "sat_overlap (corners)": (lambda pa=pa, pb=pb: sat.sat_overlap(pa, pb), n),
                     }
-                    if native is not None and device == "cpu" and dtype == torch.float32:
-                        # The torch.compile chunk kernels that the C kernels replace.
-                        methods["box_overlap (compiled chunks)"] = (
-                            without_native(lambda a=a, b=b: sat.box_overlap(a, b)),
+                    if n <= args.baseline_max:  # what runs where no kernel applies
+                        methods["box_overlap (reference)"] = (
+                            on_reference(lambda a=a, b=b: sat.box_overlap(a, b)),
                             n,
                         )
                     if n <= args.baseline_max:
@@ -323,7 +328,9 @@ def main() -> None:
                             "pairs_per_s": pairs_s,
                             "iqr_pairs_per_s": pairs_s * rel_iqr,
                             "overlap_rate": rate,
-                            "bandwidth_fraction": pairs_s * bytes_per_pair / bw[threads],
+                            "bandwidth_fraction": pairs_s
+                            * bytes_per_pair
+                            / (bw[threads] if device == "cpu" else bw_dev),
                         }
                         rows.append(row)
                         print(
@@ -350,14 +357,8 @@ def main() -> None:
         "cpu": cpu_name(),
         "cpu_count": all_threads,
         "git_commit": git_commit(),
-        "compile": sat._CONFIG.compile,
-        "native": None
-        if native is None
-        else {"library": native._name, "vector_transpose": native.pgs_vector_transpose()},
-        "min_pairs": sat._CONFIG.min_pairs,
-        "min_poly_pairs": sat._CONFIG.min_poly_pairs,
-        "chunk": sat._CONFIG.chunk,
-        "poly_chunk": sat._CONFIG.poly_chunk,
+        "cpu_kernels": _cpu.available(),
+        "cpu_dispatch": bool(lib.pgs_cpu_dispatch()) if (lib := _cpu.library()) else None,
         "bandwidth_bytes_per_s": {str(k): v for k, v in bw.items()},
         "command": " ".join([Path(sys.executable).name, *sys.argv]),
         "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None,

@@ -291,12 +291,8 @@ def test_compile_fullgraph_matches_eager() -> None:
 @given(st.integers(0, 2**31 - 1), st.sampled_from([torch.float32, torch.float64]))
 def test_direction_path_equals_box_overlap_oracle(seed: int, dtype: torch.dtype) -> None:
     """NTPS's atan2-free mask equals box_overlap on trajectory_boxes (the public path)."""
-    from pgs_supervision.sat import (
-        _box_sep_dirs,
-        _trajectory_directions,
-        box_separation,
-        trajectory_boxes,
-    )
+    from pgs_supervision._reference import box_sep_dirs, trajectory_directions
+    from pgs_supervision.sat import _DEFAULT_MIN_STEP, box_separation, trajectory_boxes
 
     g = torch.Generator().manual_seed(seed)
     steps = torch.rand(3, 1, 6, 2, generator=g, dtype=dtype) * 3
@@ -308,12 +304,14 @@ def test_direction_path_equals_box_overlap_oracle(seed: int, dtype: torch.dtype)
     e_xy, a_xy = torch.zeros(3, 1, 2, dtype=dtype), agents[:, :, 0] - 1.0
     e_h = torch.randn(3, 1, generator=g, dtype=dtype)
     a_h = torch.randn(3, 4, generator=g, dtype=dtype)
-    ec, es = _trajectory_directions(ego[..., 0], ego[..., 1], e_xy[..., 0], e_xy[..., 1], e_h)
-    ac, as_ = _trajectory_directions(
-        agents[..., 0], agents[..., 1], a_xy[..., 0], a_xy[..., 1], a_h
+    ec, es = trajectory_directions(
+        ego[..., 0], ego[..., 1], e_xy[..., 0], e_xy[..., 1], e_h, _DEFAULT_MIN_STEP
+    )
+    ac, as_ = trajectory_directions(
+        agents[..., 0], agents[..., 1], a_xy[..., 0], a_xy[..., 1], a_h, _DEFAULT_MIN_STEP
     )
     d = agents - ego
-    fast = _box_sep_dirs(
+    fast = box_sep_dirs(
         d[..., 0],
         d[..., 1],
         e_size[..., :1],
@@ -375,7 +373,7 @@ def test_nan_gap_in_agent_keeps_heading_after_the_gap() -> None:
 @given(st.integers(0, 9), st.integers(0, 2**31 - 1))
 def test_last_valid_step_matches_cummax_in_any_dim(steps: int, seed: int) -> None:
     """The doubling scan equals the sequential definition (cummax), time last or first."""
-    from pgs_supervision.sat import _last_valid_step
+    from pgs_supervision._reference import last_valid_step as _last_valid_step
 
     g = torch.Generator().manual_seed(seed)
     valid = torch.rand(3, 2, steps, generator=g) > 0.5
@@ -387,22 +385,9 @@ def test_last_valid_step_matches_cummax_in_any_dim(steps: int, seed: int) -> Non
     assert torch.equal(_last_valid_step(valid.movedim(-1, 0), dim=0), want.movedim(-1, 0))
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("native", [False, True], ids=["compiled", "native"])
 @pytest.mark.parametrize("modes", ["top1", "all", "weighted"])
-def test_compiled_overlap_equals_eager(
-    monkeypatch: pytest.MonkeyPatch, modes: str, native: bool
-) -> None:
-    """The fused mask kernels (CPU) give the eager masks, losses and gradients.
-
-    ``native``: the C kernel computes the mask, else the ``torch.compile`` one.
-    """
-    from pgs_supervision import _compiled, sat
-
-    monkeypatch.setattr(sat._CONFIG, "native", native)
-    if native:
-        monkeypatch.setattr(_compiled, "_COMPILED", {})  # must stay without the mask kernel
-
+def test_mask_kernel_equals_the_reference(monkeypatch: pytest.MonkeyPatch, modes: str) -> None:
+    """The NTPS mask op's kernel gives the reference's losses and gradients."""
     g = torch.Generator().manual_seed(1)
     ego = torch.cumsum(torch.rand(3, 6, 2, generator=g) * 2, 1)
     agents = ego[:, None, None] + torch.randn(3, 40, 4, 6, 2, generator=g) * 3
@@ -411,13 +396,12 @@ def test_compiled_overlap_equals_eager(
     scores = torch.randn(3, 40, 4, generator=g)
     mask = torch.rand(3, 40, generator=g) > 0.2
     results = []
-    for min_fused in (1, 1 << 62):
-        monkeypatch.setattr(sat._CONFIG, "min_fused", min_fused)
+    for kernels in ("auto", "reference"):
+        monkeypatch.setenv("PGS_KERNELS", kernels)
         e = ego.clone().requires_grad_()
         out = ntps_loss(e, agents, size, agent_modes=modes, agent_scores=scores, agent_mask=mask)
         out.backward()
         results.append((out.detach(), e.grad))
-    assert ("trajectory_overlap" in _compiled._COMPILED) != native
     torch.testing.assert_close(results[0][0], results[1][0])
     torch.testing.assert_close(results[0][1], results[1][1])
     assert results[1][0] > 0  # the case has collisions

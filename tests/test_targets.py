@@ -632,13 +632,11 @@ def test_compile_fullgraph_matches_eager() -> None:
 
 def test_targets_never_start_torch_compile(monkeypatch: pytest.MonkeyPatch) -> None:
     """Large CPU inputs run the eager code: no hidden ``torch.compile`` (issue 13)."""
-    from pgs_supervision import _compiled
 
     def refuse(*args: object, **kwargs: object) -> None:
         raise AssertionError("torch.compile was called")
 
     monkeypatch.setattr(torch, "compile", refuse)
-    monkeypatch.setattr(_compiled._CONFIG, "min_fused", 1)
     g = torch.Generator().manual_seed(3)
     lines = torch.randn(4, 30, 10, 2, generator=g) * 8
     mask = torch.rand(4, 30, generator=g) > 0.2

@@ -176,8 +176,8 @@ def box_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
     return out
 
 
-def box_grad(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor] | None:
-    """Per-pair gradients of ``sum(grad * separation)``: 2 x (*broadcast(...), 5), or ``None``."""
+def box_grad(a: Tensor, b: Tensor, grad: Tensor) -> Tensor | None:
+    """Per-pair gradients of ``sum(grad * separation)``: (2, *broadcast(...), 5), or ``None``."""
     ops = _operands(a, b)
     if ops is None or grad.dtype != torch.float32 or grad.device.type != "cpu":
         return None
@@ -189,8 +189,8 @@ def box_grad(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor] | None
     lib = library()
     if lib is None:
         return None
-    grad_a = torch.empty((*batch, 5), dtype=torch.float32)
-    grad_b = torch.empty((*batch, 5), dtype=torch.float32)
+    out = torch.empty((2, *batch, 5), dtype=torch.float32)
+    grad_a, grad_b = out[0], out[1]
     n = g.numel()
     if n:
         shape, sa, sb, sg = _arrays(grid)
@@ -200,7 +200,7 @@ def box_grad(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor] | None
         )  # fmt: skip
         if rc != 0:
             raise RuntimeError(f"pgs_box_grad failed on the grid {grid}")
-    return grad_a, grad_b
+    return out
 
 
 def trajectory_overlap(*args: Tensor, min_step: float) -> Tensor | None:

@@ -34,6 +34,35 @@ from . import _cpu, _reference
 
 _MODES = ("auto", "reference")
 
+# Registered with the low-level torch.library API: ``torch.library.custom_op`` wraps every
+# kernel in a ``torch._dynamo.disable`` that imports dynamo on the first call (~1-3 s).
+_LIB = torch.library.Library("pgs_supervision", "DEF")
+_LIB.define("box_separation(Tensor a, Tensor b) -> Tensor")
+_LIB.define("box_overlap(Tensor a, Tensor b) -> Tensor")
+_LIB.define("box_separation_backward(Tensor a, Tensor b, Tensor grad) -> Tensor")
+_LIB.define(
+    "trajectory_overlap(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor a_start, "
+    "Tensor e_start, Tensor a_size, Tensor e_size, float min_step) -> Tensor"
+)
+_OPS = torch.ops.pgs_supervision
+box_separation = _OPS.box_separation.default
+box_overlap = _OPS.box_overlap.default
+box_separation_backward = _OPS.box_separation_backward.default
+trajectory_overlap = _OPS.trajectory_overlap.default
+_ANY = "CompositeExplicitAutograd"  # every device without its own kernel: the reference
+
+
+def _kernel(name: str, key: str) -> Any:
+    def register(fn: Any) -> Any:
+        _LIB.impl(name, fn, key)
+        return fn
+
+    return register
+
+
+def _fake(name: str) -> Any:
+    return torch.library.register_fake(f"pgs_supervision::{name}", lib=_LIB)
+
 
 def _use_kernels() -> bool:
     mode = os.environ.get("PGS_KERNELS", "auto")
@@ -65,6 +94,19 @@ def _triton() -> ModuleType | None:
     return _Triton.module
 
 
+def under_autodiff_transform() -> bool:
+    """Whether a ``torch.func`` autodiff transform (grad, vjp, jvp, jacrev, ...) is active.
+
+    Custom-op autograd formulas do not run under them, so ``sat.box_separation``
+    differentiates the reference there instead (``vmap`` alone keeps the op).
+    """
+    if torch.compiler.is_compiling():
+        return False  # dynamo traces the op itself
+    stack = torch._C._functorch.get_interpreter_stack()
+    vmap = torch._C._functorch.TransformType.Vmap
+    return bool(stack) and any(i.key() != vmap for i in stack)
+
+
 def _batch(a: Tensor, b: Tensor) -> tuple[int, ...]:
     return tuple(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]))
 
@@ -72,38 +114,38 @@ def _batch(a: Tensor, b: Tensor) -> tuple[int, ...]:
 # --------------------------------------------------------------------------- box pairs
 
 
-@torch.library.custom_op("pgs_supervision::box_separation", mutates_args=())
-def box_separation(a: Tensor, b: Tensor) -> Tensor:
+@_kernel("box_separation", _ANY)
+def _(a: Tensor, b: Tensor) -> Tensor:
     """Signed separations of box pairs: (..., 5), (..., 5) -> broadcast(...); same dtype."""
     return _reference.box_separation(a, b)
 
 
-@torch.library.custom_op("pgs_supervision::box_overlap", mutates_args=())
-def box_overlap(a: Tensor, b: Tensor) -> Tensor:
+@_kernel("box_overlap", _ANY)
+def _(a: Tensor, b: Tensor) -> Tensor:
     """Overlap masks of box pairs: (..., 5), (..., 5) -> broadcast(...) bool."""
     return _reference.box_overlap(a, b)
 
 
-@torch.library.custom_op("pgs_supervision::box_separation_backward", mutates_args=())
-def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-pair input gradients of ``sum(grad * box_separation(a, b))``: 2 x (*batch, 5)."""
+@_kernel("box_separation_backward", _ANY)
+def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+    """Per-pair input gradients of ``sum(grad * box_separation(a, b))``: (2, *batch, 5)."""
     return _reference.box_separation_backward(a, b, grad)
 
 
-@box_separation.register_kernel("cpu")
+@_kernel("box_separation", "CPU")
 def _(a: Tensor, b: Tensor) -> Tensor:
     out = _cpu.box_pairs(a, b, mask=False) if _use_kernels() else None
     return _reference.box_separation(a, b) if out is None else out
 
 
-@box_overlap.register_kernel("cpu")
+@_kernel("box_overlap", "CPU")
 def _(a: Tensor, b: Tensor) -> Tensor:
     out = _cpu.box_pairs(a, b, mask=True) if _use_kernels() else None
     return _reference.box_overlap(a, b) if out is None else out
 
 
-@box_separation_backward.register_kernel("cpu")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
+@_kernel("box_separation_backward", "CPU")
+def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
     out = _cpu.box_grad(a, b, grad) if _use_kernels() else None
     return _reference.box_separation_backward(a, b, grad) if out is None else out
 
@@ -119,20 +161,20 @@ def _cuda_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
     return out
 
 
-@box_separation.register_kernel("cuda")
+@_kernel("box_separation", "CUDA")
 def _(a: Tensor, b: Tensor) -> Tensor:
     out = _cuda_pairs(a, b, mask=False)
     return _reference.box_separation(a, b) if out is None else out
 
 
-@box_overlap.register_kernel("cuda")
+@_kernel("box_overlap", "CUDA")
 def _(a: Tensor, b: Tensor) -> Tensor:
     out = _cuda_pairs(a, b, mask=True)
     return _reference.box_overlap(a, b) if out is None else out
 
 
-@box_separation_backward.register_kernel("cuda")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
+@_kernel("box_separation_backward", "CUDA")
+def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
     triton = _triton() if a.dtype in (torch.float32, torch.float64) and _use_kernels() else None
     if triton is None:
         return _reference.box_separation_backward(a, b, grad)
@@ -140,23 +182,22 @@ def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     ga, gb = triton.box_separation_backward(
         a.expand(*batch, 5), b.expand(*batch, 5), grad.expand(batch)
     )
-    return ga, gb
+    return torch.stack([ga, gb])
 
 
-@box_separation.register_fake
+@_fake("box_separation")
 def _(a: Tensor, b: Tensor) -> Tensor:
     return a.new_empty(_batch(a, b))
 
 
-@box_overlap.register_fake
+@_fake("box_overlap")
 def _(a: Tensor, b: Tensor) -> Tensor:
     return a.new_empty(_batch(a, b), dtype=torch.bool)
 
 
-@box_separation_backward.register_fake
-def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
-    batch = _batch(a, b)
-    return a.new_empty((*batch, 5)), a.new_empty((*batch, 5))
+@_fake("box_separation_backward")
+def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+    return a.new_empty((2, *_batch(a, b), 5))
 
 
 def _setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:
@@ -165,12 +206,16 @@ def _setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> N
 
 def _backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
     a, b = ctx.saved_tensors
-    ga, gb = box_separation_backward(a, b, grad)
+    ga, gb = box_separation_backward(a, b, grad).unbind(0)
     need_a, need_b = ctx.needs_input_grad
-    return (ga.sum_to_size(a.shape) if need_a else None, gb.sum_to_size(b.shape) if need_b else None)
+    grad_a = ga.sum_to_size(a.shape) if need_a else None
+    grad_b = gb.sum_to_size(b.shape) if need_b else None
+    return grad_a, grad_b
 
 
-box_separation.register_autograd(_backward, setup_context=_setup_context)
+torch.library.register_autograd(
+    "pgs_supervision::box_separation", _backward, setup_context=_setup_context, lib=_LIB
+)
 
 
 # --------------------------------------------------------------------------- vmap
@@ -197,20 +242,20 @@ def _pair_vmap(op: Any) -> Any:
         if len(args) == 3:  # the backward's grad: logical shape broadcast(a, b)
             moved.append(_front(args[2], in_dims[2], lead, 0))
         out = op(*moved)
-        return out, (0, 0) if isinstance(out, tuple) else 0
+        return out, 1 if len(args) == 3 else 0  # the backward's output: (2, V, ...)
 
     return rule
 
 
 for _op in (box_separation, box_overlap, box_separation_backward):
-    torch.library.register_vmap(_op, _pair_vmap(_op))
+    torch.library.register_vmap(_op.name(), _pair_vmap(_op), lib=_LIB)
 
 
 # --------------------------------------------------------------------------- NTPS mask
 
 
-@torch.library.custom_op("pgs_supervision::trajectory_overlap", mutates_args=())
-def trajectory_overlap(
+@_kernel("trajectory_overlap", _ANY)
+def _(
     ax: Tensor,
     ay: Tensor,
     ex: Tensor,
@@ -222,12 +267,10 @@ def trajectory_overlap(
     min_step: float,
 ) -> Tensor:
     """NTPS step-wise box overlap mask, time-major (see ``_reference.trajectory_overlap``)."""
-    return _reference.trajectory_overlap(
-        ax, ay, ex, ey, a_start, e_start, a_size, e_size, min_step
-    )
+    return _reference.trajectory_overlap(ax, ay, ex, ey, a_start, e_start, a_size, e_size, min_step)
 
 
-@trajectory_overlap.register_kernel("cpu")
+@_kernel("trajectory_overlap", "CPU")
 def _(
     ax: Tensor,
     ay: Tensor,
@@ -244,7 +287,7 @@ def _(
     return _reference.trajectory_overlap(*args, min_step) if out is None else out
 
 
-@trajectory_overlap.register_kernel("cuda")
+@_kernel("trajectory_overlap", "CUDA")
 def _(
     ax: Tensor,
     ay: Tensor,
@@ -264,7 +307,7 @@ def _(
     return out
 
 
-@trajectory_overlap.register_fake
+@_fake("trajectory_overlap")
 def _(
     ax: Tensor,
     ay: Tensor,
@@ -279,9 +322,7 @@ def _(
     return ax.new_empty(ax.shape, dtype=torch.bool)
 
 
-def _trajectory_vmap(
-    info: Any, in_dims: tuple[int | None, ...], *args: Any
-) -> tuple[Tensor, int]:
+def _trajectory_vmap(info: Any, in_dims: tuple[int | None, ...], *args: Any) -> tuple[Tensor, int]:
     """Every operand has the batch at dim 1: fold the vmapped dim into it."""
     size = info.batch_size
     folded = []
@@ -293,4 +334,4 @@ def _trajectory_vmap(
     return out.view(out.shape[0], size, -1, *out.shape[2:]), 1
 
 
-torch.library.register_vmap(trajectory_overlap, _trajectory_vmap)
+torch.library.register_vmap("pgs_supervision::trajectory_overlap", _trajectory_vmap, lib=_LIB)

@@ -210,7 +210,9 @@ def box_separation(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     Shape:
         boxes_a: (..., 5), boxes_b: (..., 5) -> broadcast(...).
     """
-    a, b, _ = _prepare_boxes(boxes_a, boxes_b)
+    a, b, batch = _prepare_boxes(boxes_a, boxes_b)
+    if _ops.under_autodiff_transform():  # torch.func.grad & co.: differentiate the reference
+        return _reference.box_sep_fields(a, b).expand(batch)
     out: Tensor = _ops.box_separation(a, b)
     return out
 
@@ -384,7 +386,6 @@ def _trajectory_overlap(
         ax, ay, ex, ey, a_start, e_start, a_size, e_size, _DEFAULT_MIN_STEP
     )
     return out
-
 
 
 def trajectory_boxes(

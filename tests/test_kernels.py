@@ -1,0 +1,593 @@
+"""The kernel layer: registered ops, their CPU kernels against the eager reference.
+
+``PGS_KERNELS=reference`` (set per test with ``monkeypatch``) makes every op run the
+reference, so each comparison below runs the same public call both ways.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+import pgs_supervision as pgs
+from pgs_supervision import _cpu, _ops, _reference, sat
+
+ROOT = Path(__file__).resolve().parents[1]
+OPS = torch.ops.pgs_supervision
+
+
+def boxes(shape: tuple[int, ...], seed: int, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Random boxes in a 12 m square, 3-5 m long, 1.5-2.5 m wide: ~30 % of pairs overlap."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.rand(*shape, 5, generator=g, dtype=torch.float64)
+    x[..., :2] *= 12
+    x[..., 2] = 3 + 2 * x[..., 2]
+    x[..., 3] = 1.5 + x[..., 3]
+    x[..., 4] = (x[..., 4] - 0.5) * 2 * math.pi
+    return x.to(dtype)
+
+
+def reference(fn: Any, *args: Any, monkeypatch: pytest.MonkeyPatch) -> Any:
+    with monkeypatch.context() as mp:
+        mp.setenv("PGS_KERNELS", "reference")
+        return fn(*args)
+
+
+def assert_same_pairs(fast: torch.Tensor, ref: torch.Tensor, atol: float = 2e-5) -> None:
+    """Separations equal to ``atol`` (NaN where the reference is NaN)."""
+    assert fast.shape == ref.shape and fast.dtype == ref.dtype
+    torch.testing.assert_close(fast, ref, atol=atol, rtol=1e-6, equal_nan=True)
+
+
+def test_the_cpu_kernels_are_installed() -> None:
+    """The package's install built the C kernels (CI sets PGS_REQUIRE_KERNELS=1)."""
+    if os.environ.get("PGS_REQUIRE_KERNELS") != "1" and not _cpu.available():
+        pytest.skip(f"installed without C kernels: {_cpu._State.reason}")
+    assert _cpu.available(), _cpu._State.reason
+    lib = _cpu.library()
+    assert lib is not None and lib.pgs_abi_version() == _cpu._ABI_VERSION
+    path = _cpu._find()
+    assert path is not None and path.parent == Path(_cpu.__file__).resolve().parent
+
+
+needs_kernels = pytest.mark.skipif(not _cpu.available(), reason="no C kernels installed")
+
+
+# --------------------------------------------------------------------------- boxes
+
+
+@st.composite
+def box_pairs(draw: st.DrawFn) -> tuple[torch.Tensor, torch.Tensor]:
+    """Broadcast, strided and special-valued float32 box pairs."""
+    seed = draw(st.integers(0, 2**31 - 1))
+    batch = draw(st.lists(st.integers(1, 7), min_size=1, max_size=4))
+    bcast = draw(st.lists(st.sampled_from(["both", "a", "b"]), min_size=len(batch), max_size=4))
+    a_shape = tuple(1 if bcast[i] == "a" else n for i, n in enumerate(batch))
+    b_shape = tuple(1 if bcast[i] == "b" else n for i, n in enumerate(batch))
+    a, b = boxes(a_shape, seed), boxes(b_shape, seed + 1)
+    scale = draw(st.sampled_from([1.0, 1e3, 1e8, 1e30]))  # huge headings
+    if scale != 1.0:
+        a[..., 4] *= scale
+    special = draw(st.sampled_from(["none", "nan", "inf", "zero-size", "touching"]))
+    flat = a.view(-1, 5)
+    if special == "nan":
+        flat[0, draw(st.integers(0, 4))] = math.nan
+    elif special == "inf":
+        flat[0, draw(st.integers(0, 4))] = draw(st.sampled_from([math.inf, -math.inf]))
+    elif special == "zero-size":
+        flat[:, 2:4] = 0.0
+    elif special == "touching":  # a copy of b's first box moved by its exact length
+        b0 = b.reshape(-1, 5)[0].clone()
+        b0[0] += b0[2]
+        b0[4] = 0.0
+        flat[0] = b0
+    if draw(st.booleans()):  # a strided (non-contiguous) view of the same values
+        a = a.transpose(0, -1).contiguous().transpose(0, -1)
+    if draw(st.booleans()):
+        b = torch.cat([b, b], dim=-1)[..., :5]  # field stride 1, row stride 10
+    return a, b
+
+
+@needs_kernels
+@given(box_pairs())
+def test_box_kernels_equal_the_reference(pair: tuple[torch.Tensor, torch.Tensor]) -> None:
+    a, b = pair
+    with pytest.MonkeyPatch.context() as mp:
+        fast_sep, fast_mask = sat.box_separation(a, b), sat.box_overlap(a, b)
+        ref_sep = reference(sat.box_separation, a, b, monkeypatch=mp)
+        ref_mask = reference(sat.box_overlap, a, b, monkeypatch=mp)
+    # Separations agree to float32 rounding of the scene's extent (~20 m).
+    assert_same_pairs(fast_sep, ref_sep)
+    clear = ref_sep.isnan() | (ref_sep.abs() > 1e-4)
+    assert torch.equal(fast_mask[clear], ref_mask[clear])
+    assert torch.equal(fast_mask, fast_sep <= 0)
+
+
+def test_box_kernels_hand_computed_cases() -> None:
+    """Hand-computed separations of 4 x 2 boxes.
+
+    5 m apart along x: gap 1; 4 m apart: touching (0, overlaps); a 2 x 2 box turned by 45
+    degrees 4 m to the side: gap 4 - 1 - sqrt(2) (its half diagonal).
+    """
+    a = torch.tensor([[0.0, 0, 4, 2, 0], [0, 0, 4, 2, 0], [0, 0, 4, 2, 0]])
+    b = torch.tensor([[5.0, 0, 4, 2, 0], [4, 0, 4, 2, 0], [0, 4, 2, 2, math.pi / 4]])
+    sep = sat.box_separation(a, b)
+    expected = torch.tensor([1.0, 0.0, 3.0 - math.sqrt(2.0)])
+    torch.testing.assert_close(sep, expected, atol=1e-6, rtol=0)
+    assert sat.box_overlap(a, b).tolist() == [False, True, False]
+    # A half turn changes no box (headings rounded to float32: 1e-5 rad at 101 pi).
+    turned = a.clone()
+    turned[:, 4] = torch.tensor([math.pi, -3 * math.pi, 101 * math.pi])
+    torch.testing.assert_close(sat.box_separation(turned, b), expected, atol=1e-4, rtol=0)
+
+
+@needs_kernels
+def test_kernels_propagate_nan_as_the_reference(monkeypatch: pytest.MonkeyPatch) -> None:
+    a = boxes((10,), 0)
+    b = boxes((10,), 1)
+    for field in range(5):
+        for value in (math.nan, math.inf, -math.inf):
+            x = a.clone()
+            x[3, field] = value
+            fast = sat.box_separation(x, b)
+            ref = reference(sat.box_separation, x, b, monkeypatch=monkeypatch)
+            assert torch.equal(fast.isnan(), ref.isnan()), (field, value)
+            assert torch.equal(sat.box_overlap(x, b), ref <= 0)
+
+
+@needs_kernels
+@pytest.mark.parametrize("scale", [1.0, 1e3, 1e5, 1e8, 1e30, 3e38])
+def test_every_finite_heading_agrees(scale: float, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Beyond the polynomial's range the kernels reduce exactly (libm), so no error grows."""
+    a, b = boxes((4096,), 2), boxes((4096,), 3)
+    a[:, 4] = torch.linspace(-1, 1, 4096) * scale
+    b[:, 4] = torch.linspace(1, -1, 4096) * scale
+    fast = sat.box_separation(a, b)
+    ref = reference(sat.box_separation, a, b, monkeypatch=monkeypatch)
+    assert_same_pairs(fast, ref)
+    ag, bg = a.clone().requires_grad_(), b.clone().requires_grad_()
+    sat.box_separation(ag, bg).sum().backward()
+    assert torch.isfinite(ag.grad).all() and torch.isfinite(bg.grad).all()
+
+
+@needs_kernels
+@given(box_pairs())
+def test_box_gradient_kernel_equals_autograd_of_the_reference(
+    pair: tuple[torch.Tensor, torch.Tensor],
+) -> None:
+    a, b = pair
+    if not (torch.isfinite(a).all() and torch.isfinite(b).all()):
+        return  # gradients at NaN/inf are not compared
+    weight = torch.linspace(0.5, 1.5, math.prod(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1])))
+    grads = []
+    with pytest.MonkeyPatch.context() as mp:
+        for mode in ("auto", "reference"):
+            mp.setenv("PGS_KERNELS", mode)
+            ag, bg = a.clone().requires_grad_(), b.clone().requires_grad_()
+            sep = sat.box_separation(ag, bg)
+            (sep * weight.view(sep.shape)).sum().backward()
+            grads.append((ag.grad, bg.grad))
+    (fa, fb), (ra, rb) = grads
+    assert fa is not None and ra is not None and fb is not None and rb is not None
+    torch.testing.assert_close(fa, ra, atol=2e-4, rtol=1e-4)
+    torch.testing.assert_close(fb, rb, atol=2e-4, rtol=1e-4)
+
+
+def test_box_gradient_hand_computed() -> None:
+    """Box b 5 m ahead of box a: the gap xb - xa - la/2 - lb/2 has a known gradient."""
+    a = torch.tensor([[0.0, 0, 4, 2, 0]], requires_grad=True)
+    b = torch.tensor([[5.0, 0.5, 4, 2, 0]], requires_grad=True)
+    sat.box_separation(a, b).sum().backward()
+    assert a.grad is not None and b.grad is not None
+    # turning a moves its projection of the offset (0.5 m across it): d g1 / d ha = 0.5
+    torch.testing.assert_close(a.grad, torch.tensor([[-1.0, 0, -0.5, 0, 0.5]]), atol=1e-6, rtol=0)
+    torch.testing.assert_close(b.grad, torch.tensor([[1.0, 0, -0.5, 0, 0]]), atol=1e-6, rtol=0)
+
+
+def test_box_separation_gradcheck_float64() -> None:
+    """The registered autograd formula against finite differences (reference kernels)."""
+    a = boxes((6,), 4, torch.float64).requires_grad_()
+    b = boxes((2, 1), 5, torch.float64).requires_grad_()
+    assert torch.autograd.gradcheck(sat.box_separation, (a, b), eps=1e-6, atol=1e-6)
+
+
+@needs_kernels
+def test_gradient_of_broadcast_operands_is_summed(monkeypatch: pytest.MonkeyPatch) -> None:
+    """(N, 1, T, 5) x (1, A, T, 5): each operand's gradient is summed over what it broadcast."""
+    a, b = boxes((8, 1, 6), 6), boxes((1, 30, 6), 7)
+    grads = []
+    for mode in ("auto", "reference"):
+        monkeypatch.setenv("PGS_KERNELS", mode)
+        ag, bg = a.clone().requires_grad_(), b.clone().requires_grad_()
+        sat.box_separation(ag, bg).sum().backward()
+        grads.append((ag.grad, bg.grad))
+    assert grads[0][0] is not None and grads[0][0].shape == a.shape
+    torch.testing.assert_close(grads[0][0], grads[1][0], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(grads[0][1], grads[1][1], atol=1e-4, rtol=1e-4)
+
+
+def test_gradient_follows_the_first_maximal_axis_on_every_path(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """At a tie (g1 == g3 for two aligned boxes) the whole gradient goes to the first axis."""
+    for mode in ("auto", "reference"):
+        monkeypatch.setenv("PGS_KERNELS", mode)
+        a = torch.tensor([[0.0, 0, 4, 2, 0]], requires_grad=True)
+        b = torch.tensor([[5.0, 0, 4, 2, 0]], requires_grad=True)
+        sat.box_separation(a, b).sum().backward()
+        assert a.grad is not None
+        assert a.grad[0, 0].item() == pytest.approx(-1.0), mode
+
+
+@given(st.lists(st.integers(0, 9), min_size=1, max_size=4), st.integers(1, 50))
+def test_reference_blocks_partition_the_outputs(shape: list[int], size: int) -> None:
+    seen = torch.zeros(shape, dtype=torch.int64)
+    for index in _reference.blocks(tuple(shape), size):
+        block = seen[index]
+        assert block.numel() <= max(size, 1)
+        block += 1
+    assert torch.equal(seen, torch.ones_like(seen))
+
+
+def test_grid_merges_dims_that_step_together() -> None:
+    assert _cpu._grid((4, 6), (30, 5), (30, 5)) == ((24,), (5,), (5,))
+    assert _cpu._grid((4, 1, 6), (0, 7, 5), (30, 0, 5)) == ((4, 6), (0, 5), (30, 5))
+    assert _cpu._grid((1, 1), (5, 5), (5, 5)) == ((1,), (0,), (0,))
+    assert _cpu._grid((3, 2), (10, 5), (0, 0), (2, 1)) == ((6,), (5,), (0,), (1,))
+
+
+@needs_kernels
+def test_more_than_eight_strided_dims_fall_back_to_the_reference(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    shape = (2,) * 9
+    a = boxes(shape, 8).permute(*reversed(range(9)), 9)  # no two dims merge
+    b = boxes(shape, 9)
+    assert _cpu.box_pairs(a, b, mask=False) is None
+    assert_same_pairs(
+        sat.box_separation(a, b), reference(sat.box_separation, a, b, monkeypatch=monkeypatch)
+    )
+
+
+def test_empty_and_zero_dim_batches() -> None:
+    for shape_a, shape_b in (((0,), (0,)), ((3, 0), (1, 1)), ((), ()), ((2, 1), (0,))):
+        a, b = torch.zeros(*shape_a, 5), torch.zeros(*shape_b, 5)
+        batch = torch.broadcast_shapes(shape_a, shape_b)
+        assert sat.box_separation(a, b).shape == batch
+        assert sat.box_overlap(a, b).shape == batch
+        ag = a.clone().requires_grad_()
+        sat.box_separation(ag, b).sum().backward()
+        assert ag.grad is not None and ag.grad.shape == a.shape
+
+
+def test_reference_switch_is_validated(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PGS_KERNELS", "fast please")
+    with pytest.raises(ValueError, match="PGS_KERNELS must be one of"):
+        sat.box_overlap(boxes((2,), 0), boxes((2,), 1))
+
+
+def test_a_missing_extension_warns_once_and_runs_the_reference(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    garbage = tmp_path / "_cpu_kernels.so"
+    garbage.write_bytes(b"not a shared library")
+    monkeypatch.setattr(_cpu, "_find", lambda: garbage)
+    monkeypatch.setattr(_cpu._State, "loaded", False)
+    monkeypatch.setattr(_cpu._State, "library", None)
+    monkeypatch.setattr(_cpu._State, "warned", False)
+    a, b = boxes((100,), 0), boxes((100,), 1)
+    with pytest.warns(RuntimeWarning, match="CPU kernels are not available"):
+        first = sat.box_overlap(a, b)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        second = sat.box_separation(a, b)  # no second warning
+    assert torch.equal(first, _reference.box_overlap(a, b))
+    assert_same_pairs(second, _reference.box_separation(a, b), atol=0)
+
+
+# --------------------------------------------------------------------------- NTPS mask
+
+
+def trajectory_args(
+    seed: int, t: int = 6, b: int = 3, m: int = 2, a: int = 70, special: str = "none"
+) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    steps = torch.arange(1, t + 1, dtype=torch.float32)
+    vel = torch.randn(b, m, a, 2, generator=g) * 2
+    start = torch.rand(b, m, a, 2, generator=g) * 30 - 10
+    pos = start[None] + steps[:, None, None, None, None] * vel[None]  # (T, B, M, A, 2)
+    ax, ay = pos[..., 0].contiguous(), pos[..., 1].contiguous()
+    ex = (steps[:, None] * 3 + torch.randn(t, b, generator=g) * 0.5).contiguous()
+    ey = (torch.randn(t, b, generator=g) * 0.5).contiguous()
+    a_start = torch.cat([start.permute(3, 0, 1, 2), torch.randn(1, b, m, a, generator=g)])
+    e_start = torch.zeros(3, b)
+    a_size = torch.stack([torch.full((b, a), 4.5), torch.full((b, a), 1.9)])
+    e_size = torch.tensor([[4.8], [2.0]]).expand(2, b).contiguous()
+    if special == "stationary":  # steps below min_step keep the start heading
+        ax[:, :, :, : a // 2] = a_start[0, :, :, : a // 2] + 0.01 * steps[:, None, None, None]
+        ay[:, :, :, : a // 2] = a_start[1, :, :, : a // 2]
+    elif special == "nan":
+        ax[t // 2, 0, 0, :5] = math.nan
+        ay[t - 1, b - 1, m - 1, a // 2 :] = math.inf
+        ex[t // 3, b - 1] = math.nan
+    elif special == "huge-heading":
+        a_start[2] *= 1e9
+        e_start[2] = torch.tensor([1e12, -3e38, 4096.5])
+    return ax, ay, ex, ey, a_start.contiguous(), e_start, a_size.contiguous(), e_size
+
+
+@needs_kernels
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(1, 7),
+    st.integers(1, 3),
+    st.integers(1, 130),
+    st.sampled_from(["none", "stationary", "nan", "huge-heading"]),
+)
+def test_trajectory_overlap_kernel_equals_the_reference(
+    seed: int, t: int, m: int, a: int, special: str
+) -> None:
+    args = trajectory_args(seed, t=t, b=3, m=m, a=a, special=special)
+    fast = sat._trajectory_overlap(*args)
+    ref = _reference.trajectory_overlap(*args, sat._DEFAULT_MIN_STEP)
+    assert fast.shape == ref.shape and fast.dtype == torch.bool
+    # Near-touching pairs may differ by float32 rounding; there are none at these seeds'
+    # scales except by chance, so require near-equality, not equality.
+    assert (fast != ref).float().mean() < 1e-3
+
+
+def test_trajectory_overlap_op_on_the_reference_matches_the_eager_formula() -> None:
+    """The op (any path) is exactly the reference on a scene with every special case."""
+    for special in ("none", "stationary", "nan", "huge-heading"):
+        args = trajectory_args(3, special=special)
+        out = OPS.trajectory_overlap(*args, 0.05)
+        ref = _reference._trajectory_overlap_block(*args, 0.05)
+        assert (out != ref).float().mean() < 1e-3, special
+
+
+# --------------------------------------------------------------------------- torch integration
+
+
+def test_ops_are_registered_with_fake_kernels() -> None:
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    with FakeTensorMode():
+        a, b = torch.empty(7, 1, 6, 5), torch.empty(1, 30, 6, 5)
+        assert OPS.box_overlap(a, b).shape == (7, 30, 6)
+        assert OPS.box_overlap(a, b).dtype == torch.bool
+        assert sat.box_separation(a, b).shape == (7, 30, 6)
+        assert OPS.box_separation_backward(a, b, torch.empty(7, 30, 6)).shape == (2, 7, 30, 6, 5)
+        args = trajectory_args(0)
+        fake_args = [torch.empty(x.shape) for x in args]
+        assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
+    for op in ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap"):
+        torch.library.opcheck(
+            getattr(OPS, op),
+            _opcheck_args(op),
+            test_utils=("test_schema", "test_faketensor", "test_aot_dispatch_static"),
+        )
+
+
+def _opcheck_args(op: str) -> tuple[Any, ...]:
+    a, b = boxes((4, 1, 3), 0), boxes((1, 5, 3), 1)
+    if op == "box_separation_backward":
+        return (a, b, torch.randn(4, 5, 3))
+    if op == "trajectory_overlap":
+        return (*trajectory_args(0, a=9), 0.05)
+    return (a, b)
+
+
+class _Recorder:
+    """A torch.compile backend that keeps the FX graphs it is given (eager execution)."""
+
+    def __init__(self) -> None:
+        self.graphs: list[torch.fx.GraphModule] = []
+
+    def __call__(self, gm: torch.fx.GraphModule, example_inputs: Any) -> Any:
+        self.graphs.append(gm)
+        return gm.forward
+
+    def ops(self) -> set[str]:
+        return {
+            str(n.target)
+            for gm in self.graphs
+            for n in gm.graph.nodes
+            if "pgs_supervision" in str(n.target)
+        }
+
+
+def test_torch_compile_fullgraph_keeps_the_ops() -> None:
+    """Under a user's torch.compile the registered ops appear in the graph (no reference)."""
+    torch._dynamo.reset()
+    a, b = boxes((64, 1, 6), 0), boxes((1, 40, 6), 1)
+
+    def fn(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return sat.box_overlap(x, y), sat.box_separation(x, y).clamp(max=0).sum()
+
+    rec = _Recorder()
+    mask, total = torch.compile(fn, fullgraph=True, backend=rec)(a, b)
+    assert len(rec.graphs) == 1
+    assert rec.ops() == {
+        "pgs_supervision.box_overlap.default",
+        "pgs_supervision.box_separation.default",
+    }
+    assert torch.equal(mask, sat.box_overlap(a, b))
+    torch.testing.assert_close(total, sat.box_separation(a, b).clamp(max=0).sum())
+
+
+@pytest.mark.slow
+def test_inductor_compiled_gradient_equals_eager() -> None:
+    torch._dynamo.reset()
+    a, b = boxes((16, 1, 6), 2), boxes((1, 20, 6), 3)
+
+    def fn(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return torch.relu(-sat.box_separation(x, y)).sum()
+
+    ag, ac = a.clone().requires_grad_(), a.clone().requires_grad_()
+    fn(ag, b).backward()
+    torch.compile(fn, fullgraph=True)(ac, b).backward()
+    assert ag.grad is not None and ac.grad is not None
+    torch.testing.assert_close(ac.grad, ag.grad)
+
+
+def test_torch_export_keeps_the_op() -> None:
+    class Collide(torch.nn.Module):
+        def forward(self, ego: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:
+            return sat.box_overlap(ego[:, None], agents[None]).any(-1)
+
+    ego, agents = boxes((5, 6), 0), boxes((9, 6), 1)
+    exported = torch.export.export(Collide(), (ego, agents))
+    targets = {str(n.target) for n in exported.graph.nodes}
+    assert "pgs_supervision.box_overlap.default" in targets
+    assert torch.equal(exported.module()(ego, agents), Collide()(ego, agents))
+
+
+def test_vmap_and_func_grad_use_the_ops() -> None:
+    a, b = boxes((3, 40), 12), boxes((3, 40), 13)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        mask = torch.vmap(sat.box_overlap)(a, b)
+        sep = torch.vmap(sat.box_separation)(a, b)
+        # different logical ranks: b unbatched (40, 5) against a's rows (40, 5) ... (1, 5)
+        one = torch.vmap(lambda x: sat.box_separation(x[:1], b[0]))(a)
+        grad = torch.func.grad(lambda x: sat.box_separation(x, b).sum())(a)
+    assert torch.equal(mask, sat.box_overlap(a, b))
+    torch.testing.assert_close(sep, sat.box_separation(a, b))
+    torch.testing.assert_close(one, sat.box_separation(a[:, :1], b[0]))
+    ag = a.clone().requires_grad_()
+    sat.box_separation(ag, b).sum().backward()
+    assert ag.grad is not None
+    torch.testing.assert_close(grad, ag.grad)
+    # the NTPS op folds the vmapped dim into its batch
+    args = trajectory_args(1, b=2)
+    stacked = [torch.stack([x, x * 1.01]) for x in args]
+    out = torch.vmap(lambda *xs: OPS.trajectory_overlap(*xs, 0.05))(*stacked)
+    assert torch.equal(out[0], OPS.trajectory_overlap(*args, 0.05))
+    assert torch.equal(out[1], OPS.trajectory_overlap(*(x * 1.01 for x in args), 0.05))
+
+
+# --------------------------------------------------------------------------- processes
+
+
+_CHILD = """
+import sys, time, torch
+sys.path.insert(0, {bench!r})
+from loss_overhead import vad_scale_inputs, loss_step
+import pgs_supervision as pgs
+from pgs_supervision import sat
+{setup}
+torch.set_num_threads(1)
+x = vad_scale_inputs({batch})
+t0 = time.perf_counter()
+loss_step(pgs.PGSLoss(w_imitation=1.0, label_horizon=4), x)
+print("first", time.perf_counter() - t0)
+"""
+
+
+def _run_child(setup: str, batch: int = 32, timeout: float = 120) -> str:
+    code = _CHILD.format(bench=str(ROOT / "benchmarks"), setup=setup, batch=batch)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    res = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout, env=env
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res.stdout
+
+
+@pytest.mark.slow
+def test_the_library_never_starts_a_compiler() -> None:
+    """torch.compile and every subprocess raise: PGSLoss at VAD scale runs all the same."""
+    setup = """
+import subprocess, os
+def refuse(*a, **k):
+    raise AssertionError("the library started a compiler or a subprocess")
+torch.compile = refuse
+subprocess.Popen = refuse
+os.system = refuse
+import torch._inductor.compile_fx as cfx
+cfx.compile_fx = refuse
+b = sat.box_overlap(torch.rand(5000, 5), torch.rand(5000, 5))
+"""
+    out = _run_child(setup)
+    first = float(out.split()[-1])
+    assert first < 5.0  # generous on a shared CI core; the benchmark reports the real figure
+
+
+@pytest.mark.slow
+def test_forked_dataloader_workers_do_not_hang() -> None:
+    """The parent uses the library, then two forked DataLoader workers call it."""
+    code = """
+import torch, time
+import pgs_supervision as pgs
+from pgs_supervision import sat
+from torch.utils.data import DataLoader, Dataset
+torch.set_num_threads(2)
+a, b = torch.rand(200_000, 5), torch.rand(200_000, 5)
+sat.box_overlap(a, b); sat.box_separation(a.requires_grad_(), b).sum().backward()
+xs = torch.linspace(-10, 40, 300)
+lanes = torch.stack([torch.stack([xs, torch.full_like(xs, y)], -1) for y in (0.0, 3.5, -3.5)])
+pgs.filter_relevant_lanes(lanes[None].repeat(8, 1, 1, 1))
+class D(Dataset):
+    def __len__(self): return 8
+    def __getitem__(self, i):
+        m = sat.box_overlap(torch.rand(100_000, 5), torch.rand(100_000, 5)).sum()
+        r = pgs.filter_relevant_lanes(lanes[None].repeat(4, 1, 1, 1)).index.sum()
+        return m + r
+t0 = time.perf_counter()
+out = list(DataLoader(D(), batch_size=2, num_workers=2, timeout=60, multiprocessing_context="fork"))
+print("workers", time.perf_counter() - t0, len(out))
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-3000:]
+    seconds = float(res.stdout.split()[1])
+    assert seconds < 30
+
+
+@pytest.mark.slow
+def test_reference_memory_is_linear_and_small() -> None:
+    """Peak extra memory of the reference path at 1e7 pairs: <= 3x the input bytes."""
+    code = f"""
+import sys, torch, json
+sys.path.insert(0, {str(ROOT / "benchmarks")!r})
+from sat_throughput import reset_peak_rss, peak_rss_kib
+from pgs_supervision import _reference
+a, b = torch.rand(10_000_000, 5), torch.rand(10_000_000, 5)
+before = reset_peak_rss()
+_reference.box_overlap(a, b)
+_reference.box_separation(a, b)
+print(json.dumps({{"delta": (peak_rss_kib() - before) * 1024, "inputs": 2 * a.numel() * 4}}))
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    import json
+
+    got = json.loads(res.stdout.strip().splitlines()[-1])
+    # the float32 output alone is 0.1x the inputs; blocks add a few MB
+    assert got["delta"] <= 3 * got["inputs"], got
+    assert got["delta"] <= 0.3 * got["inputs"], got
+
+
+def test_first_call_is_fast() -> None:
+    """No build, no compile: the first PGSLoss step of a fresh process is cheap."""
+    t0 = time.perf_counter()
+    out = _run_child("", batch=8)
+    wall = time.perf_counter() - t0
+    first = float(out.split()[-1])
+    assert first < 2.0, (first, wall)
+
+
+def test_public_api_has_no_private_fast_path_config() -> None:
+    assert not hasattr(sat, "_CONFIG")
+    assert not any(name.startswith("_compiled") for name in dir(pgs))
+    assert _ops.box_overlap is torch.ops.pgs_supervision.box_overlap.default
