@@ -356,6 +356,34 @@ def test_trajectory_overlap_op_on_the_reference_matches_the_eager_formula() -> N
         assert (out != ref).float().mean() < 1e-3, special
 
 
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(1, 3),
+    st.integers(0, 70),
+    st.integers(1, 6),
+    st.integers(0, 7),
+    st.sampled_from(["none", "ties", "nan"]),
+)
+def test_top1_modes_kernel_equals_the_reference(
+    seed: int, b: int, a: int, k: int, t: int, special: str
+) -> None:
+    g = torch.Generator().manual_seed(seed)
+    agents = torch.randn(b, a, k, t, 2, generator=g)
+    scores = torch.randn(b, a, k, generator=g)
+    if special == "ties":
+        scores = scores.round()  # many equal maxima: the first wins
+    elif special == "nan" and a:
+        scores[0, 0, k - 1] = math.nan  # NaN is the largest (torch.argmax)
+    out = OPS.top1_modes(agents, scores)
+    assert out.shape == (2, t, b, a)
+    assert torch.equal(out, _reference.top1_modes(agents, scores))
+    best = scores.argmax(-1)
+    if a and t:
+        assert torch.equal(out[0, :, 0, 0], agents[0, 0, best[0, 0], :, 0])
+    strided = agents.transpose(0, 1).contiguous().transpose(0, 1)  # a non-contiguous view
+    assert torch.equal(OPS.top1_modes(strided, scores), out)
+
+
 # --------------------------------------------------------------------------- torch integration
 
 
@@ -371,7 +399,8 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         args = trajectory_args(0)
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
-    for op in ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap"):
+    ops = ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap")
+    for op in (*ops, "top1_modes"):
         torch.library.opcheck(
             getattr(OPS, op),
             _opcheck_args(op),
@@ -385,6 +414,8 @@ def _opcheck_args(op: str) -> tuple[Any, ...]:
         return (a, b, torch.randn(4, 5, 3))
     if op == "trajectory_overlap":
         return (*trajectory_args(0, a=9), 0.05)
+    if op == "top1_modes":
+        return (torch.randn(2, 7, 3, 4, 2), torch.randn(2, 7, 3))
     return (a, b)
 
 

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 #: The calling convention this module speaks (``PGS_ABI_VERSION`` of the C source).
-_ABI_VERSION = 2
+_ABI_VERSION = 3
 #: Outputs per thread below which a call stays on one thread (a thread start costs
 #: ~20-50 us; 2**15 box pairs take ~80 us).
 _PAIRS_PER_THREAD = 1 << 15
@@ -40,6 +40,7 @@ _SIGNATURES = {
         ctypes.c_int,
         [_P] * 9 + [_I64] * 4 + [ctypes.c_float, _I32],
     ),
+    "pgs_top1_modes": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I64, _I64, _I32]),
 }
 
 
@@ -225,5 +226,30 @@ def trajectory_overlap(*args: Tensor, min_step: float) -> Tensor | None:
         lib.pgs_trajectory_overlap(
             *(t.data_ptr() for t in dense), out.data_ptr(), *args[0].shape, min_step,
             _threads(n),
+        )  # fmt: skip
+    return out
+
+
+def top1_modes(agents: Tensor, scores: Tensor) -> Tensor | None:
+    """``_reference.top1_modes`` (float32 on CPU) in one C pass, or ``None``.
+
+    Shape:
+        agents: (B, A, K, T, 2), scores: (B, A, K) -> (2, T, B, A).
+    """
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (agents, scores)):
+        return None
+    batch, num_agents, modes, steps, _ = agents.shape
+    if modes == 0:
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    agents, scores = agents.contiguous(), scores.contiguous()
+    out = torch.empty((2, steps, batch, num_agents), dtype=torch.float32)
+    rows = batch * num_agents
+    if rows and steps:
+        lib.pgs_top1_modes(
+            agents.data_ptr(), scores.data_ptr(), out.data_ptr(), batch, num_agents, modes,
+            steps, _threads(rows * modes * steps),
         )  # fmt: skip
     return out

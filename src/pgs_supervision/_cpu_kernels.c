@@ -30,7 +30,7 @@
 #include <string.h>
 
 /* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
-#define PGS_ABI_VERSION 2
+#define PGS_ABI_VERSION 3
 
 #define TILE 64
 #define MAX_DIMS 8
@@ -486,5 +486,49 @@ int pgs_trajectory_overlap(const float *ax, const float *ay, const float *ex,
                 out, steps, batch, modes, agents,  min_step};
     int64_t tiles = batch * modes * ((agents + TILE - 1) / TILE);
     parallel_for(trajectory_range, &p, tiles, threads);
+    return 0;
+}
+
+/* --------------------------------------------------------------------------- NTPS top-1 */
+
+typedef struct {
+    const float *agents, *scores;
+    float *out;
+    int64_t batch, agents_n, modes, steps;
+} top1_t;
+
+CLONES static void top1_range(const void *ctx, int64_t r0, int64_t r1) {
+    const top1_t *p = (const top1_t *)ctx;
+    int64_t plane = p->batch * p->agents_n; /* one step of (B, A) */
+    for (int64_t r = r0; r < r1; r++) {     /* r = b * A + a */
+        const float *s = p->scores + r * p->modes;
+        int64_t best = 0;
+        float top = s[0];
+        for (int64_t k = 1; k < p->modes; k++) { /* torch.argmax: the first maximum, NaN first */
+            float v = s[k];
+            if (top == top && (v > top || v != v)) {
+                best = k;
+                top = v;
+            }
+        }
+        const float *src = p->agents + (r * p->modes + best) * p->steps * 2;
+        float *ox = p->out + r, *oy = p->out + p->steps * plane + r;
+        for (int64_t t = 0; t < p->steps; t++) {
+            ox[t * plane] = src[2 * t];
+            oy[t * plane] = src[2 * t + 1];
+        }
+    }
+}
+
+/*
+ * The best-scoring mode of every agent, time-major: agents (B, A, K, T, 2) and scores
+ * (B, A, K), contiguous; out (2, T, B, A): x and y of the mode with the largest score (the
+ * first one on ties; a NaN score counts as the largest, as torch.argmax). K >= 1.
+ * Returns 0.
+ */
+int pgs_top1_modes(const float *agents, const float *scores, float *out, int64_t batch,
+                   int64_t agents_n, int64_t modes, int64_t steps, int32_t threads) {
+    top1_t p = {agents, scores, out, batch, agents_n, modes, steps};
+    parallel_for(top1_range, &p, batch * agents_n, threads);
     return 0;
 }

@@ -11,6 +11,7 @@ op                                     CPU (float32)         CUDA (float32, floa
 ``box_separation_backward(a, b, g)``   C                     Triton
 ``box_overlap(a, b)``                  C                     Triton
 ``trajectory_overlap(..., min_step)``  C                     Triton
+``top1_modes(agents, scores)``         C                     (reference)
 =====================================  ====================  =========================
 
 Every other device and dtype (float64 on CPU, MPS, CUDA without Triton) runs the chunked
@@ -44,11 +45,13 @@ _LIB.define(
     "trajectory_overlap(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor a_start, "
     "Tensor e_start, Tensor a_size, Tensor e_size, float min_step) -> Tensor"
 )
+_LIB.define("top1_modes(Tensor agents, Tensor scores) -> Tensor")
 _OPS = torch.ops.pgs_supervision
 box_separation = _OPS.box_separation.default
 box_overlap = _OPS.box_overlap.default
 box_separation_backward = _OPS.box_separation_backward.default
 trajectory_overlap = _OPS.trajectory_overlap.default
+top1_modes = _OPS.top1_modes.default
 _ANY = "CompositeExplicitAutograd"  # every device without its own kernel: the reference
 
 
@@ -335,3 +338,38 @@ def _trajectory_vmap(info: Any, in_dims: tuple[int | None, ...], *args: Any) -> 
 
 
 torch.library.register_vmap("pgs_supervision::trajectory_overlap", _trajectory_vmap, lib=_LIB)
+
+
+# --------------------------------------------------------------------------- NTPS modes
+
+
+@_kernel("top1_modes", _ANY)
+def _(agents: Tensor, scores: Tensor) -> Tensor:
+    """Best-scoring mode per agent, time-major: (B, A, K, T, 2), (B, A, K) -> (2, T, B, A)."""
+    return _reference.top1_modes(agents, scores)
+
+
+@_kernel("top1_modes", "CPU")
+def _(agents: Tensor, scores: Tensor) -> Tensor:
+    out = _cpu.top1_modes(agents, scores) if _use_kernels() else None
+    return _reference.top1_modes(agents, scores) if out is None else out
+
+
+@_fake("top1_modes")
+def _(agents: Tensor, scores: Tensor) -> Tensor:
+    batch, num_agents, _, steps, _ = agents.shape
+    return agents.new_empty((2, steps, batch, num_agents))
+
+
+def _top1_vmap(info: Any, in_dims: tuple[int | None, ...], agents: Tensor, scores: Tensor) -> Any:
+    """Fold the vmapped dim into the batch (dim 0 of both operands)."""
+    size = info.batch_size
+    moved = [
+        x.unsqueeze(0).expand(size, *x.shape) if d is None else x.movedim(d, 0)
+        for x, d in ((agents, in_dims[0]), (scores, in_dims[1]))
+    ]
+    out = top1_modes(*(x.reshape(-1, *x.shape[2:]) for x in moved))  # (2, T, V * B, A)
+    return out.view(*out.shape[:2], size, -1, out.shape[-1]), 2
+
+
+torch.library.register_vmap("pgs_supervision::top1_modes", _top1_vmap, lib=_LIB)

@@ -133,7 +133,7 @@ def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
     grad = grad.expand(batch)
     out = torch.empty((2, *batch, 5), dtype=a.dtype, device=a.device)
     for index in blocks(batch):
-        _, vjp = torch.func.vjp(box_sep_fields, a[index], b[index])
+        vjp = torch.func.vjp(box_sep_fields, a[index], b[index])[1]
         ga, gb = vjp(grad[index])
         out[0][index] = ga
         out[1][index] = gb
@@ -288,3 +288,24 @@ def trajectory_overlap(
                 min_step,
             )
     return out
+
+
+# --------------------------------------------------------------------------- NTPS modes
+
+
+def top1_modes(agents: Tensor, scores: Tensor) -> Tensor:
+    """Each agent's best-scoring mode, time-major (no gradient).
+
+    The mode with the largest score wins, the first one on ties, and a NaN score counts as
+    the largest (``torch.argmax``).
+
+    Shape:
+        agents: (B, A, K, T, 2), scores: (B, A, K) -> (2, T, B, A): x and y.
+    """
+    batch, num_agents, modes, steps, _ = agents.shape
+    if modes == 0:
+        raise ValueError(f"top1_modes needs K >= 1 modes, got agents {tuple(agents.shape)}")
+    best = scores.argmax(dim=-1)  # (B, A)
+    index = best[:, :, None, None, None].expand(batch, num_agents, 1, steps, 2)
+    sel = agents.gather(2, index)[:, :, 0]  # (B, A, T, 2)
+    return sel.permute(3, 2, 0, 1).contiguous()
