@@ -384,6 +384,34 @@ def test_top1_modes_kernel_equals_the_reference(
     assert torch.equal(OPS.top1_modes(strided, scores), out)
 
 
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(0, 3),
+    st.integers(0, 40),
+    st.integers(0, 12),
+    st.sampled_from(["none", "masks", "nan", "huge"]),
+)
+def test_lane_nearest_kernel_equals_the_reference_bit_for_bit(
+    seed: int, b: int, lanes: int, points: int, special: str
+) -> None:
+    g = torch.Generator().manual_seed(seed)
+    pts = torch.randn(b, lanes, points, 2, generator=g) * 20
+    ego = torch.randn(b, 2, generator=g) * 5
+    point_mask = lane_mask = None
+    if special == "masks":
+        point_mask = torch.rand(b, lanes, points, generator=g) > 0.3
+        lane_mask = torch.rand(b, lanes, generator=g) > 0.3
+    elif special == "nan" and pts.numel():
+        pts.view(-1, 2)[:: max(1, pts.numel() // 7), 0] = math.nan
+    elif special == "huge" and pts.numel():
+        pts.view(-1)[0] = 3e38  # its squared distance overflows: invalid in both
+    out = OPS.lane_nearest(pts, point_mask, lane_mask, ego)
+    ref = _reference.lane_nearest(pts, point_mask, lane_mask, ego)
+    for got, want in zip(out, ref, strict=True):
+        assert got.shape == want.shape and got.dtype == want.dtype
+        assert torch.equal(got, want)
+
+
 # --------------------------------------------------------------------------- torch integration
 
 
@@ -400,7 +428,7 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
     ops = ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap")
-    for op in (*ops, "top1_modes"):
+    for op in (*ops, "top1_modes", "lane_nearest"):
         torch.library.opcheck(
             getattr(OPS, op),
             _opcheck_args(op),
@@ -416,6 +444,9 @@ def _opcheck_args(op: str) -> tuple[Any, ...]:
         return (*trajectory_args(0, a=9), 0.05)
     if op == "top1_modes":
         return (torch.randn(2, 7, 3, 4, 2), torch.randn(2, 7, 3))
+    if op == "lane_nearest":
+        pts = torch.randn(2, 5, 4, 2)
+        return (pts, torch.rand(2, 5, 4) > 0.2, None, torch.randn(2, 2))
     return (a, b)
 
 

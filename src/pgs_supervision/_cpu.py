@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 #: The calling convention this module speaks (``PGS_ABI_VERSION`` of the C source).
-_ABI_VERSION = 3
+_ABI_VERSION = 4
 #: Outputs per thread below which a call stays on one thread (a thread start costs
 #: ~20-50 us; 2**15 box pairs take ~80 us).
 _PAIRS_PER_THREAD = 1 << 15
@@ -41,6 +41,7 @@ _SIGNATURES = {
         [_P] * 9 + [_I64] * 4 + [ctypes.c_float, _I32],
     ),
     "pgs_top1_modes": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I64, _I64, _I32]),
+    "pgs_lane_nearest": (ctypes.c_int, [_P] * 8 + [_I64] * 3 + [_I32]),
 }
 
 
@@ -253,3 +254,35 @@ def top1_modes(agents: Tensor, scores: Tensor) -> Tensor | None:
             steps, _threads(rows * modes * steps),
         )  # fmt: skip
     return out
+
+
+def lane_nearest(
+    pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+    """``_reference.lane_nearest`` (float32 on CPU) in one C pass, or ``None``.
+
+    Shape:
+        pts: (B, L, P, 2), point_mask: (B, L, P), lane_mask: (B, L), ego: (B, 2)
+        -> valid (B, L, P) bool, d2 (B, L), arg (B, L) long, near (2, B, L).
+    """
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (pts, ego)):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    batch, lanes, points, _ = pts.shape
+    pts, ego = pts.contiguous(), ego.contiguous()
+    pm = None if point_mask is None else point_mask.contiguous()
+    lm = None if lane_mask is None else lane_mask.contiguous()
+    valid = torch.empty((batch, lanes, points), dtype=torch.bool)
+    d2 = torch.empty((batch, lanes), dtype=torch.float32)
+    arg = torch.empty((batch, lanes), dtype=torch.int64)
+    near = torch.empty((2, batch, lanes), dtype=torch.float32)
+    if batch * lanes:
+        lib.pgs_lane_nearest(
+            pts.data_ptr(), None if pm is None else pm.data_ptr(),
+            None if lm is None else lm.data_ptr(), ego.data_ptr(), valid.data_ptr(),
+            d2.data_ptr(), arg.data_ptr(), near.data_ptr(), batch, lanes, points,
+            _threads(batch * lanes * points),
+        )  # fmt: skip
+    return valid, d2, arg, near

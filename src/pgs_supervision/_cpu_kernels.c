@@ -30,7 +30,7 @@
 #include <string.h>
 
 /* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
-#define PGS_ABI_VERSION 3
+#define PGS_ABI_VERSION 4
 
 #define TILE 64
 #define MAX_DIMS 8
@@ -530,5 +530,73 @@ int pgs_top1_modes(const float *agents, const float *scores, float *out, int64_t
                    int64_t agents_n, int64_t modes, int64_t steps, int32_t threads) {
     top1_t p = {agents, scores, out, batch, agents_n, modes, steps};
     parallel_for(top1_range, &p, batch * agents_n, threads);
+    return 0;
+}
+
+/* --------------------------------------------------------------------------- lane filter */
+
+typedef struct {
+    const float *pts, *ego;
+    const uint8_t *point_mask, *lane_mask;
+    float *d2, *near;
+    int64_t *arg;
+    uint8_t *valid;
+    int64_t batch, lanes, points;
+} lanes_t;
+
+/* No multiply-add contraction here: the distances are bit-equal to the reference's (its
+ * separate multiplies and add), so slot choices between equally near lanes agree too. */
+#if !defined(__clang__)
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+#endif
+CLONES static void lane_range(const void *ctx, int64_t r0, int64_t r1) {
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#endif
+    const lanes_t *p = (const lanes_t *)ctx;
+    int64_t plane = p->batch * p->lanes;
+    for (int64_t r = r0; r < r1; r++) { /* r = b * L + l */
+        int64_t b = r / p->lanes;
+        float ex = p->ego[2 * b], ey = p->ego[2 * b + 1];
+        const float *q = p->pts + r * p->points * 2;
+        const uint8_t *pm = p->point_mask ? p->point_mask + r * p->points : NULL;
+        int lane_ok = p->lane_mask ? p->lane_mask[r] != 0 : 1;
+        uint8_t *v = p->valid + r * p->points;
+        float best = INFINITY;
+        int64_t arg = 0;
+        for (int64_t i = 0; i < p->points; i++) {
+            float rx = q[2 * i] - ex, ry = q[2 * i + 1] - ey;
+            float d2 = rx * rx + ry * ry;
+            int ok = is_finite(d2) & lane_ok & (pm ? pm[i] != 0 : 1);
+            v[i] = (uint8_t)ok;
+            if (ok && d2 < best) { /* the first minimum, as torch.min */
+                best = d2;
+                arg = i;
+            }
+        }
+        p->d2[r] = best;
+        p->arg[r] = arg;
+        p->near[r] = p->points ? q[2 * arg] - ex : 0.0f;
+        p->near[plane + r] = p->points ? q[2 * arg + 1] - ey : 0.0f;
+    }
+}
+#if !defined(__clang__)
+#pragma GCC pop_options
+#endif
+
+/*
+ * The nearest valid point of every lane to its sample's ego: pts (B, L, P, 2); point_mask
+ * (B, L, P) and lane_mask (B, L) uint8 0/1 or NULL; ego (B, 2); all contiguous. A point is
+ * valid where its squared distance is finite and both masks hold. Outputs: valid
+ * (B, L, P) uint8, d2 (B, L) the smallest squared distance (+inf if no valid point), arg
+ * (B, L) its index (the first minimum; 0 if none), near (2, B, L) the offset point - ego
+ * at arg. Returns 0.
+ */
+int pgs_lane_nearest(const float *pts, const uint8_t *point_mask, const uint8_t *lane_mask,
+                     const float *ego, uint8_t *valid, float *d2, int64_t *arg, float *near,
+                     int64_t batch, int64_t lanes, int64_t points, int32_t threads) {
+    lanes_t p = {pts, ego, point_mask, lane_mask, d2, near, arg, valid, batch, lanes, points};
+    parallel_for(lane_range, &p, batch * lanes, threads);
     return 0;
 }

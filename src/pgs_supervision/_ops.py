@@ -12,6 +12,7 @@ op                                     CPU (float32)         CUDA (float32, floa
 ``box_overlap(a, b)``                  C                     Triton
 ``trajectory_overlap(..., min_step)``  C                     Triton
 ``top1_modes(agents, scores)``         C                     (reference)
+``lane_nearest(pts, masks, ego)``      C                     (reference)
 =====================================  ====================  =========================
 
 Every other device and dtype (float64 on CPU, MPS, CUDA without Triton) runs the chunked
@@ -46,12 +47,17 @@ _LIB.define(
     "Tensor e_start, Tensor a_size, Tensor e_size, float min_step) -> Tensor"
 )
 _LIB.define("top1_modes(Tensor agents, Tensor scores) -> Tensor")
+_LIB.define(
+    "lane_nearest(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor ego) "
+    "-> (Tensor, Tensor, Tensor, Tensor)"
+)
 _OPS = torch.ops.pgs_supervision
 box_separation = _OPS.box_separation.default
 box_overlap = _OPS.box_overlap.default
 box_separation_backward = _OPS.box_separation_backward.default
 trajectory_overlap = _OPS.trajectory_overlap.default
 top1_modes = _OPS.top1_modes.default
+lane_nearest = _OPS.lane_nearest.default
 _ANY = "CompositeExplicitAutograd"  # every device without its own kernel: the reference
 
 
@@ -373,3 +379,31 @@ def _top1_vmap(info: Any, in_dims: tuple[int | None, ...], agents: Tensor, score
 
 
 torch.library.register_vmap("pgs_supervision::top1_modes", _top1_vmap, lib=_LIB)
+
+
+# --------------------------------------------------------------------------- lane filter
+
+_Nearest = tuple[Tensor, Tensor, Tensor, Tensor]
+
+
+@_kernel("lane_nearest", _ANY)
+def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor) -> _Nearest:
+    """Nearest valid point per lane: see ``_reference.lane_nearest``."""
+    return _reference.lane_nearest(pts, point_mask, lane_mask, ego)
+
+
+@_kernel("lane_nearest", "CPU")
+def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor) -> _Nearest:
+    out = _cpu.lane_nearest(pts, point_mask, lane_mask, ego) if _use_kernels() else None
+    return _reference.lane_nearest(pts, point_mask, lane_mask, ego) if out is None else out
+
+
+@_fake("lane_nearest")
+def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor) -> _Nearest:
+    batch, lanes, points, _ = pts.shape
+    return (
+        pts.new_empty((batch, lanes, points), dtype=torch.bool),
+        pts.new_empty((batch, lanes)),
+        pts.new_empty((batch, lanes), dtype=torch.long),
+        pts.new_empty((2, batch, lanes)),
+    )

@@ -309,3 +309,41 @@ def top1_modes(agents: Tensor, scores: Tensor) -> Tensor:
     index = best[:, :, None, None, None].expand(batch, num_agents, 1, steps, 2)
     sel = agents.gather(2, index)[:, :, 0]  # (B, A, T, 2)
     return sel.permute(3, 2, 0, 1).contiguous()
+
+
+# --------------------------------------------------------------------------- lane filter
+
+
+def lane_nearest(
+    pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The nearest valid point of every lane to its sample's ego (no gradient).
+
+    A point is valid where its squared distance to the ego is finite and both masks hold.
+
+    Returns:
+        ``valid`` (B, L, P) bool; ``d2`` (B, L) the smallest squared distance, +inf where
+        no point is valid; ``arg`` (B, L) its index (the first minimum, 0 if none);
+        ``near`` (2, B, L) the offset ``point - ego`` at ``arg``.
+
+    Shape:
+        pts: (B, L, P, 2), point_mask: (B, L, P), lane_mask: (B, L), ego: (B, 2).
+    """
+    batch, lanes, points, _ = pts.shape
+    # Separate x / y components: kernels on (..., 2)-last tensors run inner loops of length 2.
+    rel_x = pts[..., 0] - ego[:, None, None, 0]  # (B, L, P)
+    rel_y = pts[..., 1] - ego[:, None, None, 1]
+    dist2 = rel_x * rel_x + rel_y * rel_y
+    valid = torch.isfinite(dist2)  # non-finite exactly where a coordinate is (or overflows)
+    if point_mask is not None:
+        valid = valid & point_mask
+    if lane_mask is not None:
+        valid = valid & lane_mask.unsqueeze(-1)
+    if points == 0:
+        d2 = torch.full((batch, lanes), math.inf, dtype=pts.dtype, device=pts.device)
+        arg = torch.zeros((batch, lanes), dtype=torch.long, device=pts.device)
+        return valid, d2, arg, torch.zeros((2, batch, lanes), dtype=pts.dtype, device=pts.device)
+    d2, arg = torch.where(valid, dist2, math.inf).min(dim=-1)
+    near_x = rel_x.gather(2, arg.unsqueeze(-1)).squeeze(2)
+    near_y = rel_y.gather(2, arg.unsqueeze(-1)).squeeze(2)
+    return valid, d2, arg, torch.stack([near_x, near_y])
