@@ -96,6 +96,8 @@ def box_pairs(draw: st.DrawFn) -> tuple[torch.Tensor, torch.Tensor]:
         a = a.transpose(0, -1).contiguous().transpose(0, -1)
     if draw(st.booleans()):
         b = torch.cat([b, b], dim=-1)[..., :5]  # field stride 1, row stride 10
+    if draw(st.booleans()):
+        a = torch.stack([a, a], dim=-1).flatten(-2)[..., ::2]  # field stride 2
     return a, b
 
 

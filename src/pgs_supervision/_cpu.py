@@ -138,12 +138,10 @@ def _operands(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, tuple[int, ...]] | 
     if a.device.type != "cpu" or b.device.type != "cpu":
         return None  # the kernels take raw host pointers
     batch = tuple(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]))
-    a, b = a.expand(*batch, 5), b.expand(*batch, 5)
-    if a.stride(-1) != 1:
-        a = a.contiguous()
-    if b.stride(-1) != 1:
-        b = b.contiguous()
-    return a, b, batch
+    # A strided field dim is copied before broadcasting, so a copy never grows to the batch.
+    a = a if a.stride(-1) == 1 else a.contiguous()
+    b = b if b.stride(-1) == 1 else b.contiguous()
+    return a.expand(*batch, 5), b.expand(*batch, 5), batch
 
 
 def box_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
