@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pgs_supervision import IGNORE_INDEX, MTPSLoss, STPSLoss, mtps_loss, stps_loss
+from pgs_supervision import IGNORE_INDEX, MTPSLoss, PGSLoss, STPSLoss, mtps_loss, stps_loss
 
 REDUCTIONS = ["none", "mean", "sum"]
 
@@ -243,3 +244,34 @@ def test_compile_fullgraph_matches_eager() -> None:
     compiled = torch.compile(both, fullgraph=True)(logits, target, valid, pred, tgt, mask)
     for a, b in zip(eager, compiled, strict=True):
         torch.testing.assert_close(a, b)
+
+
+class TestMTPSDegenerate:
+    def test_nan_logits_of_unsupervised_rows_give_finite_gradients(self) -> None:
+        logits = torch.tensor([[1.0, 0.0, -1.0], [float("nan")] * 3], requires_grad=True)
+        target = torch.tensor([0, IGNORE_INDEX])
+        loss = mtps_loss(logits, target)
+        loss.backward()
+        assert torch.isfinite(loss)
+        assert logits.grad is not None and torch.isfinite(logits.grad).all()
+        assert (logits.grad[1] == 0).all()
+        torch.testing.assert_close(loss, mtps_loss(logits[:1], target[:1]))
+
+    @pytest.mark.parametrize(
+        "weights",
+        [[1.0, -1.0, 1.0], [1.0, float("nan"), 1.0], [0.0, 0.0, 0.0], [1.0, float("inf"), 1.0]],
+    )
+    def test_bad_class_weight_values_raise_in_modules(self, weights: list[float]) -> None:
+        with pytest.raises(ValueError, match="`class_weights` must be finite and non-negative"):
+            MTPSLoss(class_weights=torch.tensor(weights))
+        with pytest.raises(ValueError, match="`class_weights` must be finite and non-negative"):
+            PGSLoss(class_weights=torch.tensor(weights))
+
+    def test_class_weights_type_errors(self) -> None:
+        with pytest.raises(TypeError, match="`class_weights` must be a floating-point"):
+            mtps_loss(torch.zeros(2, 3), torch.zeros(2, dtype=torch.long),
+                      class_weights=torch.ones(3, dtype=torch.long))  # fmt: skip
+        with pytest.raises(TypeError, match="`class_weights` must be a tensor or a sequence"):
+            MTPSLoss(class_weights="uniform")  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match=r"`logits` must be a torch\.Tensor, got ndarray"):
+            mtps_loss(np.zeros((2, 3)), torch.zeros(2, dtype=torch.long))  # type: ignore[arg-type]

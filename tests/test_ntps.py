@@ -336,7 +336,8 @@ def test_direction_path_equals_box_overlap_oracle(seed: int, dtype: torch.dtype)
 
 def test_nan_gap_in_agent_keeps_heading_after_the_gap() -> None:
     """Steps after a missing prediction use the last good heading (as trajectory_headings)."""
-    from pgs_supervision.losses import _ntps_terms
+    from pgs_supervision import AgentForecast, EgoStart
+    from pgs_supervision.losses import _ntps_config, _ntps_terms
     from pgs_supervision.sat import box_overlap, trajectory_boxes
 
     # An agent driving +y (heading pi/2) past the ego's path, one step missing.
@@ -347,18 +348,9 @@ def test_nan_gap_in_agent_keeps_heading_after_the_gap() -> None:
     heading = torch.tensor([[math.pi / 2]])
     terms = _ntps_terms(
         ego,
-        agent,
-        size,
-        margin=None,
-        ego_size=(4.5, 1.8),
-        agent_modes="top1",
-        detach_agents=True,
-        agent_mask=None,
-        agent_scores=None,
-        ego_start_xy=None,
-        ego_start_heading=None,
-        agent_start_xy=start,
-        agent_start_heading=heading,
+        AgentForecast(agent, size, start_xy=start, start_heading=heading),
+        EgoStart(),
+        _ntps_config(None, (4.5, 1.8), "top1", True),
     )
     ref = box_overlap(
         trajectory_boxes(ego, torch.tensor([[4.5, 1.8]]), torch.zeros(1, 2), torch.zeros(1))[
@@ -421,3 +413,158 @@ def test_compiled_overlap_equals_eager(
     torch.testing.assert_close(results[0][0], results[1][0])
     torch.testing.assert_close(results[0][1], results[1][1])
     assert results[1][0] > 0  # the case has collisions
+
+
+# --------------------------------------------------------------------------- issue 14
+
+
+class TestScoreTypes:
+    """Mode scores say what they are: logits (softmax) or probabilities (normalised)."""
+
+    def modes(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, float]:
+        ego, traj, size, _ = TestModes().modes()
+        colliding = ntps_loss(ego, traj[:, :, 0], size).item()
+        return ego, traj, size, colliding
+
+    def test_probabilities_weight_modes_by_their_share(self) -> None:
+        ego, traj, size, colliding = self.modes()
+        # VAD-style sigmoid scores: the colliding mode 0.9, the clear one 0.05.
+        probs = torch.tensor([[[0.9, 0.05]]])
+        got = ntps_loss(
+            ego, traj, size, agent_scores=probs, agent_score_type="probabilities",
+            agent_modes="weighted",
+        )  # fmt: skip
+        assert got.item() == pytest.approx(0.9 / 0.95 * colliding, rel=1e-5)
+        # As logits the same numbers would give softmax([0.9, 0.05])[0] = 0.70.
+        as_logits = ntps_loss(ego, traj, size, agent_scores=probs, agent_modes="weighted")
+        assert as_logits.item() == pytest.approx(torch.tensor([0.9, 0.05]).softmax(0)[0].item()
+                                                 * colliding, rel=1e-5)  # fmt: skip
+
+    def test_agent_forecast_carries_its_score_type(self) -> None:
+        from pgs_supervision import AgentForecast
+
+        ego, traj, size, colliding = self.modes()
+        probs = torch.tensor([[[0.9, 0.05]]])
+        agents = AgentForecast(traj, size, scores=probs, score_type="probabilities")
+        got = ntps_loss(ego, agents, agent_modes="weighted")
+        assert got.item() == pytest.approx(0.9 / 0.95 * colliding, rel=1e-5)
+        module = NTPSLoss(agent_modes="weighted")(ego, agents)
+        torch.testing.assert_close(module, got)
+        with pytest.raises(ValueError, match="give the agent fields in it"):
+            ntps_loss(ego, agents, size)
+        with pytest.raises(ValueError, match="`agent_score_type`"):
+            ntps_loss(ego, traj, size, agent_scores=probs, agent_score_type="sigmoid")
+
+    @pytest.mark.parametrize("modes", ["top1", "weighted"])
+    @pytest.mark.parametrize(
+        "bad", [float("nan"), float("inf"), float("-inf")], ids=["nan", "posinf", "neginf"]
+    )
+    @pytest.mark.parametrize("score_type", ["logits", "probabilities"])
+    def test_non_finite_scores_give_finite_loss_and_gradient(
+        self, modes: str, bad: float, score_type: str
+    ) -> None:
+        ego, traj, size, _ = self.modes()
+        ego = ego.clone().requires_grad_()
+        for scores in (torch.tensor([[[bad, 0.5]]]), torch.full((1, 1, 2), bad)):
+            loss = ntps_loss(
+                ego, traj, size, agent_scores=scores, agent_modes=modes,
+                agent_score_type=score_type,
+            )  # fmt: skip
+            (grad,) = torch.autograd.grad(loss, ego)
+            assert torch.isfinite(loss) and torch.isfinite(grad).all()
+
+    def test_non_finite_logit_rules(self) -> None:
+        ego, traj, size, colliding = self.modes()
+        nan_first = torch.tensor([[[float("nan"), 0.0]]])  # NaN: never picked
+        assert ntps_loss(ego, traj, size, agent_scores=nan_first).item() == 0.0
+        inf_first = torch.tensor([[[float("inf"), 0.0]]])  # +inf: certainly this mode
+        got = ntps_loss(ego, traj, size, agent_scores=inf_first, agent_modes="weighted")
+        assert got.item() == pytest.approx(colliding, rel=1e-5)
+        none = torch.full((1, 1, 2), float("-inf"))  # no plausible mode: weight 0
+        assert ntps_loss(ego, traj, size, agent_scores=none, agent_modes="weighted").item() == 0
+
+
+class TestSettingsAndDegenerateInput:
+    def test_function_and_module_accept_the_same_settings(self) -> None:
+        ego, agent, size = head_on()
+        for kwargs in (
+            {"margin": math.inf},
+            {"margin": float("nan")},
+            {"margin": -1.0},
+            {"ego_size": (math.inf, 1.8)},
+            {"ego_size": (4.0, float("nan"))},
+            {"ego_size": (-1.0, 1.8)},
+            {"agent_modes": "best"},
+        ):
+            name = f"`{next(iter(kwargs))}"
+            with pytest.raises(ValueError, match=name):
+                ntps_loss(ego, agent, size, **kwargs)  # type: ignore[arg-type]
+            with pytest.raises(ValueError, match=name):
+                NTPSLoss(**kwargs)  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match="`margin` must be a number"):
+            ntps_loss(ego, agent, size, margin=True)  # type: ignore[arg-type]
+
+    def test_zero_steps_is_zero_with_gradient(self) -> None:
+        ego = torch.zeros(2, 0, 2, requires_grad=True)
+        for traj in (torch.zeros(2, 3, 0, 2), torch.zeros(2, 3, 4, 0, 2)):
+            scores = torch.zeros(2, 3, 4) if traj.dim() == 5 else None
+            loss = ntps_loss(ego, traj, torch.ones(2, 3, 2), agent_scores=scores)
+            assert loss.item() == 0.0
+            loss.backward()
+
+    def test_start_state_dtypes_are_checked(self) -> None:
+        ego, agent, size = head_on()
+        with pytest.raises(TypeError, match="`ego_start_xy` must be a floating-point tensor"):
+            ntps_loss(ego, agent, size, ego_start_xy=torch.zeros(1, 2, dtype=torch.long))
+        with pytest.raises(TypeError, match="`agent_start_heading` must be a floating-point"):
+            ntps_loss(ego, agent, size, agent_start_heading=torch.zeros(1, 1, dtype=torch.bool))
+
+    def test_numpy_and_tuples_raise_named_type_errors(self) -> None:
+        ego, agent, size = head_on()
+        with pytest.raises(TypeError, match=r"`ego_traj` must be a torch\.Tensor, got ndarray"):
+            ntps_loss(ego.numpy(), agent, size)  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match=r"`agent_traj` must be a torch\.Tensor, got tuple"):
+            ntps_loss(ego, (1.0, 2.0), size)  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match=r"`agent_size` must be a torch\.Tensor"):
+            ntps_loss(ego, agent, size.numpy())  # type: ignore[arg-type]
+
+    def test_huge_or_non_finite_agent_sizes_stay_finite(self) -> None:
+        ego, agent, size = head_on()
+        ego = ego.clone().requires_grad_()
+        huge = torch.full_like(size, 5e21)  # exp(50): a mis-decoded log size
+        loss = ntps_loss(ego, agent, huge)
+        (grad,) = torch.autograd.grad(loss, ego)
+        assert torch.isfinite(loss) and torch.isfinite(grad).all()
+        # A non-finite size is not an agent (as non-finite coordinates are not).
+        inf = torch.cat([size, torch.full_like(size, math.inf)], 1)
+        both = torch.cat([agent, agent], 1)
+        torch.testing.assert_close(ntps_loss(ego, both, inf), ntps_loss(ego, agent, size))
+
+    def test_ego_start_grouped_equals_separate(self) -> None:
+        from pgs_supervision import EgoStart
+
+        ego, agent, size = head_on()
+        xy, heading = torch.tensor([[-1.0, 0.2]]), torch.tensor([0.3])
+        grouped = ntps_loss(ego, agent, size, ego_start=EgoStart(xy, heading))
+        separate = ntps_loss(ego, agent, size, ego_start_xy=xy, ego_start_heading=heading)
+        torch.testing.assert_close(grouped, separate)
+        with pytest.raises(ValueError, match="either `ego_start`"):
+            ntps_loss(ego, agent, size, ego_start=EgoStart(xy), ego_start_xy=xy)
+
+
+def test_hinge_eq15_hand_values_and_gradient() -> None:
+    from pgs_supervision import ntps_hinge
+
+    dist = torch.tensor([1.0, 2.5, 4.0, 0.5], dtype=torch.float64, requires_grad=True)
+    overlap = torch.tensor([True, True, True, False])
+    out = ntps_hinge(dist, 3.0, overlap)
+    assert out.tolist() == [2.0, 0.5, 0.0, 0.0]
+    out.sum().backward()
+    assert dist.grad is not None and dist.grad.tolist() == [-1.0, -1.0, 0.0, 0.0]
+    m = torch.tensor([2.0, 3.0, 5.0, 1.0], dtype=torch.float64)
+    assert torch.autograd.gradcheck(
+        lambda d: ntps_hinge(d, m, overlap), (torch.tensor([1.0, 2.5, 4.5, 0.5],
+        dtype=torch.float64, requires_grad=True),),
+    )  # fmt: skip
+    empty = ntps_hinge(torch.zeros(0), 3.0, torch.zeros(0, dtype=torch.bool))
+    assert empty.shape == (0,)

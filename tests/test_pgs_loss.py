@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -214,8 +216,15 @@ class TestPGSLoss:
 
     def test_module_repr_and_buffer(self) -> None:
         loss = PGSLoss(class_weights=torch.tensor([1.0, 2.0, 3.0]))
-        assert "mtps.class_weights" in loss.state_dict()
+        assert list(loss.state_dict()) == ["class_weights"]
         assert "w_stps=0.3" in repr(loss)
+        assert "class_weights=[1.0, 2.0, 3.0]" in repr(loss)
+        assert not list(loss.children())  # no sub-modules whose settings it ignores
+        # A 0.1.0 checkpoint (weights in the old ``mtps`` sub-module) still loads.
+        fresh = PGSLoss(class_weights=torch.zeros(3) + 1)
+        fresh.load_state_dict({"mtps.class_weights": torch.tensor([4.0, 5.0, 6.0])})
+        assert fresh.class_weights is not None
+        assert fresh.class_weights.tolist() == [4.0, 5.0, 6.0]
 
     def test_bad_input(self) -> None:
         batch = synthetic_batch(b=2, lanes=5, agents=3)
@@ -272,3 +281,69 @@ def test_compile_fullgraph_matches_eager() -> None:
     eager = step(batch["lane_logits"], batch["ego"])
     compiled = torch.compile(step, fullgraph=True)(batch["lane_logits"], batch["ego"])
     torch.testing.assert_close(compiled, eager)
+
+
+class TestIssue14:
+    """Settings checked by one checker; degenerate inputs; PGSInputs fed directly."""
+
+    def test_function_checks_settings_even_without_lanes(self) -> None:
+        ego, gt = torch.zeros(2, 6, 2), torch.zeros(2, 6, 2)
+        base = {"w_mtps": 0.0, "w_stps": 0.0, "w_ntps": 0.0, "w_imitation": 1.0}
+        for bad in (
+            {"stps_mode": "bogus"},
+            {"stps_radius": -1.0},
+            {"ntps_margin": math.inf},
+            {"label_horizon": 0},
+            {"w_ntps": float("nan")},
+            {"agent_modes": "best"},
+            {"ego_size": (math.inf, 1.8)},
+        ):
+            name = f"`{next(iter(bad))}"
+            with pytest.raises(ValueError, match=name):
+                pgs_loss(None, ego, None, gt, **{**base, **bad})  # type: ignore[arg-type]
+            with pytest.raises(ValueError, match=name):
+                PGSLoss(**{**base, **bad})  # type: ignore[arg-type]
+        for bad_type in ({"label_horizon": True}, {"label_terminal": 1.5}):
+            with pytest.raises(TypeError):
+                pgs_loss(None, ego, None, gt, **{**base, **bad_type})  # type: ignore[arg-type]
+            with pytest.raises(TypeError):
+                PGSLoss(**{**base, **bad_type})  # type: ignore[arg-type]
+
+    def test_zero_steps(self) -> None:
+        batch = synthetic_batch(b=2, lanes=5, agents=3, t=6)
+        lanes = filter_relevant_lanes(batch["centerlines"], lane_mask=batch["lane_mask"])
+        ego = torch.zeros(2, 3, 0, 2, requires_grad=True)
+        out = pgs_loss(
+            batch["lane_logits"], ego, lanes, torch.zeros(2, 0, 2),
+            agent_traj=batch["agent_traj"][..., :0, :], agent_size=batch["agent_size"],
+            agent_scores=batch["agent_scores"], w_imitation=1.0,
+        )  # fmt: skip
+        assert out.target_lane.tolist() == [IGNORE_INDEX] * 2
+        assert out.total.item() == 0.0 and out.collisions.shape == (2, 3, 0)
+        out.total.backward()
+
+    def test_bad_types_raise_named_errors(self) -> None:
+        batch = synthetic_batch(b=2, lanes=5, agents=3)
+        lanes = filter_relevant_lanes(batch["centerlines"])
+        with pytest.raises(TypeError, match=r"`ego_traj` must be a torch\.Tensor, got ndarray"):
+            pgs_loss(batch["lane_logits"], batch["ego"].numpy(), lanes, batch["gt"], w_ntps=0)
+        with pytest.raises(TypeError, match="`lanes` must be RelevantLanes, got tuple"):
+            pgs_loss(batch["lane_logits"], batch["ego"], (1, 2), batch["gt"], w_ntps=0)  # type: ignore[arg-type]
+        with pytest.raises(TypeError, match=r"`gt_traj` must be a torch\.Tensor, got list"):
+            pgs_loss(batch["lane_logits"], batch["ego"], lanes, [[0.0]], w_ntps=0)  # type: ignore[arg-type]
+
+    def test_module_has_no_ignored_submodules_and_equals_function(self) -> None:
+        batch = synthetic_batch(b=3, lanes=8, agents=4)
+        w = torch.tensor([1.0, 2.0, 3.0])
+        module = PGSLoss(class_weights=w, ntps_margin=2.0, agent_modes="all", w_imitation=1.0)
+        out, _, _ = run(batch, module)
+        lanes = filter_relevant_lanes(batch["centerlines"], lane_mask=batch["lane_mask"])
+        ref = pgs_loss(
+            batch["lane_logits"], batch["ego"], lanes, batch["gt"], gt_mask=batch["gt_mask"],
+            agent_traj=batch["agent_traj"], agent_size=batch["agent_size"],
+            agent_mask=batch["agent_mask"], agent_scores=batch["agent_scores"],
+            agent_start_xy=batch["agent_start_xy"], class_weights=w, ntps_margin=2.0,
+            agent_modes="all", w_imitation=1.0,
+        )  # fmt: skip
+        for a, b in zip(out, ref, strict=True):
+            torch.testing.assert_close(a, b)

@@ -10,6 +10,7 @@ K modes. Frame: right-handed 2-D, metres, headings counter-clockwise from +x; a 
 on the LEFT of the ego when ``(p - ego) x (cos h, sin h) < 0``.
 """
 
+from .inputs import AgentForecast, EgoStart, PGSInputs
 from .losses import (
     BENCH2DRIVE_EGO_SIZE,
     MTPSLoss,
@@ -18,6 +19,7 @@ from .losses import (
     PGSLossOutput,
     STPSLoss,
     mtps_loss,
+    ntps_hinge,
     ntps_loss,
     pgs_loss,
     stps_loss,
@@ -50,10 +52,13 @@ __version__ = "0.1.0"
 __all__ = [
     "BENCH2DRIVE_EGO_SIZE",
     "IGNORE_INDEX",
+    "AgentForecast",
+    "EgoStart",
     "LaneClassCounter",
     "LaneSlot",
     "MTPSLoss",
     "NTPSLoss",
+    "PGSInputs",
     "PGSLoss",
     "PGSLossOutput",
     "RelevantLanes",
@@ -68,6 +73,7 @@ __all__ = [
     "inverse_frequency_weights",
     "label_target_lane",
     "mtps_loss",
+    "ntps_hinge",
     "ntps_loss",
     "pgs_loss",
     "sat_overlap",

@@ -12,6 +12,7 @@ Messages follow one template so users learn it once::
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -21,10 +22,14 @@ __all__ = [
     "REDUCTIONS",
     "Dims",
     "check_bool",
+    "check_choice",
     "check_floating",
     "check_index",
+    "check_int",
+    "check_number",
     "check_reduction",
     "check_same_device",
+    "check_tensor",
     "compute_dtype",
     "reduce_loss",
 ]
@@ -93,6 +98,40 @@ class Dims:
         return None if x is None else self.check(name, x, spec, kind=kind)
 
 
+def check_tensor(name: str, x: object) -> Tensor:
+    """Raise TypeError unless ``x`` is a tensor (numpy arrays and tuples are not)."""
+    if not isinstance(x, Tensor):
+        raise TypeError(f"`{name}` must be a torch.Tensor, got {type(x).__name__}")
+    return x
+
+
+def check_number(name: str, value: object, *, positive: bool = False) -> float:
+    """A finite non-negative (``positive``: > 0) Python number as float; bools are refused."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"`{name}` must be a number, got {type(value).__name__}")
+    bad = not math.isfinite(value) or value < 0 or (positive and value == 0)
+    if bad:
+        kind = "positive" if positive else "non-negative"
+        raise ValueError(f"`{name}` must be a finite {kind} number, got {value!r}")
+    return float(value)
+
+
+def check_int(name: str, value: object, *, minimum: int = 1) -> int:
+    """An int ``>= minimum``; bools (``horizon=True``) are refused."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise TypeError(f"`{name}` must be an int, got {type(value).__name__}")
+    if value < minimum:
+        raise ValueError(f"`{name}` must be an int >= {minimum}, got {value}")
+    return value
+
+
+def check_choice(name: str, value: object, choices: Sequence[str]) -> str:
+    """Raise ValueError unless ``value`` is one of ``choices``."""
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"`{name}` must be one of {tuple(choices)}, got {value!r}")
+    return value
+
+
 def check_floating(name: str, x: Tensor) -> None:
     """Raise TypeError unless ``x`` has a floating-point dtype."""
     if not x.is_floating_point():
@@ -137,9 +176,7 @@ def compute_dtype(*tensors: Tensor | None) -> torch.dtype:
 
 def check_reduction(reduction: str) -> str:
     """Raise ValueError unless ``reduction`` is one of ``"none" | "mean" | "sum"``."""
-    if reduction not in REDUCTIONS:
-        raise ValueError(f"`reduction` must be one of {REDUCTIONS}, got {reduction!r}")
-    return reduction
+    return check_choice("reduction", reduction, REDUCTIONS)
 
 
 def reduce_loss(loss: Tensor, weight: Tensor, reduction: str) -> Tensor:

@@ -44,13 +44,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from ._validation import Dims, check_floating, check_same_device
-from .losses import BENCH2DRIVE_EGO_SIZE
+from .inputs import PGSInputs
+from .losses import BENCH2DRIVE_EGO_SIZE, _check_ego_size
 
 # BENCH2DRIVE_EGO_SIZE (re-exported): Bench2DriveZoo's VAD agent feeds the ego as
 # 4.89238167 x 1.83671331 m (team_code/vad_b2d_agent.py); the library rounds to mm.
@@ -61,6 +62,7 @@ __all__ = [
     "BENCH2DRIVE_CLASSES",
     "BENCH2DRIVE_EGO_SIZE",
     "BENCH2DRIVE_MAP_CLASSES",
+    "MAX_AGENT_SIZE",
     "NUSCENES_AGENT_CLASSES",
     "NUSCENES_CLASSES",
     "NUSCENES_EGO_SIZE",
@@ -142,56 +144,6 @@ BENCH2DRIVE_MAP_CLASSES: tuple[str, ...] = (
 
 BENCH2DRIVE_CENTERLINE_CLASS = 3
 """Index of ``Center`` (lane centerlines) in :data:`BENCH2DRIVE_MAP_CLASSES`."""
-
-
-class PGSInputs(NamedTuple):
-    """A planner's outputs in the library frame, ready for the PGS targets and losses.
-
-    Perception fields (lanes, agents) are detached; ``ego_traj`` and ``ego_traj_modes``
-    keep the gradient of the planner's prediction. Invalid entries are zeros with a False
-    mask (never NaN). Indices refer to the stack's own query order, so per-query features
-    can be gathered with the same selection: ``features.gather(1, lane_index[..., None]
-    .expand(-1, -1, D))``.
-
-    Attributes:
-        centerlines: (B, L, P, 2) centerline polylines, metres, library frame.
-        lane_mask: (B, L) bool, centerline-class vectors scoring at least the threshold.
-        point_mask: (B, L, P) bool, finite points of valid lanes.
-        lane_scores: (B, L) centerline-class probability of each selected vector.
-        lane_index: (B, L) long, index of each lane among the stack's map vectors.
-        ego_traj: (B, T, 2) the ego plan of the commanded mode, positions.
-        ego_traj_modes: (B, M, T, 2) every ego mode of the stack, positions.
-        command: (B,) long, the driving command (index of the one-hot ``cmd``).
-        gt_traj: (B, T, 2) expert trajectory, positions; None when no GT was given.
-        gt_mask: (B, T) bool, valid expert steps; None when no GT was given.
-        agent_traj: (B, A, K, T, 2) agents' future centres, absolute positions.
-        agent_size: (B, A, 2) agents' (length, width), metres.
-        agent_mask: (B, A) bool, agents of an allowed class scoring at least the threshold.
-        agent_scores: (B, A, K) mode probabilities of each agent's trajectories.
-        agent_start_xy: (B, A, 2) agents' current box centres.
-        agent_start_heading: (B, A) agents' current headings, radians.
-        agent_index: (B, A) long, index of each agent among the stack's queries.
-        ego_size: (length, width) of the ego in metres, for ``NTPSLoss(ego_size=...)``.
-    """
-
-    centerlines: Tensor
-    lane_mask: Tensor
-    point_mask: Tensor
-    lane_scores: Tensor
-    lane_index: Tensor
-    ego_traj: Tensor
-    ego_traj_modes: Tensor
-    command: Tensor
-    gt_traj: Tensor | None
-    gt_mask: Tensor | None
-    agent_traj: Tensor
-    agent_size: Tensor
-    agent_mask: Tensor
-    agent_scores: Tensor
-    agent_start_xy: Tensor
-    agent_start_heading: Tensor
-    agent_index: Tensor
-    ego_size: tuple[float, float]
 
 
 # --------------------------------------------------------------------------- frames
@@ -459,7 +411,8 @@ def convert_lidar_outputs(
         agent_class_scores: (B, A, C) class probabilities (argmax = class, max = score).
         agent_offsets: (B, A, K, T, 2) agents' trajectories, per-step offsets from the
             box centre.
-        agent_mode_scores: (B, A, K) probabilities of the agents' modes.
+        agent_mode_scores: (B, A, K) probabilities of the agents' modes (the returned
+            ``agent_score_type`` is ``"probabilities"``).
         gt_offsets: (B, T, 2) expert trajectory, per-step offsets; optional.
         gt_masks: (B, T) valid expert steps (bool or 0/1 floats); optional.
         lane_score_thresh: vectors with ``lane_scores >= lane_score_thresh`` are lanes.
@@ -516,8 +469,7 @@ def convert_lidar_outputs(
         gt_offsets=gt_offsets,
         gt_masks=gt_masks,
     )
-    if len(ego_size) != 2:
-        raise ValueError(f"`ego_size` must be (length, width), got {ego_size}")
+    ego_length, ego_width = _check_ego_size(tuple(ego_size))
     device = ego_offsets.device
 
     # Ego plan: differentiable, commanded mode picked with a gather (no host sync).
@@ -601,7 +553,8 @@ def convert_lidar_outputs(
         agent_start_xy=agent_start_xy,
         agent_start_heading=agent_start_heading,
         agent_index=agent_index,
-        ego_size=(float(ego_size[0]), float(ego_size[1])),
+        ego_size=(ego_length, ego_width),
+        agent_score_type="probabilities",
     )
 
 
@@ -670,8 +623,8 @@ def from_vad(
     Dims().check("outs['all_bbox_preds']", boxes, "B A 10")
     gt = None if ego_fut_trajs is None else _squeeze_to("ego_fut_trajs", ego_fut_trajs, 3)
     masks = None if ego_fut_masks is None else _squeeze_to("ego_fut_masks", ego_fut_masks, 2)
-    length = boxes[..., 3].exp()
-    width = boxes[..., 2].exp()
+    length = _exp_size(boxes[..., 3])
+    width = _exp_size(boxes[..., 2])
     heading = mmdet3d_yaw_to_heading(torch.atan2(boxes[..., 6], boxes[..., 7]))
     return convert_lidar_outputs(
         ego_offsets=ego,
@@ -825,7 +778,8 @@ def from_sparsedrive(
     mot_cls = _last(motion_output["classification"], 3, "motion_output['classification']")
     mot_reg = _last(motion_output["prediction"], 5, "motion_output['prediction']")
     plan_cls = _last(planning_output["classification"], 3, "planning_output['classification']")
-    plan_reg = _last(planning_output["prediction"], 4, "planning_output['prediction']")
+    # (B, 1, 3*M, T, 2) per layer: 5-D, so a stacked tensor of layers is 6-D.
+    plan_reg = _last(planning_output["prediction"], 5, "planning_output['prediction']")
     cmd = _squeeze_to("gt_ego_fut_cmd", gt_ego_fut_cmd, 2)
     _check_centerline_class(centerline_class, map_cls)
     if det_box.shape[-1] < 8:
@@ -833,6 +787,7 @@ def from_sparsedrive(
             f"`det_output['prediction']` must have shape (B, A, 11), got {tuple(det_box.shape)}"
         )
     batch, num_cmd = cmd.shape
+    Dims().check("planning_output['prediction']", plan_reg, f"{batch} 1 N T 2")
     steps = plan_reg.shape[-2]
     plan_reg = plan_reg.reshape(batch, num_cmd, -1, steps, 2)
     plan_cls = plan_cls.reshape(batch, num_cmd, -1)
@@ -852,7 +807,7 @@ def from_sparsedrive(
         lane_scores=map_cls.detach().sigmoid()[..., centerline_class],
         agent_xy=det_box[..., 0:2],
         agent_heading=torch.atan2(det_box[..., 6], det_box[..., 7]),
-        agent_size=det_box[..., 3:5].exp(),
+        agent_size=_exp_size(det_box[..., 3:5]),
         agent_class_scores=det_cls.detach().sigmoid(),
         agent_offsets=mot_reg[..., :steps, :],
         agent_mode_scores=mot_cls.detach().sigmoid(),
@@ -865,6 +820,16 @@ def from_sparsedrive(
         max_agents=max_agents,
         ego_size=ego_size,
     )
+
+
+MAX_AGENT_SIZE = 50.0
+"""Largest decoded agent length or width, metres (a log-size is clamped at its log): an
+untrained head's log-size of 50 would otherwise decode to 5e21 m and an infinite loss."""
+
+
+def _exp_size(log_size: Tensor) -> Tensor:
+    """``exp`` of a box log-size, clamped to :data:`MAX_AGENT_SIZE`."""
+    return log_size.clamp(max=math.log(MAX_AGENT_SIZE)).exp()
 
 
 def _check_centerline_class(centerline_class: int, map_cls: Tensor) -> None:

@@ -14,25 +14,32 @@ holds hyper-parameters and delegates to it. Every loss
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
+from . import diagnostics as _diagnostics
 from ._validation import (
     Dims,
+    check_choice,
     check_floating,
+    check_int,
+    check_number,
     check_reduction,
     check_same_device,
+    check_tensor,
     compute_dtype,
     reduce_loss,
 )
+from .inputs import SCORE_TYPES, AgentForecast, EgoStart, PGSInputs
 from .sat import _trajectory_overlap
 from .targets import (
     IGNORE_INDEX,
     NUM_SLOTS,
     LaneSlot,
     RelevantLanes,
+    Snapped,
     label_target_lane,
     stps_targets,
 )
@@ -45,6 +52,7 @@ __all__ = [
     "PGSLossOutput",
     "STPSLoss",
     "mtps_loss",
+    "ntps_hinge",
     "ntps_loss",
     "pgs_loss",
     "stps_loss",
@@ -55,10 +63,34 @@ BENCH2DRIVE_EGO_SIZE = (4.892, 1.837)
 
 
 def _check_class_weights(class_weights: Tensor | None, num_classes: int) -> None:
+    """Shape and dtype of class weights (values: :func:`_class_weight_buffer`, no sync)."""
     if class_weights is None:
         return
-    Dims().check("class_weights", class_weights, f"{num_classes}")
-    check_floating("class_weights", class_weights)
+    Dims().check("class_weights", class_weights, f"{num_classes}", kind="float")
+
+
+def _class_weight_buffer(class_weights: object) -> Tensor | None:
+    """Class weights of a Module, checked once at construction (a host sync, not per step).
+
+    Finite, non-negative, with a positive sum: all-zero weights (e.g. the inverse
+    frequencies of an empty count) would make every MTPS loss 0 without a word.
+    """
+    if class_weights is None:
+        return None
+    if not isinstance(class_weights, Tensor):
+        if isinstance(class_weights, (str, bytes)) or not hasattr(class_weights, "__len__"):
+            raise TypeError(
+                "`class_weights` must be a tensor or a sequence of 3 numbers, "
+                f"got {type(class_weights).__name__}"
+            )
+        class_weights = torch.as_tensor(class_weights, dtype=torch.float32)
+    _check_class_weights(class_weights, NUM_SLOTS)
+    w = class_weights.detach()
+    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or not bool(w.sum() > 0):
+        raise ValueError(
+            f"`class_weights` must be finite and non-negative with a positive sum, got {w.tolist()}"
+        )
+    return w.clone()
 
 
 # --------------------------------------------------------------------------- MTPS
@@ -122,14 +154,17 @@ def mtps_loss(
         # A row without any valid slot is fully unmasked: it is never supervised (its
         # target slot is invalid) and keeps log_softmax finite.
         slot_ok = valid | ~valid.any(dim=-1, keepdim=True)
-    masked = torch.where(slot_ok, x, torch.full_like(x, float("-inf")))
     if num_classes == 0:
         return reduce_loss(x.sum(-1), x.sum(-1), reduction)
-    logp = torch.log_softmax(masked, dim=-1).gather(1, tgt[:, None]).squeeze(1)
     target_ok = slot_ok.gather(1, tgt[:, None]).squeeze(1)
     if valid is not None:
         target_ok = target_ok & valid.any(dim=-1)
     active = in_range & target_ok
+    # Unsupervised rows are zeroed before the softmax: their (possibly NaN) logits must
+    # not reach the gradient through log_softmax's backward.
+    x = torch.where(active[:, None], x, torch.zeros_like(x))
+    masked = torch.where(slot_ok, x, torch.full_like(x, float("-inf")))
+    logp = torch.log_softmax(masked, dim=-1).gather(1, tgt[:, None]).squeeze(1)
     weight = active.to(dtype)
     if class_weights is not None:
         weight = weight * class_weights.to(dtype)[tgt]
@@ -164,17 +199,8 @@ class MTPSLoss(nn.Module):
     ) -> None:
         super().__init__()
         self.reduction = check_reduction(reduction)
-        self.ignore_index = int(ignore_index)
-        if class_weights is not None:
-            if not isinstance(class_weights, Tensor):
-                class_weights = torch.as_tensor(class_weights, dtype=torch.float32)
-            _check_class_weights(class_weights, NUM_SLOTS)
-            if not bool(torch.isfinite(class_weights).all()) or bool((class_weights < 0).any()):
-                raise ValueError(
-                    f"`class_weights` must be finite and non-negative, got {class_weights.tolist()}"
-                )
-            class_weights = class_weights.detach().clone()
-        self.register_buffer("class_weights", class_weights)
+        self.ignore_index = check_int("ignore_index", ignore_index, minimum=-(2**63))
+        self.register_buffer("class_weights", _class_weight_buffer(class_weights))
 
     def forward(self, logits: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
         """See :func:`mtps_loss`."""
@@ -274,32 +300,97 @@ class STPSLoss(nn.Module):
 AGENT_MODES = ("top1", "all", "weighted")
 
 
+class _NTPSConfig(NamedTuple):
+    """Checked NTPS settings (one checker for the function and the Module)."""
+
+    margin: float | None
+    ego_size: tuple[float, float] | Tensor
+    agent_modes: str
+    detach_agents: bool
+
+
 class _NTPSTerms(NamedTuple):
     per_sample: Tensor  # (B,) hinge sum per sample
     collisions: Tensor  # (B, A, T) bool, any (selected) mode overlapping
     num_pairs: Tensor  # () long, overlapping (agent[, mode], t) pairs
 
 
-def _size_tensor(name: str, size: tuple[float, float] | Tensor, batch: int, like: Tensor) -> Tensor:
+def _check_ego_size(ego_size: object) -> tuple[float, float] | Tensor:
+    """A (length, width) pair of finite non-negative floats, or a tensor (checked later)."""
+    if isinstance(ego_size, Tensor):
+        check_floating("ego_size", ego_size)
+        return ego_size
+    if not isinstance(ego_size, (tuple, list)) or len(ego_size) != 2:
+        raise ValueError(f"`ego_size` must be (length, width) in metres, got {ego_size!r}")
+    length = check_number("ego_size[0] (length)", ego_size[0])
+    width = check_number("ego_size[1] (width)", ego_size[1])
+    return (length, width)
+
+
+def _ntps_config(
+    margin: object,
+    ego_size: object,
+    agent_modes: object,
+    detach_agents: object,
+    margin_name: str = "margin",
+) -> _NTPSConfig:
+    """Check the NTPS settings; ``ego_size=None`` is Bench2Drive's ego."""
+    check_choice("agent_modes", agent_modes, AGENT_MODES)
+    if margin is not None:
+        margin = check_number(margin_name, margin)
+    if not isinstance(detach_agents, bool):
+        raise TypeError(f"`detach_agents` must be a bool, got {type(detach_agents).__name__}")
+    if ego_size is None:
+        ego_size = BENCH2DRIVE_EGO_SIZE
+    return _NTPSConfig(margin, _check_ego_size(ego_size), str(agent_modes), detach_agents)
+
+
+def _size_tensor(size: tuple[float, float] | Tensor, batch: int, like: Tensor) -> Tensor:
     """Ego size as a (B, 2) tensor."""
     if isinstance(size, Tensor):
-        check_floating(name, size)
-        check_same_device("ego_traj", like, **{name: size})
+        check_same_device("ego_traj", like, ego_size=size)
         if size.shape == (2,):
             size = size.expand(batch, 2)
-        Dims().check(name, size, f"{batch} 2")
-        return size.to(like.dtype)
-    if len(size) != 2 or not all(isinstance(v, (int, float)) and v >= 0 for v in size):
-        raise ValueError(f"`{name}` must be (length, width) in metres, got {size!r}")
-    return torch.tensor(
-        [float(size[0]), float(size[1])], dtype=like.dtype, device=like.device
-    ).expand(batch, 2)
+        Dims().check("ego_size", size, f"{batch} 2")
+        return torch.nan_to_num(size.to(like.dtype), nan=0.0, posinf=0.0).clamp(min=0)
+    return torch.tensor(size, dtype=like.dtype, device=like.device).expand(batch, 2)
 
 
 def _safe_sqrt(sq: Tensor) -> Tensor:
     """``sqrt`` of a squared norm with a finite (zero) gradient at 0 (coinciding centres)."""
     nonzero = sq > 0
     return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), sq)
+
+
+def ntps_hinge(distance: Tensor, margin: Tensor | float, overlap: Tensor) -> Tensor:
+    r"""The per-step NTPS term of the paper's Eq. 15: a hinge on the centre distance.
+
+    .. math:: \ell_t = \max(0, \beta - \|\hat{x}^{ego}_t - \hat{x}^{agent}_t\|_2)
+              \quad \text{for } t \in T_{coll}, \qquad 0 \text{ otherwise}
+
+    (Eq. 15 of the paper's source; the earlier docstrings called it Eq. 12). The sum of
+    these terms over (agent, t) is the NTPS loss of :func:`ntps_loss`.
+
+    Args:
+        distance: (...) centre distance ``||ego_t - agent_t||_2``, metres.
+        margin: ``beta`` in metres, a float or a tensor broadcasting to ``distance``.
+        overlap: (...) bool, True on the collision steps ``T_coll`` (boxes overlap).
+
+    Returns:
+        (...) the hinge where ``overlap``, 0 elsewhere; its gradient pushes the centres
+        apart while they are closer than the margin.
+
+    Shape:
+        - distance: (...); margin: () or broadcastable; overlap: (...)
+        - output: (...)
+
+    Example:
+        >>> import torch
+        >>> ntps_hinge(torch.tensor([1.0, 4.0, 1.0]), 3.0, torch.tensor([True, True, False]))
+        tensor([2., 0., 0.])
+    """
+    hinge = torch.relu(margin - distance)
+    return torch.where(overlap, hinge, torch.zeros_like(hinge))
 
 
 def _default_start(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -310,8 +401,11 @@ def _default_start(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         y: (T, ...) y coordinates.
 
     Returns:
-        ``(start_x, start_y, heading)``, each (...).
+        ``(start_x, start_y, heading)``, each (...); zeros for T = 0.
     """
+    if x.shape[0] == 0:
+        zeros = x.new_zeros(x.shape[1:])
+        return zeros, zeros, zeros
     if x.shape[0] > 1:
         sx = torch.nan_to_num(x[1] - x[0])
         sy = torch.nan_to_num(y[1] - y[0])
@@ -322,12 +416,41 @@ def _default_start(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return start_x, start_y, torch.atan2(sy, sx)
 
 
+def _clean_scores(scores: Tensor, score_type: str) -> Tensor:
+    """Mode scores with non-finite values made harmless (no host sync).
+
+    Logits: NaN becomes -inf (the mode is never picked, weight 0), +inf the largest
+    finite value. Probabilities: NaN becomes 0, values are clamped to [0, 1].
+    """
+    if score_type == "logits":
+        big = torch.finfo(scores.dtype).max
+        return torch.nan_to_num(scores, nan=-math.inf, posinf=big, neginf=-math.inf)
+    return torch.nan_to_num(scores, nan=0.0, posinf=1.0, neginf=0.0).clamp(0.0, 1.0)
+
+
+def _mode_weights(scores: Tensor, score_type: str) -> Tensor:
+    """(B, A, K) mode weights summing to 1 over K, or 0 where no mode is plausible.
+
+    Logits: ``softmax``. Probabilities (independent per-mode sigmoids): normalised by
+    their sum, so the best mode of VAD-style scores keeps its share. An agent whose
+    logits are all -inf (or NaN), or whose probabilities are all 0, gets weight 0.
+    """
+    s = _clean_scores(scores, score_type)
+    tiny = torch.finfo(s.dtype).tiny
+    if score_type == "probabilities":
+        return s / s.sum(-1, keepdim=True).clamp(min=tiny)
+    ok = s > -math.inf
+    top = torch.where(ok, s, torch.finfo(s.dtype).min).amax(-1, keepdim=True)
+    e = torch.where(ok, torch.exp(torch.where(ok, s, top) - top), 0.0)
+    return e / e.sum(-1, keepdim=True).clamp(min=tiny)
+
+
 def _top1_time_major(agents: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
     """X and y of each agent's best-scoring mode, time-major.
 
     Args:
         agents: (B, A, K, T, 2) multi-modal agent trajectories.
-        scores: (B, A, K) mode scores (the first maximum wins, as ``argmax``).
+        scores: (B, A, K) cleaned mode scores (the first maximum wins, as ``argmax``).
 
     Returns:
         ``(x, y)``, each (T, B, 1, A), contiguous; differentiable in ``agents``.
@@ -343,143 +466,168 @@ def _top1_time_major(agents: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
     return x, y
 
 
-def _ntps_terms(
-    ego_traj: Tensor,
-    agent_traj: Tensor,
-    agent_size: Tensor,
-    *,
-    margin: float | None,
-    ego_size: tuple[float, float] | Tensor,
-    agent_modes: str,
-    detach_agents: bool,
-    agent_mask: Tensor | None,
-    agent_scores: Tensor | None,
-    ego_start_xy: Tensor | None,
-    ego_start_heading: Tensor | None,
-    agent_start_xy: Tensor | None,
-    agent_start_heading: Tensor | None,
-) -> _NTPSTerms:
-    if agent_modes not in AGENT_MODES:
-        raise ValueError(f"`agent_modes` must be one of {AGENT_MODES}, got {agent_modes!r}")
-    if margin is not None and not (isinstance(margin, (int, float)) and margin >= 0):
-        raise ValueError(f"`margin` must be a non-negative number or None, got {margin!r}")
+def _as_forecast(
+    agent_traj: Tensor | AgentForecast | PGSInputs,
+    agent_size: Tensor | None,
+    score_type: str,
+    **tensors: Tensor | None,
+) -> AgentForecast:
+    """The agent arguments of the losses as one :class:`AgentForecast`.
+
+    ``agent_traj`` may already be an ``AgentForecast`` or a ``PGSInputs``; then no other
+    agent argument may be given (two sources of one tensor would be ambiguous).
+    """
+    if isinstance(agent_traj, (AgentForecast, PGSInputs)):
+        given = [k for k, v in tensors.items() if v is not None]
+        given += ["agent_size"] if agent_size is not None else []
+        given += ["agent_score_type"] if score_type != "logits" else []
+        if given:
+            raise ValueError(
+                f"`agent_traj` is a {type(agent_traj).__name__}: give the agent fields in it, "
+                f"not as the arguments {given}"
+            )
+        return agent_traj.agents if isinstance(agent_traj, PGSInputs) else agent_traj
+    if agent_size is None:
+        raise ValueError("`agent_size` (B, A, 2) is required with an `agent_traj` tensor")
+    return AgentForecast(
+        agent_traj,
+        agent_size,
+        mask=tensors.get("mask"),
+        scores=tensors.get("scores"),
+        score_type=score_type,
+        start_xy=tensors.get("start_xy"),
+        start_heading=tensors.get("start_heading"),
+    )
+
+
+def _check_forecast(ego_traj: Tensor, agents: AgentForecast, start: EgoStart) -> bool:
+    """Shape/dtype/device checks of the NTPS inputs; returns whether K is present."""
     dims = Dims()
     dims.check("ego_traj", ego_traj, "B T 2", kind="float")
-    multimodal = agent_traj.dim() == 5
-    dims.check("agent_traj", agent_traj, "B A K T 2" if multimodal else "B A T 2")
-    check_floating("agent_traj", agent_traj)
-    dims.check("agent_size", agent_size, "B A 2", kind="float")
-    dims.optional("agent_mask", agent_mask, "B A", kind="bool")
-    if agent_scores is not None:
-        if not multimodal:
-            raise ValueError(
-                "`agent_scores` (B, A, K) needs multi-modal `agent_traj` (B, A, K, T, 2), "
-                f"got agent_traj of shape {tuple(agent_traj.shape)}"
-            )
-        dims.check("agent_scores", agent_scores, "B A K", kind="float")
-    elif multimodal and agent_modes != "all" and agent_traj.shape[2] > 1:
+    traj = check_tensor("agent_traj", agents.traj)
+    multimodal = traj.dim() == 5
+    dims.check("agent_traj", traj, "B A K T 2" if multimodal else "B A T 2", kind="float")
+    dims.check("agent_size", agents.size, "B A 2", kind="float")
+    dims.optional("agent_mask", agents.mask, "B A", kind="bool")
+    check_choice("agent_score_type", agents.score_type, SCORE_TYPES)
+    if agents.scores is not None and not multimodal:
         raise ValueError(
-            f"agent_modes={agent_modes!r} with K = {agent_traj.shape[2]} modes needs "
-            "`agent_scores` (B, A, K); pass them or use agent_modes='all'"
+            "`agent_scores` (B, A, K) needs multi-modal `agent_traj` (B, A, K, T, 2), "
+            f"got agent_traj of shape {tuple(traj.shape)}"
         )
-    dims.optional("ego_start_xy", ego_start_xy, "B 2")
-    dims.optional("ego_start_heading", ego_start_heading, "B")
-    dims.optional("agent_start_xy", agent_start_xy, "B A 2")
-    dims.optional("agent_start_heading", agent_start_heading, "B A")
+    dims.optional("agent_scores", agents.scores, "B A K", kind="float")
+    dims.optional("ego_start_xy", start.xy, "B 2", kind="float")
+    dims.optional("ego_start_heading", start.heading, "B", kind="float")
+    dims.optional("agent_start_xy", agents.start_xy, "B A 2", kind="float")
+    dims.optional("agent_start_heading", agents.start_heading, "B A", kind="float")
     check_same_device(
         "ego_traj",
         ego_traj,
-        agent_traj=agent_traj,
-        agent_size=agent_size,
-        agent_mask=agent_mask,
-        agent_scores=agent_scores,
-        ego_start_xy=ego_start_xy,
-        ego_start_heading=ego_start_heading,
-        agent_start_xy=agent_start_xy,
-        agent_start_heading=agent_start_heading,
+        **{f"agent_{k}": v for k, v in agents._asdict().items() if isinstance(v, Tensor)},
+        ego_start_xy=start.xy,
+        ego_start_heading=start.heading,
     )
+    return multimodal
 
-    dtype = compute_dtype(ego_traj, agent_traj)
-    batch, num_agents = agent_size.shape[:2]
-    dev = ego_traj.device
-    ego = ego_traj.to(dtype)
-    agents = agent_traj.to(dtype)
-    size = agent_size.to(dtype)
-    scores = None if agent_scores is None else agent_scores.to(dtype)
-    if detach_agents:
-        agents, size = agents.detach(), size.detach()
-        scores = None if scores is None else scores.detach()
-    if not multimodal:
-        agents = agents.unsqueeze(2)  # (B, A, 1, T, 2)
+
+def _select_modes(
+    agents: Tensor, scores: Tensor | None, score_type: str, agent_modes: str
+) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Time-major (T, B, M, A) agent x, y of the modes NTPS uses, and their weights.
+
+    The geometry is time-major: per-agent operands broadcast over outer dims and per-step
+    ego operands over the inner ones, so every elementwise kernel runs long contiguous
+    inner loops. ``"top1"`` keeps one mode per agent before any geometry is built.
+    """
     num_modes = agents.shape[2]
-
-    # Mode selection: "top1" keeps one mode per agent before any geometry is built; the
-    # geometry is time-major (T, B, M, A): per-agent operands broadcast over outer dims
-    # and per-step ego operands over the inner ones, so every elementwise kernel runs long
-    # contiguous (vectorised) inner loops. On (B, A, M, T) the inner loop is T = 6 long and
-    # a broadcast operand made each kernel ~10x slower (78 vs 8 us per op, B=32, A=300).
-    mode_weight: Tensor | None = None
-    if agent_modes == "top1" and num_modes > 1:
-        assert scores is not None
-        ax_raw, ay_raw = _top1_time_major(agents, scores)
-    else:
-        if agent_modes == "weighted" and num_modes > 1:
-            assert scores is not None
-            mode_weight = torch.softmax(scores, dim=-1).transpose(1, 2).contiguous()
-        ax_raw = agents[..., 0].permute(3, 0, 2, 1).contiguous()  # (T, B, M, A)
-        ay_raw = agents[..., 1].permute(3, 0, 2, 1).contiguous()
-    modes_used = ax_raw.shape[2]
-    ex = ego[..., 0].t().contiguous()  # (T, B)
-    ey = ego[..., 1].t().contiguous()
-    # Centre offsets agent - ego (T, B, M, A). Non-finite agent steps never overlap (the
-    # mask below tests them); zeroed here only so that their hinge and gradient are finite.
-    dx = torch.nan_to_num(ax_raw, nan=0.0, posinf=0.0, neginf=0.0) - ex[:, :, None, None]
-    dy = torch.nan_to_num(ay_raw, nan=0.0, posinf=0.0, neginf=0.0) - ey[:, :, None, None]
-
-    with torch.no_grad():
-        ego_det = ego.detach()
-        e_start = torch.zeros(3, batch, dtype=dtype, device=dev)  # x, y, heading
-        if ego_start_xy is not None:
-            e_start[:2] = ego_start_xy.to(dtype).t()
-        if ego_start_heading is not None:
-            e_start[2] = ego_start_heading.to(dtype)
-        esize = _size_tensor("ego_size", ego_size, batch, ego_det)
-        ax_d, ay_d = ax_raw.detach(), ay_raw.detach()
-        if agent_start_xy is None or agent_start_heading is None:
-            a_start = torch.stack(_default_start(ax_d, ay_d))  # (3, B, M, A)
-        else:
-            a_start = torch.empty(3, batch, modes_used, num_agents, dtype=dtype, device=dev)
-        if agent_start_xy is not None:
-            a_start[:2] = agent_start_xy.to(dtype).permute(2, 0, 1).unsqueeze(2)
-        if agent_start_heading is not None:
-            a_start[2] = agent_start_heading.to(dtype).unsqueeze(1)
-        asize = torch.nan_to_num(size.detach()).clamp(min=0)  # (B, A, 2)
-        # Headings from the raw positions: an offset touching a non-finite step is
-        # invalid, so the steps after a gap keep the last good heading.
-        overlap = _trajectory_overlap(  # (T, B, M, A)
-            ax_d,
-            ay_d,
-            ex.detach(),
-            ey.detach(),
-            a_start,
-            e_start,
-            asize.permute(2, 0, 1).contiguous(),
-            esize.t().contiguous(),
+    if num_modes > 1 and agent_modes != "all" and scores is None:
+        raise ValueError(
+            f"agent_modes={agent_modes!r} with K = {num_modes} modes needs "
+            "`agent_scores` (B, A, K); pass them or use agent_modes='all'"
         )
-        if agent_mask is not None:
-            overlap = overlap & agent_mask[None, :, None]
-        if margin is None:
-            r_ego = 0.5 * torch.linalg.vector_norm(esize, dim=-1)  # (B,)
-            r_agent = 0.5 * torch.linalg.vector_norm(asize, dim=-1)  # (B, A)
-            beta = (r_ego[:, None] + r_agent)[None, :, None]  # (1, B, 1, A)
-        else:
-            beta = torch.full((), float(margin), dtype=dtype, device=dev)
+    if agent_modes == "top1" and num_modes > 1 and scores is not None:
+        ax, ay = _top1_time_major(agents, _clean_scores(scores, score_type))
+        return ax, ay, None
+    weight = None
+    if agent_modes == "weighted" and num_modes > 1 and scores is not None:
+        weight = _mode_weights(scores, score_type).transpose(1, 2).contiguous()  # (B, K, A)
+    ax = agents[..., 0].permute(3, 0, 2, 1).contiguous()  # (T, B, M, A)
+    ay = agents[..., 1].permute(3, 0, 2, 1).contiguous()
+    return ax, ay, weight
 
-    centre_gap = _safe_sqrt(dx * dx + dy * dy)  # (T, B, M, A)
-    hinge = torch.relu(beta - centre_gap)
+
+def _start_states(
+    ax: Tensor, ay: Tensor, agents: AgentForecast, start: EgoStart, batch: int
+) -> tuple[Tensor, Tensor]:
+    """Agent (3, B, M, A) and ego (3, B) start states (x, y, heading), no gradient."""
+    dtype, dev = ax.dtype, ax.device
+    e_start = torch.zeros(3, batch, dtype=dtype, device=dev)
+    if start.xy is not None:
+        e_start[:2] = torch.nan_to_num(start.xy.to(dtype)).t()
+    if start.heading is not None:
+        e_start[2] = torch.nan_to_num(start.heading.to(dtype))
+    a_start = torch.stack(_default_start(ax, ay))  # (3, B, M, A)
+    if agents.start_xy is not None:
+        a_start[:2] = torch.nan_to_num(agents.start_xy.to(dtype)).permute(2, 0, 1).unsqueeze(2)
+    if agents.start_heading is not None:
+        a_start[2] = torch.nan_to_num(agents.start_heading.to(dtype)).unsqueeze(1)
+    return a_start, e_start
+
+
+def _overlap_mask(
+    ax: Tensor, ay: Tensor, ego: Tensor, agents: AgentForecast, a_start: Tensor,
+    e_start: Tensor, asize: Tensor, esize: Tensor,
+) -> Tensor:  # fmt: skip
+    """(T, B, M, A) bool SAT overlap of the future ego and agent boxes (no gradient)."""
+    if ax.shape[0] == 0:  # T = 0: no step, no overlap
+        return torch.zeros(ax.shape, dtype=torch.bool, device=ax.device)
+    ex, ey = ego[..., 0].t().contiguous(), ego[..., 1].t().contiguous()  # (T, B)
+    # Headings from the raw positions: an offset touching a non-finite step is invalid,
+    # so the steps after a gap keep the last good heading.
+    overlap = _trajectory_overlap(
+        ax, ay, ex, ey, a_start, e_start, asize.permute(2, 0, 1).contiguous(),
+        esize.t().contiguous(),
+    )  # fmt: skip
+    real = torch.isfinite(agents.size).all(-1)  # non-finite sizes: not an agent
+    if agents.mask is not None:
+        real = real & agents.mask
+    return overlap & real[None, :, None]
+
+
+def _ntps_terms(
+    ego_traj: Tensor, agents: AgentForecast, start: EgoStart, cfg: _NTPSConfig
+) -> _NTPSTerms:
+    """The NTPS hinge sums (Eq. 15) and overlap masks of a checked configuration."""
+    multimodal = _check_forecast(ego_traj, agents, start)
+    dtype = compute_dtype(ego_traj, agents.traj)
+    batch = agents.size.shape[0]
+    ego = ego_traj.to(dtype)
+    traj, size = agents.traj.to(dtype), agents.size.to(dtype)
+    scores = None if agents.scores is None else agents.scores.to(dtype)
+    if cfg.detach_agents:
+        traj, size = traj.detach(), size.detach()
+        scores = None if scores is None else scores.detach()
+    traj = traj if multimodal else traj.unsqueeze(2)  # (B, A, K, T, 2)
+    ax, ay, mode_weight = _select_modes(traj, scores, agents.score_type, cfg.agent_modes)
+    # Centre offsets agent - ego (T, B, M, A). Non-finite agent steps never overlap (the
+    # mask tests them); zeroed here only so that their hinge and gradient are finite.
+    dx = torch.nan_to_num(ax, nan=0.0, posinf=0.0, neginf=0.0) - ego[..., 0].t()[..., None, None]
+    dy = torch.nan_to_num(ay, nan=0.0, posinf=0.0, neginf=0.0) - ego[..., 1].t()[..., None, None]
+    with torch.no_grad():
+        ax_d, ay_d = ax.detach(), ay.detach()
+        a_start, e_start = _start_states(ax_d, ay_d, agents, start, batch)
+        esize = _size_tensor(cfg.ego_size, batch, ego)
+        asize = torch.nan_to_num(size.detach(), nan=0.0, posinf=0.0).clamp(min=0)  # (B, A, 2)
+        overlap = _overlap_mask(ax_d, ay_d, ego.detach(), agents, a_start, e_start, asize, esize)
+        if cfg.margin is None:  # hypot: no overflow for huge (mis-decoded) sizes
+            r_ego = 0.5 * torch.hypot(esize[..., 0], esize[..., 1])  # (B,)
+            r_agent = 0.5 * torch.hypot(asize[..., 0], asize[..., 1])  # (B, A)
+            beta: Tensor | float = (r_ego[:, None] + r_agent)[None, :, None]  # (1, B, 1, A)
+        else:
+            beta = cfg.margin
+    contrib = ntps_hinge(_safe_sqrt(dx * dx + dy * dy), beta, overlap)
     if mode_weight is not None:
-        hinge = hinge * mode_weight
-    contrib = torch.where(overlap, hinge, torch.zeros_like(hinge))
+        contrib = contrib * mode_weight
     per_sample = contrib.sum(dim=(0, 2, 3))
     collisions = overlap.any(dim=2).permute(1, 2, 0)  # (B, A, T)
     return _NTPSTerms(per_sample, collisions, overlap.sum())
@@ -487,15 +635,17 @@ def _ntps_terms(
 
 def ntps_loss(
     ego_traj: Tensor,
-    agent_traj: Tensor,
-    agent_size: Tensor,
+    agent_traj: Tensor | AgentForecast | PGSInputs,
+    agent_size: Tensor | None = None,
     *,
     margin: float | None = None,
-    ego_size: tuple[float, float] | Tensor = BENCH2DRIVE_EGO_SIZE,
+    ego_size: tuple[float, float] | Tensor | None = None,
     agent_modes: str = "top1",
     detach_agents: bool = True,
     agent_mask: Tensor | None = None,
     agent_scores: Tensor | None = None,
+    agent_score_type: str = "logits",
+    ego_start: EgoStart | None = None,
     ego_start_xy: Tensor | None = None,
     ego_start_heading: Tensor | None = None,
     agent_start_xy: Tensor | None = None,
@@ -508,7 +658,8 @@ def ntps_loss(
     sizes, with each step's heading from its offset to the previous point
     (:func:`~pgs_supervision.sat.trajectory_boxes`). Where the ego box and an agent box
     overlap at step ``t`` (SAT, :func:`~pgs_supervision.sat.box_overlap`; the mask carries
-    no gradient), the step contributes the hinge (paper Eq. 12)
+    no gradient), the step contributes the hinge of the paper's Eq. 15
+    (:func:`ntps_hinge`)
 
     .. math:: \max(0, \beta - \|\hat{x}^{ego}_t - \hat{x}^{agent}_t\|_2)
 
@@ -523,19 +674,30 @@ def ntps_loss(
     cars, 3.1 m for the ego and a pedestrian): every overlapping step is penalised and
     the penalty vanishes with the overlap. A float sets one margin for all pairs.
 
+    Mode scores: ``agent_score_type="logits"`` (softmax over K gives the probabilities)
+    or ``"probabilities"`` (per-mode values in [0, 1] such as VAD's sigmoids; the
+    adapters' :class:`~pgs_supervision.PGSInputs` say so themselves). Non-finite scores
+    are never NaN in the result: a NaN logit is -inf (never picked, weight 0), +inf the
+    largest float; an agent whose logits are all -inf (or whose probabilities are all 0)
+    gets weight 0 under ``"weighted"`` and its first mode under ``"top1"``.
+
     Args:
         ego_traj: (B, T, 2) planned ego positions (box centres), metres.
-        agent_traj: (B, A, T, 2) or (B, A, K, T, 2) predicted agent positions.
-        agent_size: (B, A, 2) agent (length, width).
+        agent_traj: (B, A, T, 2) or (B, A, K, T, 2) predicted agent positions, or an
+            :class:`~pgs_supervision.AgentForecast` / :class:`~pgs_supervision.PGSInputs`
+            holding every agent field (then give none of the agent arguments).
+        agent_size: (B, A, 2) agent (length, width); agents with a non-finite size are
+            ignored.
         margin: hinge margin ``beta`` in metres; ``None``: per pair ``R_ego + R_agent``.
-        ego_size: ego (length, width), a pair or a (B, 2) / (2,) tensor; default the
-            Bench2Drive ego.
+        ego_size: ego (length, width), a pair or a (B, 2) / (2,) tensor; ``None``: the
+            ``PGSInputs``' ego size when given one, else :data:`BENCH2DRIVE_EGO_SIZE`.
         agent_modes: ``"top1"`` (highest score; the default), ``"all"`` (every mode as
-            an agent) or ``"weighted"`` (hinge weighted by the mode probability
-            ``softmax(agent_scores)``).
+            an agent) or ``"weighted"`` (hinge weighted by the mode probability).
         detach_agents: stop gradients into agent trajectories, sizes and scores.
         agent_mask: (B, A) bool real agents; non-finite agent steps are ignored too.
-        agent_scores: (B, A, K) mode logits (softmax over K gives probabilities).
+        agent_scores: (B, A, K) mode scores, of type ``agent_score_type``.
+        agent_score_type: ``"logits"`` or ``"probabilities"``.
+        ego_start: :class:`~pgs_supervision.EgoStart`, the grouped form of the next two.
         ego_start_xy: (B, 2) current ego position; default the origin (ego frame).
         ego_start_heading: (B,) current ego heading; default 0.
         agent_start_xy: (B, A, 2) current agent centres; default extrapolated backwards
@@ -547,7 +709,7 @@ def ntps_loss(
 
     Returns:
         The loss, float32 (float64 for float64 inputs); 0 with a gradient path when no
-        box overlaps or there are no agents.
+        box overlaps, there are no agents or no steps.
 
     Shape:
         - ego_traj: (B, T, 2); agent_traj: (B, A, T, 2) or (B, A, K, T, 2)
@@ -555,23 +717,56 @@ def ntps_loss(
         - output: (B,) for ``"none"``, else ()
     """
     check_reduction(reduction)
-    terms = _ntps_terms(
-        ego_traj,
+    inputs_ego = agent_traj.ego_size if isinstance(agent_traj, PGSInputs) else None
+    cfg = _ntps_config(margin, _one_ego_size(ego_size, inputs_ego), agent_modes, detach_agents)
+    agents = _as_forecast(
         agent_traj,
         agent_size,
-        margin=margin,
-        ego_size=ego_size,
-        agent_modes=agent_modes,
-        detach_agents=detach_agents,
-        agent_mask=agent_mask,
-        agent_scores=agent_scores,
-        ego_start_xy=ego_start_xy,
-        ego_start_heading=ego_start_heading,
-        agent_start_xy=agent_start_xy,
-        agent_start_heading=agent_start_heading,
+        agent_score_type,
+        mask=agent_mask,
+        scores=agent_scores,
+        start_xy=agent_start_xy,
+        start_heading=agent_start_heading,
     )
+    start = _as_ego_start(ego_start, ego_start_xy, ego_start_heading)
+    terms = _ntps_terms(check_tensor("ego_traj", ego_traj), agents, start, cfg)
     per = terms.per_sample
     return reduce_loss(per, torch.ones_like(per), reduction)
+
+
+def _one_ego_size(
+    ego_size: tuple[float, float] | Tensor | None, from_inputs: tuple[float, float] | None
+) -> tuple[float, float] | Tensor | None:
+    """The ego size to use; raise when the argument and the ``PGSInputs`` disagree."""
+    if from_inputs is None:
+        return ego_size
+    if ego_size is None:
+        return from_inputs
+    mine = _check_ego_size(ego_size)
+    theirs = _check_ego_size(from_inputs)
+    if isinstance(mine, Tensor) or isinstance(theirs, Tensor) or not _same_pair(mine, theirs):
+        raise ValueError(
+            f"`ego_size` {ego_size!r} disagrees with the inputs' ego_size {from_inputs!r}; "
+            "pass one of them (ego_size=None takes the inputs')"
+        )
+    return mine
+
+
+def _same_pair(a: tuple[float, float], b: tuple[float, float]) -> bool:
+    return abs(a[0] - b[0]) <= 1e-6 and abs(a[1] - b[1]) <= 1e-6
+
+
+def _as_ego_start(
+    ego_start: EgoStart | None, xy: Tensor | None, heading: Tensor | None
+) -> EgoStart:
+    """The ego start state from the grouped or the separate arguments (not both)."""
+    if ego_start is None:
+        return EgoStart(xy, heading)
+    if not isinstance(ego_start, EgoStart):
+        raise TypeError(f"`ego_start` must be an EgoStart, got {type(ego_start).__name__}")
+    if xy is not None or heading is not None:
+        raise ValueError("pass either `ego_start` or `ego_start_xy`/`ego_start_heading`")
+    return ego_start
 
 
 class NTPSLoss(nn.Module):
@@ -580,7 +775,8 @@ class NTPSLoss(nn.Module):
     Args:
         margin: hinge margin in metres; ``None`` (default): per pair the sum of the
             two boxes' circumradii, see :func:`ntps_loss` for how to choose it.
-        ego_size: ego (length, width) in metres.
+        ego_size: ego (length, width) in metres; ``None``: the ``PGSInputs``' when the
+            forward gets one, else :data:`BENCH2DRIVE_EGO_SIZE`.
         agent_modes: ``"top1" | "all" | "weighted"``.
         detach_agents: stop gradients into agent predictions.
         reduction: ``"none" | "mean" | "sum"``.
@@ -594,34 +790,29 @@ class NTPSLoss(nn.Module):
     def __init__(
         self,
         margin: float | None = None,
-        ego_size: tuple[float, float] = BENCH2DRIVE_EGO_SIZE,
+        ego_size: tuple[float, float] | None = None,
         agent_modes: str = "top1",
         detach_agents: bool = True,
         reduction: str = "mean",
     ) -> None:
         super().__init__()
-        if agent_modes not in AGENT_MODES:
-            raise ValueError(f"`agent_modes` must be one of {AGENT_MODES}, got {agent_modes!r}")
-        if margin is not None and not (
-            isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0
-        ):
-            raise ValueError(f"`margin` must be a non-negative number or None, got {margin!r}")
-        if len(ego_size) != 2 or min(ego_size) < 0:
-            raise ValueError(f"`ego_size` must be (length, width) in metres, got {ego_size!r}")
-        self.margin = None if margin is None else float(margin)
-        self.ego_size = (float(ego_size[0]), float(ego_size[1]))
+        _ntps_config(margin, ego_size, agent_modes, detach_agents)  # the function's checker
+        self.margin = margin
+        self.ego_size = ego_size
         self.agent_modes = agent_modes
-        self.detach_agents = bool(detach_agents)
+        self.detach_agents = detach_agents
         self.reduction = check_reduction(reduction)
 
     def forward(
         self,
         ego_traj: Tensor,
-        agent_traj: Tensor,
-        agent_size: Tensor,
+        agent_traj: Tensor | AgentForecast | PGSInputs,
+        agent_size: Tensor | None = None,
         *,
         agent_mask: Tensor | None = None,
         agent_scores: Tensor | None = None,
+        agent_score_type: str = "logits",
+        ego_start: EgoStart | None = None,
         ego_start_xy: Tensor | None = None,
         ego_start_heading: Tensor | None = None,
         agent_start_xy: Tensor | None = None,
@@ -638,6 +829,8 @@ class NTPSLoss(nn.Module):
             detach_agents=self.detach_agents,
             agent_mask=agent_mask,
             agent_scores=agent_scores,
+            agent_score_type=agent_score_type,
+            ego_start=ego_start,
             ego_start_xy=ego_start_xy,
             ego_start_heading=ego_start_heading,
             agent_start_xy=agent_start_xy,
@@ -690,47 +883,153 @@ class PGSLossOutput(NamedTuple):
     num_ignored: Tensor
 
 
-def _pgs_targets(
-    lanes: RelevantLanes,
-    gt_traj: Tensor,
-    gt_mask: Tensor | None,
-    radius: float | Tensor,
-    horizon: int | None,
-    terminal: int,
-    snap: bool,
-    mode: str,
-) -> tuple[Tensor, Tensor | None, Tensor | None]:
-    """The no-gradient part of :func:`pgs_loss`: target lane and (``snap``) STPS target.
+class _PGSConfig(NamedTuple):
+    """Checked settings of :func:`pgs_loss` (one checker for the function and Module)."""
 
-    Returns ``(target_lane, stps_target, stps_snapped)``, the last two None without
-    ``snap``.
-    """
-    target_lane = label_target_lane(
-        lanes, gt_traj, gt_mask=gt_mask, horizon=horizon, terminal=terminal
+    weights: tuple[float, float, float, float]  # mtps, stps, ntps, imitation
+    label_horizon: int | None
+    label_terminal: int
+    stps_radius: float | Tensor
+    stps_mode: str
+    ntps: _NTPSConfig
+
+
+def _pgs_config(
+    w_mtps: object,
+    w_stps: object,
+    w_ntps: object,
+    w_imitation: object,
+    label_horizon: object,
+    label_terminal: object,
+    stps_radius: object,
+    stps_mode: object,
+    ntps: _NTPSConfig,
+) -> _PGSConfig:
+    weights = (
+        check_number("w_mtps", w_mtps),
+        check_number("w_stps", w_stps),
+        check_number("w_ntps", w_ntps),
+        check_number("w_imitation", w_imitation),
     )
-    if not snap:
-        return target_lane, None, None
-    snapped = stps_targets(lanes, target_lane, gt_traj, radius, gt_mask=gt_mask, mode=mode)
-    return target_lane, snapped.points, snapped.snapped
+    horizon = None if label_horizon is None else check_int("label_horizon", label_horizon)
+    terminal = check_int("label_terminal", label_terminal)
+    if isinstance(stps_radius, Tensor):
+        check_floating("stps_radius", stps_radius)
+        radius: float | Tensor = stps_radius
+    else:
+        radius = check_number("stps_radius", stps_radius)
+    mode = check_choice("stps_mode", stps_mode, ("point", "segment"))
+    return _PGSConfig(weights, horizon, terminal, radius, mode, ntps)
 
 
-def _check_weights(**weights: float) -> None:
-    for name, w in weights.items():
-        if not isinstance(w, (int, float)) or not math.isfinite(w) or w < 0:
-            raise ValueError(f"`{name}` must be a finite non-negative number, got {w!r}")
+def _pgs_targets(
+    lanes: RelevantLanes | None, gt_traj: Tensor, gt_mask: Tensor | None, cfg: _PGSConfig
+) -> tuple[Tensor, Snapped]:
+    """The no-gradient part of :func:`pgs_loss`: target lane and STPS target.
+
+    Without lanes every sample is ignored; without STPS the target is the expert.
+    """
+    batch, steps = gt_traj.shape[:2]
+    dev = gt_traj.device
+    if lanes is None:
+        target_lane = torch.full((batch,), IGNORE_INDEX, dtype=torch.long, device=dev)
+    else:
+        target_lane = label_target_lane(
+            lanes, gt_traj, gt_mask=gt_mask, horizon=cfg.label_horizon, terminal=cfg.label_terminal
+        )
+    if lanes is None or cfg.weights[1] == 0:
+        dtype = compute_dtype(gt_traj)
+        unsnapped = torch.zeros(batch, steps, dtype=torch.bool, device=dev)
+        return target_lane, Snapped(gt_traj.detach().to(dtype), unsnapped)
+    snapped = stps_targets(
+        lanes, target_lane, gt_traj, cfg.stps_radius, gt_mask=gt_mask, mode=cfg.stps_mode
+    )
+    return target_lane, snapped
 
 
-def pgs_loss(
+def _check_pgs_inputs(
     lane_logits: Tensor | None,
     ego_traj: Tensor,
     lanes: RelevantLanes | None,
     gt_traj: Tensor,
+    gt_mask: Tensor | None,
+    agents: AgentForecast | None,
+    cfg: _PGSConfig,
+) -> None:
+    w_mtps, w_stps, w_ntps, _ = cfg.weights
+    dims = Dims()
+    per_slot = check_tensor("ego_traj", ego_traj).dim() == 4
+    dims.check("ego_traj", ego_traj, "B 3 T 2" if per_slot else "B T 2", kind="float")
+    dims.check("gt_traj", gt_traj, "B T 2", kind="float")
+    dims.optional("gt_mask", gt_mask, "B T", kind="bool")
+    if lane_logits is not None:
+        dims.check("lane_logits", lane_logits, "B 3", kind="float")
+    elif w_mtps > 0:
+        raise ValueError("`lane_logits` (B, 3) is required when w_mtps > 0")
+    if lanes is not None:
+        if not isinstance(lanes, RelevantLanes):
+            raise TypeError(f"`lanes` must be RelevantLanes, got {type(lanes).__name__}")
+        dims.check("lanes.valid", lanes.valid, "B 3", kind="bool")
+    elif w_mtps > 0 or w_stps > 0:
+        raise ValueError("`lanes` (RelevantLanes) is required when w_mtps > 0 or w_stps > 0")
+    if w_ntps > 0 and agents is None:
+        raise ValueError(
+            "`agent_traj` and `agent_size` are required when w_ntps > 0 "
+            "(pass tensors with A = 0 for scenes without agents)"
+        )
+    check_same_device("ego_traj", ego_traj, gt_traj=gt_traj, lane_logits=lane_logits)
+
+
+def _supervised_plan(ego_traj: Tensor, target_lane: Tensor) -> Tensor:
+    """(B, T, 2): the target slot's trajectory (CURRENT's for ignored samples)."""
+    if ego_traj.dim() == 3:
+        return ego_traj
+    batch, _, steps, _ = ego_traj.shape
+    ignored = (target_lane < 0) | (target_lane >= NUM_SLOTS)
+    slot = torch.where(ignored, torch.full_like(target_lane, LaneSlot.CURRENT), target_lane)
+    return ego_traj.gather(1, slot[:, None, None, None].expand(batch, 1, steps, 2)).squeeze(1)
+
+
+def _unpack_inputs(
+    ego_traj: Tensor | PGSInputs,
+    gt_traj: Tensor | None,
+    gt_mask: Tensor | None,
+    agents: AgentForecast | None,
+    ego_start: EgoStart,
+) -> tuple[Tensor, Tensor, Tensor | None, AgentForecast | None, EgoStart]:
+    """``(ego_traj, gt_traj, gt_mask, agents, ego_start)`` from a ``PGSInputs`` or as given."""
+    if not isinstance(ego_traj, PGSInputs):
+        if gt_traj is None:
+            raise ValueError("`gt_traj` (B, T, 2) is required with an `ego_traj` tensor")
+        return ego_traj, gt_traj, gt_mask, agents, ego_start
+    given = [
+        name
+        for name, v in (("gt_traj", gt_traj), ("gt_mask", gt_mask), ("agents", agents))
+        if v is not None
+    ]
+    if given or ego_start != EgoStart():
+        raise ValueError(
+            f"`ego_traj` is a PGSInputs: do not also pass {given or ['ego_start']}, "
+            "they are read from it"
+        )
+    if ego_traj.gt_traj is None:
+        raise ValueError("the PGSInputs has no expert trajectory (`gt_traj` is None)")
+    return ego_traj.ego_traj, ego_traj.gt_traj, ego_traj.gt_mask, ego_traj.agents, EgoStart()
+
+
+def pgs_loss(
+    lane_logits: Tensor | None,
+    ego_traj: Tensor | PGSInputs,
+    lanes: RelevantLanes | None,
+    gt_traj: Tensor | None = None,
     *,
     gt_mask: Tensor | None = None,
-    agent_traj: Tensor | None = None,
+    agent_traj: Tensor | AgentForecast | None = None,
     agent_size: Tensor | None = None,
     agent_mask: Tensor | None = None,
     agent_scores: Tensor | None = None,
+    agent_score_type: str = "logits",
+    ego_start: EgoStart | None = None,
     ego_start_xy: Tensor | None = None,
     ego_start_heading: Tensor | None = None,
     agent_start_xy: Tensor | None = None,
@@ -745,20 +1044,21 @@ def pgs_loss(
     stps_radius: float | Tensor = 1.75,
     stps_mode: str = "point",
     ntps_margin: float | None = None,
-    ego_size: tuple[float, float] | Tensor = BENCH2DRIVE_EGO_SIZE,
+    ego_size: tuple[float, float] | Tensor | None = None,
     agent_modes: str = "top1",
     detach_agents: bool = True,
 ) -> PGSLossOutput:
-    """The PGS part of the paper's objective ``L'_total`` (Eq. 13), with its labels.
+    """The PGS part of the paper's objective ``L'_total`` (Eq. 16), with its labels.
 
-    ``total = w_mtps * MTPS + w_stps * STPS + w_ntps * NTPS + w_imitation * L1(plan, gt)``.
-    The labels are built here from the :class:`~pgs_supervision.RelevantLanes` the planner
-    used in its forward pass: the target lane (:func:`~pgs_supervision.label_target_lane`)
-    and the STPS target (:func:`~pgs_supervision.stps_targets`). With per-slot ego
-    trajectories (B, 3, T, 2), the target slot's trajectory is the supervised ``plan``;
-    ignored samples (no target lane) supervise the CURRENT slot with the un-snapped expert
-    trajectory. A term whose weight is 0 is not computed at all (its entry is a constant
-    0 outside the graph), so the paper's ablations are weight settings:
+    ``total = w_mtps * MTPS + w_stps * STPS + w_ntps * NTPS + w_imitation * L1(plan, gt)``
+    (MTPS Eq. 11, STPS Eq. 14, NTPS Eq. 15). The labels are built here from the
+    :class:`~pgs_supervision.RelevantLanes` the planner used in its forward pass: the
+    target lane (:func:`~pgs_supervision.label_target_lane`) and the STPS target
+    (:func:`~pgs_supervision.stps_targets`). With per-slot ego trajectories (B, 3, T, 2),
+    the target slot's trajectory is the supervised ``plan``; ignored samples (no target
+    lane) supervise the CURRENT slot with the un-snapped expert trajectory. A term whose
+    weight is 0 is not computed at all (its entry is a constant 0 outside the graph), so
+    the paper's ablations are weight settings:
 
     ============  ======  ======  ======  ===========
     variant       w_mtps  w_stps  w_ntps  w_imitation
@@ -771,18 +1071,25 @@ def pgs_loss(
     self          1       0.3     1       0
     ============  ======  ======  ======  ===========
 
+    The first call (and every N-th, see :mod:`pgs_supervision.diagnostics`) checks the
+    inputs for frame, unit and padding mistakes and warns once per finding.
+
     Args:
         lane_logits: (B, 3) slot scores; may be ``None`` when ``w_mtps == 0``.
-        ego_traj: (B, 3, T, 2) per-slot or (B, T, 2) single planned trajectory.
+        ego_traj: (B, 3, T, 2) per-slot or (B, T, 2) single planned trajectory, or an
+            adapter's :class:`~pgs_supervision.PGSInputs` (then the expert trajectory,
+            agents, ego start and ego size come from it: pass none of them).
         lanes: the planner's relevant lanes; may be ``None`` when ``w_mtps`` and
             ``w_stps`` are 0 (then no target lane is computed).
         gt_traj: (B, T, 2) expert trajectory.
         gt_mask: (B, T) bool valid expert steps.
-        agent_traj: (B, A, T, 2) or (B, A, K, T, 2) predicted agent motion (needed when
-            ``w_ntps > 0``).
+        agent_traj: (B, A, T, 2) or (B, A, K, T, 2) predicted agent motion, or an
+            :class:`~pgs_supervision.AgentForecast` (needed when ``w_ntps > 0``).
         agent_size: (B, A, 2) agent (length, width).
         agent_mask: (B, A) bool real agents.
-        agent_scores: (B, A, K) agent mode logits.
+        agent_scores: (B, A, K) agent mode scores, of type ``agent_score_type``.
+        agent_score_type: ``"logits"`` or ``"probabilities"``, see :func:`ntps_loss`.
+        ego_start: :class:`~pgs_supervision.EgoStart`, the grouped form of the next two.
         ego_start_xy: (B, 2) current ego position (default origin).
         ego_start_heading: (B,) current ego heading (default 0).
         agent_start_xy: (B, A, 2) current agent centres.
@@ -802,7 +1109,9 @@ def pgs_loss(
         stps_mode: ``"point"`` (paper) or ``"segment"``, see
             :func:`~pgs_supervision.snap_to_centerline`.
         ntps_margin: NTPS hinge margin, see :func:`ntps_loss`.
-        ego_size: ego (length, width) in metres.
+        ego_size: ego (length, width) in metres; ``None``: the ``PGSInputs``' when given
+            one, else :data:`BENCH2DRIVE_EGO_SIZE`. A value that disagrees with the
+            ``PGSInputs``' raises.
         agent_modes: ``"top1" | "all" | "weighted"``, see :func:`ntps_loss`.
         detach_agents: stop NTPS gradients into agent predictions.
 
@@ -815,111 +1124,77 @@ def pgs_loss(
         - output total/mtps/stps/ntps/imitation: (); target_lane: (B,);
           stps_target, plan: (B, T, 2); collisions: (B, A, T)
     """
-    _check_weights(w_mtps=w_mtps, w_stps=w_stps, w_ntps=w_ntps, w_imitation=w_imitation)
-    dims = Dims()
-    per_slot = ego_traj.dim() == 4
-    dims.check("ego_traj", ego_traj, "B 3 T 2" if per_slot else "B T 2", kind="float")
-    dims.check("gt_traj", gt_traj, "B T 2", kind="float")
-    dims.optional("gt_mask", gt_mask, "B T", kind="bool")
-    if lane_logits is not None:
-        dims.check("lane_logits", lane_logits, "B 3")
-    elif w_mtps > 0:
-        raise ValueError("`lane_logits` (B, 3) is required when w_mtps > 0")
-    if lanes is not None:
-        dims.check("lanes.valid", lanes.valid, "B 3")
-    elif w_mtps > 0 or w_stps > 0:
-        raise ValueError("`lanes` (RelevantLanes) is required when w_mtps > 0 or w_stps > 0")
-    if w_ntps > 0 and (agent_traj is None or agent_size is None):
-        raise ValueError(
-            "`agent_traj` and `agent_size` are required when w_ntps > 0 "
-            "(pass tensors with A = 0 for scenes without agents)"
-        )
-    check_same_device("ego_traj", ego_traj, gt_traj=gt_traj, lane_logits=lane_logits)
+    from_inputs = ego_traj.ego_size if isinstance(ego_traj, PGSInputs) else None
+    ego_size = _one_ego_size(ego_size, from_inputs)
+    ntps_cfg = _ntps_config(ntps_margin, ego_size, agent_modes, detach_agents, "ntps_margin")
+    cfg = _pgs_config(
+        w_mtps, w_stps, w_ntps, w_imitation, label_horizon, label_terminal, stps_radius,
+        stps_mode, ntps_cfg,
+    )  # fmt: skip
+    _check_class_weights(class_weights, NUM_SLOTS)
+    agents = None
+    if agent_traj is not None:
+        agents = _as_forecast(
+            agent_traj, agent_size, agent_score_type, mask=agent_mask, scores=agent_scores,
+            start_xy=agent_start_xy, start_heading=agent_start_heading,
+        )  # fmt: skip
+    start = _as_ego_start(ego_start, ego_start_xy, ego_start_heading)
+    ego, gt, mask, agents, start = _unpack_inputs(ego_traj, gt_traj, gt_mask, agents, start)
+    return _pgs_terms(lane_logits, ego, lanes, gt, mask, agents, start, class_weights, cfg)
 
+
+def _pgs_terms(
+    lane_logits: Tensor | None,
+    ego_traj: Tensor,
+    lanes: RelevantLanes | None,
+    gt_traj: Tensor,
+    gt_mask: Tensor | None,
+    agents: AgentForecast | None,
+    start: EgoStart,
+    class_weights: Tensor | None,
+    cfg: _PGSConfig,
+) -> PGSLossOutput:
+    """:func:`pgs_loss` on unpacked, checked settings."""
+    _check_pgs_inputs(lane_logits, ego_traj, lanes, gt_traj, gt_mask, agents, cfg)
+    w_mtps, w_stps, w_ntps, w_imitation = cfg.weights
+    if _diagnostics.due():
+        _diagnostics.check_once(
+            lanes=lanes, gt_traj=gt_traj, gt_mask=gt_mask, agents=agents, ego_start=start
+        )
     dtype = compute_dtype(ego_traj, gt_traj)
-    batch, steps = gt_traj.shape[0], gt_traj.shape[1]
+    batch, steps = gt_traj.shape[:2]
     dev = ego_traj.device
     zero = torch.zeros((), dtype=dtype, device=dev)
-
-    snap = w_stps > 0 and lanes is not None
-    stps_target: Tensor | None = None
-    stps_snapped: Tensor | None = None
-    if lanes is not None:
-        args = (lanes, gt_traj, gt_mask, stps_radius, label_horizon, label_terminal, snap)
-        target_lane, stps_target, stps_snapped = _pgs_targets(*args, stps_mode)
-    else:
-        target_lane = torch.full((batch,), IGNORE_INDEX, dtype=torch.long, device=dev)
-    ignored = (target_lane < 0) | (target_lane >= NUM_SLOTS)
-
-    if per_slot:
-        slot = torch.where(ignored, torch.full_like(target_lane, LaneSlot.CURRENT), target_lane)
-        plan = ego_traj.gather(1, slot[:, None, None, None].expand(batch, 1, steps, 2)).squeeze(1)
-    else:
-        plan = ego_traj
-
-    if stps_target is None or stps_snapped is None:
-        stps_target = gt_traj.detach().to(dtype)
-        stps_snapped = torch.zeros(batch, steps, dtype=torch.bool, device=dev)
-
-    mtps = (
-        mtps_loss(
-            lane_logits,
-            target_lane,
-            lanes.valid,
-            class_weights=class_weights,
-        )
-        if w_mtps > 0 and lane_logits is not None and lanes is not None
-        else zero
-    )
-    stps = stps_loss(plan, stps_target, gt_mask) if w_stps > 0 else zero
+    target_lane, target = _pgs_targets(lanes, gt_traj, gt_mask, cfg)
+    plan = _supervised_plan(ego_traj, target_lane)
+    mtps = zero
+    if w_mtps > 0 and lane_logits is not None and lanes is not None:
+        mtps = mtps_loss(lane_logits, target_lane, lanes.valid, class_weights=class_weights)
+    stps = stps_loss(plan, target.points, gt_mask) if w_stps > 0 else zero
     imitation = stps_loss(plan, gt_traj, gt_mask) if w_imitation > 0 else zero
-
-    num_agents = 0 if agent_size is None else agent_size.shape[1]
-    if w_ntps > 0 and agent_traj is not None and agent_size is not None:
-        terms = _ntps_terms(
-            plan,
-            agent_traj,
-            agent_size,
-            margin=ntps_margin,
-            ego_size=ego_size,
-            agent_modes=agent_modes,
-            detach_agents=detach_agents,
-            agent_mask=agent_mask,
-            agent_scores=agent_scores,
-            ego_start_xy=ego_start_xy,
-            ego_start_heading=ego_start_heading,
-            agent_start_xy=agent_start_xy,
-            agent_start_heading=agent_start_heading,
-        )
+    num_agents = 0 if agents is None else agents.size.shape[1]
+    ntps = zero
+    collisions = torch.zeros(batch, num_agents, steps, dtype=torch.bool, device=dev)
+    num_collisions = torch.zeros((), dtype=torch.long, device=dev)
+    if w_ntps > 0 and agents is not None:
+        terms = _ntps_terms(plan, agents, start, cfg.ntps)
         ntps = reduce_loss(terms.per_sample, torch.ones_like(terms.per_sample), "mean")
         collisions, num_collisions = terms.collisions, terms.num_pairs
-    else:
-        ntps = zero
-        collisions = torch.zeros(batch, num_agents, steps, dtype=torch.bool, device=dev)
-        num_collisions = torch.zeros((), dtype=torch.long, device=dev)
-
     total = zero
     for weight, term in ((w_mtps, mtps), (w_stps, stps), (w_ntps, ntps), (w_imitation, imitation)):
         if weight > 0:
             total = total + weight * term
+    ignored = (target_lane < 0) | (target_lane >= NUM_SLOTS)
     return PGSLossOutput(
-        total=total,
-        mtps=mtps,
-        stps=stps,
-        ntps=ntps,
-        imitation=imitation,
-        target_lane=target_lane,
-        stps_target=stps_target,
-        stps_snapped=stps_snapped,
-        plan=plan,
-        collisions=collisions,
-        num_collisions=num_collisions,
-        num_ignored=ignored.sum(),
-    )
+        total, mtps, stps, ntps, imitation, target_lane, target.points, target.snapped, plan,
+        collisions, num_collisions, ignored.sum(),
+    )  # fmt: skip
 
 
 class PGSLoss(nn.Module):
     """The combined PGS objective; Module form of :func:`pgs_loss`.
+
+    It only stores the settings (checked by the function's checker) and delegates.
 
     Args:
         w_mtps: weight of MTPS (paper 1.0).
@@ -927,13 +1202,15 @@ class PGSLoss(nn.Module):
         w_ntps: weight of NTPS (paper 1.0).
         w_imitation: weight of the imitation L1 (default 0: PGS terms only; set 1.0 to
             add the usual imitation loss here rather than in your planner).
-        class_weights: (3,) MTPS class weights, a registered buffer.
+        class_weights: (3,) MTPS class weights, a registered buffer; must be finite and
+            non-negative with a positive sum (checked here, once).
         label_horizon: expert steps used for the target-lane label (paper: 2 s).
         label_terminal: last kept points averaged for the label.
         stps_radius: STPS snapping radius in metres (default half a 3.5 m lane).
         stps_mode: ``"point"`` (paper) or ``"segment"``.
         ntps_margin: NTPS hinge margin (``None``: per-pair sum of circumradii).
-        ego_size: ego (length, width) in metres (default Bench2Drive's).
+        ego_size: ego (length, width) in metres; ``None`` (default): the ``PGSInputs``'
+            when the forward gets one, else Bench2Drive's.
         agent_modes: ``"top1" | "all" | "weighted"``.
         detach_agents: stop NTPS gradients into agent predictions.
 
@@ -972,49 +1249,44 @@ class PGSLoss(nn.Module):
         stps_radius: float = 1.75,
         stps_mode: str = "point",
         ntps_margin: float | None = None,
-        ego_size: tuple[float, float] = BENCH2DRIVE_EGO_SIZE,
+        ego_size: tuple[float, float] | None = None,
         agent_modes: str = "top1",
         detach_agents: bool = True,
     ) -> None:
         super().__init__()
-        _check_weights(w_mtps=w_mtps, w_stps=w_stps, w_ntps=w_ntps, w_imitation=w_imitation)
-        if stps_mode not in ("point", "segment"):
-            raise ValueError(f"`stps_mode` must be 'point' or 'segment', got {stps_mode!r}")
-        if not isinstance(stps_radius, (int, float)) or stps_radius < 0:
-            raise ValueError(f"`stps_radius` must be a non-negative number, got {stps_radius!r}")
-        if label_horizon is not None and (not isinstance(label_horizon, int) or label_horizon < 1):
-            raise ValueError(
-                f"`label_horizon` must be a positive int or None, got {label_horizon!r}"
-            )
-        if not isinstance(label_terminal, int) or label_terminal < 1:
-            raise ValueError(f"`label_terminal` must be a positive int, got {label_terminal!r}")
-        self.w_mtps, self.w_stps = float(w_mtps), float(w_stps)
-        self.w_ntps, self.w_imitation = float(w_ntps), float(w_imitation)
-        self.mtps = MTPSLoss(class_weights)
-        self.ntps = NTPSLoss(ntps_margin, ego_size, agent_modes, detach_agents)
-        self.label_horizon = label_horizon
-        self.label_terminal = label_terminal
-        self.stps_radius = float(stps_radius)
-        self.stps_mode = stps_mode
+        ntps = _ntps_config(ntps_margin, ego_size, agent_modes, detach_agents, "ntps_margin")
+        _pgs_config(
+            w_mtps, w_stps, w_ntps, w_imitation, label_horizon, label_terminal, stps_radius,
+            stps_mode, ntps,
+        )  # fmt: skip
+        self.w_mtps, self.w_stps = w_mtps, w_stps
+        self.w_ntps, self.w_imitation = w_ntps, w_imitation
+        self.register_buffer("class_weights", _class_weight_buffer(class_weights))
+        self.label_horizon, self.label_terminal = label_horizon, label_terminal
+        self.stps_radius, self.stps_mode = stps_radius, stps_mode
+        self.ntps_margin, self.ego_size = ntps_margin, ego_size
+        self.agent_modes, self.detach_agents = agent_modes, detach_agents
 
     def forward(
         self,
         lane_logits: Tensor | None,
-        ego_traj: Tensor,
+        ego_traj: Tensor | PGSInputs,
         lanes: RelevantLanes | None,
-        gt_traj: Tensor,
+        gt_traj: Tensor | None = None,
         *,
         gt_mask: Tensor | None = None,
-        agent_traj: Tensor | None = None,
+        agent_traj: Tensor | AgentForecast | None = None,
         agent_size: Tensor | None = None,
         agent_mask: Tensor | None = None,
         agent_scores: Tensor | None = None,
+        agent_score_type: str = "logits",
+        ego_start: EgoStart | None = None,
         ego_start_xy: Tensor | None = None,
         ego_start_heading: Tensor | None = None,
         agent_start_xy: Tensor | None = None,
         agent_start_heading: Tensor | None = None,
     ) -> PGSLossOutput:
-        """See :func:`pgs_loss`."""
+        """See :func:`pgs_loss` (the settings are the Module's)."""
         return pgs_loss(
             lane_logits,
             ego_traj,
@@ -1025,6 +1297,8 @@ class PGSLoss(nn.Module):
             agent_size=agent_size,
             agent_mask=agent_mask,
             agent_scores=agent_scores,
+            agent_score_type=agent_score_type,
+            ego_start=ego_start,
             ego_start_xy=ego_start_xy,
             ego_start_heading=ego_start_heading,
             agent_start_xy=agent_start_xy,
@@ -1033,21 +1307,33 @@ class PGSLoss(nn.Module):
             w_stps=self.w_stps,
             w_ntps=self.w_ntps,
             w_imitation=self.w_imitation,
-            class_weights=self.mtps.class_weights,
+            class_weights=self.class_weights,
             label_horizon=self.label_horizon,
             label_terminal=self.label_terminal,
             stps_radius=self.stps_radius,
             stps_mode=self.stps_mode,
-            ntps_margin=self.ntps.margin,
-            ego_size=self.ntps.ego_size,
-            agent_modes=self.ntps.agent_modes,
-            detach_agents=self.ntps.detach_agents,
+            ntps_margin=self.ntps_margin,
+            ego_size=self.ego_size,
+            agent_modes=self.agent_modes,
+            detach_agents=self.detach_agents,
         )
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
+        # Checkpoints of 0.1.0 held the weights in a ``mtps`` sub-module.
+        old = prefix + "mtps.class_weights"
+        if old in state_dict:
+            state_dict[prefix + "class_weights"] = state_dict.pop(old)
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def extra_repr(self) -> str:
         """Hyper-parameters shown in ``repr``."""
+        cw = self.class_weights
+        w = None if cw is None else [round(v, 3) for v in cw.tolist()]
         return (
             f"w_mtps={self.w_mtps}, w_stps={self.w_stps}, w_ntps={self.w_ntps}, "
-            f"w_imitation={self.w_imitation}, label_horizon={self.label_horizon}, "
-            f"stps_radius={self.stps_radius}, stps_mode={self.stps_mode!r}"
+            f"w_imitation={self.w_imitation}, class_weights={w}, "
+            f"label_horizon={self.label_horizon}, label_terminal={self.label_terminal}, "
+            f"stps_radius={self.stps_radius}, stps_mode={self.stps_mode!r}, "
+            f"ntps_margin={self.ntps_margin}, ego_size={self.ego_size}, "
+            f"agent_modes={self.agent_modes!r}, detach_agents={self.detach_agents}"
         )

@@ -26,17 +26,20 @@ from __future__ import annotations
 
 import math
 from enum import IntEnum
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from . import diagnostics as _diagnostics
 from ._validation import (
     Dims,
     check_floating,
     check_index,
+    check_int,
     check_same_device,
+    check_tensor,
     compute_dtype,
 )
 
@@ -103,6 +106,12 @@ class Snapped(NamedTuple):
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _check_lanes(lanes: object) -> None:
+    if not isinstance(lanes, RelevantLanes):
+        got = type(lanes).__name__
+        raise TypeError(f"`lanes` must be RelevantLanes (filter_relevant_lanes), got {got}")
 
 
 def _point_validity(xy: Tensor, mask: Tensor | None) -> Tensor:
@@ -337,6 +346,7 @@ def _filter_relevant_lanes(
         slot_pmask = torch.zeros(batch, NUM_SLOTS, num_points, dtype=torch.bool, device=dev)
     slot_pmask = slot_pmask & slot_valid.unsqueeze(-1)
     slot_pts = torch.where(slot_pmask.unsqueeze(-1), slot_pts, torch.zeros_like(slot_pts))
+    _diagnostics.check_lanes_once(pts, valid, ego, heading, width, slot_valid[:, 0])
     return RelevantLanes(index, slot_valid, slot_d, slot_pts, slot_pmask)
 
 
@@ -425,14 +435,14 @@ def label_target_lane(
         - output: (B,)
     """
     dims = Dims()
+    _check_lanes(lanes)
     dims.check("lanes.points", lanes.points, "B 3 P 2")
     dims.check("gt_traj", gt_traj, "B T 2", kind="float")
     dims.optional("gt_mask", gt_mask, "B T", kind="bool")
     check_same_device("gt_traj", gt_traj, **{"lanes.points": lanes.points, "gt_mask": gt_mask})
-    if horizon is not None and (not isinstance(horizon, int) or horizon < 1):
-        raise ValueError(f"`horizon` must be a positive int or None, got {horizon!r}")
-    if not isinstance(terminal, int) or terminal < 1:
-        raise ValueError(f"`terminal` must be a positive int, got {terminal!r}")
+    if horizon is not None:
+        check_int("horizon", horizon)
+    check_int("terminal", terminal)
 
     dtype = compute_dtype(gt_traj, lanes.points)
     traj = gt_traj[:, :horizon].to(dtype)
@@ -462,28 +472,49 @@ def inverse_frequency_weights(counts: Tensor) -> Tensor:
     paper's ``[1.074, 32.48, 26.5]``. A class never seen gets the weight of a class seen
     once.
 
+    A setup-time function (once per training run): it checks the values, which reads them
+    on the host.
+
     Args:
-        counts: (C,) non-negative class counts (integer or float).
+        counts: (C,) non-negative, finite class counts (integer or float, not bool) with a
+            positive sum.
 
     Returns:
         (C,) float32 weights (float64 for float64 counts).
+
+    Raises:
+        ValueError: negative or non-finite counts, or no count at all (all-zero weights
+            would silently switch MTPS off).
 
     Shape:
         - counts: (C,)
         - output: (C,)
     """
     Dims().check("counts", counts, "C")
+    if counts.dtype == torch.bool or counts.is_complex():
+        raise TypeError(f"`counts` must be an integer or float tensor, got dtype {counts.dtype}")
     dtype = torch.float64 if counts.dtype == torch.float64 else torch.float32
-    c = counts.to(dtype)
+    c = counts.detach().to(dtype)
+    finite, negative, total = torch.stack(
+        [torch.isfinite(c).all().to(dtype), (c < 0).any().to(dtype), c.sum()]
+    ).tolist()
+    if not finite or negative:
+        raise ValueError(f"`counts` must be finite and non-negative, got {c.tolist()}")
+    if not total > 0:
+        raise ValueError(
+            "`counts` sum to 0: no label was counted, so there are no class frequencies "
+            "(update the LaneClassCounter with labels first)"
+        )
     return c.sum() / c.clamp(min=1)
 
 
 class LaneClassCounter(nn.Module):
     """Streaming target-lane class counts over a dataset, for inverse-frequency weights.
 
-    A ``Module`` so the counts are a buffer: they move with ``.to(device)`` and are saved
-    in ``state_dict()``. Use one pass over the training labels, ``all_reduce()`` once under
-    ``torch.distributed``, then ``weights()``::
+    A ``Module`` so the counts are buffers: they move with ``.to(device)`` and are saved
+    in ``state_dict()``. Count the labels of one pass over the training set (the targets
+    of the lanes your planner perceives, or of ground-truth lanes if that is what it
+    is trained on), ``all_reduce()`` under ``torch.distributed``, then ``weights()``::
 
         counter = LaneClassCounter()
         for batch in loader:
@@ -491,18 +522,24 @@ class LaneClassCounter(nn.Module):
         counter.all_reduce()
         loss = MTPSLoss(class_weights=counter.weights())
 
+    ``local_counts`` holds this rank's own labels; ``counts`` is what ``weights()`` uses:
+    the sum over ranks as of the last ``all_reduce()`` plus the labels counted since
+    (without torch.distributed, the same as ``local_counts``). ``all_reduce()`` always
+    reduces the local counts into a fresh copy, as torchmetrics' sync does, so calling it
+    again gives the same global counts.
+
     Args:
         num_classes: number of classes (3 lane slots).
     """
 
     counts: Tensor
+    local_counts: Tensor
 
     def __init__(self, num_classes: int = NUM_SLOTS) -> None:
         super().__init__()
-        if not isinstance(num_classes, int) or num_classes < 1:
-            raise ValueError(f"`num_classes` must be a positive int, got {num_classes!r}")
-        self.num_classes = num_classes
+        self.num_classes = check_int("num_classes", num_classes)
         self.register_buffer("counts", torch.zeros(num_classes, dtype=torch.long))
+        self.register_buffer("local_counts", torch.zeros(num_classes, dtype=torch.long))
 
     @torch.no_grad()
     def update(self, labels: Tensor) -> LaneClassCounter:
@@ -514,38 +551,51 @@ class LaneClassCounter(nn.Module):
         Returns:
             ``self``, for chaining.
         """
+        check_tensor("labels", labels)
         check_index("labels", labels)
         flat = labels.reshape(-1).to(self.counts.device)
         keep = (flat >= 0) & (flat < self.num_classes)
-        self.counts.scatter_add_(0, flat.clamp(0, self.num_classes - 1), keep.long())
+        idx = flat.clamp(0, self.num_classes - 1)
+        self.local_counts.scatter_add_(0, idx, keep.long())
+        self.counts.scatter_add_(0, idx, keep.long())
         return self
 
     def weights(self) -> Tensor:
-        """(C,) inverse-frequency weights of the counts so far."""
+        """(C,) inverse-frequency weights of ``counts``; ValueError before any label."""
         return inverse_frequency_weights(self.counts)
 
     def frequencies(self) -> Tensor:
-        """(C,) float32 class frequencies (zeros before any update)."""
+        """(C,) float32 class frequencies of ``counts`` (zeros before any update)."""
         c = self.counts.float()
         return c / c.sum().clamp(min=1)
 
     @torch.no_grad()
     def all_reduce(self, group: dist.ProcessGroup | None = None) -> LaneClassCounter:
-        """Sum the counts over the ranks of ``group`` (no-op without torch.distributed).
+        """Set ``counts`` to the sum of ``local_counts`` over the ranks of ``group``.
 
-        Call it once, after the counting pass: every call adds the other ranks' counts
-        again. With the NCCL backend the counter must be on the rank's CUDA device.
+        Idempotent: a copy of the local counts is reduced, so repeated calls give the same
+        global counts. A no-op (``counts`` = ``local_counts``) without torch.distributed.
+        With the NCCL backend the counter must be on the rank's CUDA device.
 
         Returns:
             ``self``, for chaining.
         """
+        total = self.local_counts.clone()
         if dist.is_available() and dist.is_initialized():
-            dist.all_reduce(self.counts, op=dist.ReduceOp.SUM, group=group)
+            dist.all_reduce(total, op=dist.ReduceOp.SUM, group=group)
+        self.counts.copy_(total)
         return self
 
     def reset(self) -> None:
         """Zero the counts."""
         self.counts.zero_()
+        self.local_counts.zero_()
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
+        # 0.1.0 saved only ``counts`` (this rank's, unless all_reduce had run).
+        if prefix + "counts" in state_dict and prefix + "local_counts" not in state_dict:
+            state_dict[prefix + "local_counts"] = state_dict[prefix + "counts"].clone()
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def extra_repr(self) -> str:
         """Hyper-parameters shown in ``repr``."""
@@ -660,6 +710,7 @@ def stps_targets(
         - output points: (B, T, 2); snapped: (B, T)
     """
     dims = Dims()
+    _check_lanes(lanes)
     dims.check("lanes.points", lanes.points, "B 3 P 2")
     dims.check("target_lane", target_lane, "B", kind="index")
     check_same_device("lanes.points", lanes.points, target_lane=target_lane)
