@@ -620,3 +620,193 @@ def test_topk_argument_checked() -> None:
         from_vad(outs, **gt, centerline_class=2, max_lanes=-1)
     none = from_vad(outs, **gt, centerline_class=2, max_agents=0)
     assert none.agent_traj.shape == (1, 0, 2, T, 2)
+
+
+# --------------------------------------------------------------------------- batches (issue 14)
+
+
+def _negate_x(x: torch.Tensor, interleaved: bool = False) -> torch.Tensor:
+    """Mirror LiDAR x (right) to -x on (..., 2) points or interleaved (..., N*2) vectors."""
+    y = x.clone()
+    if interleaved:
+        y[..., 0::2] = -y[..., 0::2]
+    else:
+        y[..., 0] = -y[..., 0]
+    return y
+
+
+def _mirror_vad(outs: dict, gt: dict) -> tuple[dict, dict]:
+    """The VAD scene mirrored left-right (LiDAR x -> -x), modes right/left swapped."""
+    m = dict(outs)
+    m["map_all_pts_preds"] = outs["map_all_pts_preds"].clone()
+    m["map_all_pts_preds"][..., 0] = 1.0 - outs["map_all_pts_preds"][..., 0]  # symmetric range
+    boxes = outs["all_bbox_preds"].clone()
+    boxes[..., 0] = -boxes[..., 0]
+    boxes[..., 6] = -boxes[..., 6]  # mmdet3d yaw -> -yaw
+    boxes[..., 8] = -boxes[..., 8]
+    m["all_bbox_preds"] = boxes
+    m["all_traj_preds"] = _negate_x(outs["all_traj_preds"], interleaved=True)
+    m["ego_fut_preds"] = _negate_x(outs["ego_fut_preds"])[:, [1, 0, 2]]
+    g = {
+        "ego_fut_trajs": _negate_x(gt["ego_fut_trajs"]),
+        "ego_fut_masks": gt["ego_fut_masks"],
+        "ego_fut_cmd": gt["ego_fut_cmd"][..., [1, 0, 2]],
+    }
+    return m, g
+
+
+def _cat(a: object, b: object) -> object:
+    """Concatenate two batches of nested dict/list/tensor outputs along the batch dim."""
+    if isinstance(a, dict):
+        return {k: _cat(a[k], b[k]) for k in a}  # type: ignore[index]
+    if isinstance(a, list):
+        return [_cat(x, y) for x, y in zip(a, b, strict=True)]  # type: ignore[call-overload]
+    return torch.cat([a, b])  # type: ignore[list-item]
+
+
+def _assert_sample_equal(batched: PGSInputs, i: int, single: PGSInputs) -> None:
+    for name, got in batched._asdict().items():
+        want = getattr(single, name)
+        if isinstance(got, torch.Tensor):
+            torch.testing.assert_close(got[i : i + 1], want, msg=name)
+        else:
+            assert got == want, name
+
+
+def test_vad_batch_of_two_with_a_mirrored_sample() -> None:
+    outs, gt = _vad_scene(-0.6)  # drifts left
+    m_outs, m_gt = _mirror_vad(outs, gt)
+    batch = from_vad(_cat(outs, m_outs), **_cat(gt, m_gt), centerline_class=2)  # type: ignore[arg-type]
+    _assert_sample_equal(batch, 0, from_vad(outs, **gt, centerline_class=2))
+    _assert_sample_equal(batch, 1, from_vad(m_outs, **m_gt, centerline_class=2))
+    flip = torch.tensor([1.0, -1.0])
+    torch.testing.assert_close(batch.ego_traj[1], batch.ego_traj[0] * flip)
+    torch.testing.assert_close(batch.agent_traj[1], batch.agent_traj[0] * flip)
+    torch.testing.assert_close(batch.agent_start_heading[1], -batch.agent_start_heading[0])
+    lanes = filter_relevant_lanes(
+        batch.centerlines, lane_width=LANE_W, lane_mask=batch.lane_mask, point_mask=batch.point_mask
+    )
+    labels = label_target_lane(lanes, batch.gt_traj, gt_mask=batch.gt_mask)
+    assert labels.tolist() == [LaneSlot.LEFT, LaneSlot.RIGHT]
+
+
+def _mirror_sparsedrive(
+    det: dict, mp: dict, mot: dict, plan: dict, gt: dict
+) -> tuple[dict, dict, dict, dict, dict]:
+    box = det["prediction"][-1].clone()
+    box[..., 0] = -box[..., 0]
+    box[..., 7] = -box[..., 7]  # plain heading h -> pi - h: cos -> -cos
+    box[..., 8] = -box[..., 8]
+    batch, _, n = plan["classification"][-1].shape
+    groups = [1, 0, 2]  # commands (right, left, straight): right <-> left
+    reg = _negate_x(plan["prediction"][-1]).reshape(batch, 1, 3, n // 3, T, 2)[:, :, groups]
+    cls = plan["classification"][-1].reshape(batch, 1, 3, n // 3)[:, :, groups]
+    return (
+        {"classification": det["classification"], "prediction": [box]},
+        {"classification": mp["classification"],
+         "prediction": [_negate_x(mp["prediction"][-1], interleaved=True)]},
+        {"classification": mot["classification"], "prediction": [_negate_x(mot["prediction"][-1])]},
+        {"classification": [cls.reshape(batch, 1, n)],
+         "prediction": [reg.reshape(batch, 1, n, T, 2)]},
+        {"gt_ego_fut_trajs": _negate_x(gt["gt_ego_fut_trajs"]),
+         "gt_ego_fut_masks": gt["gt_ego_fut_masks"],
+         "gt_ego_fut_cmd": gt["gt_ego_fut_cmd"][:, groups]},
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("stacked", [False, True], ids=["layer-lists", "stacked-layers"])
+def test_sparsedrive_batch_of_two_with_a_mirrored_sample(stacked: bool) -> None:
+    scene = _sparsedrive_scene()
+    mirrored = _mirror_sparsedrive(*scene)
+    both = [_cat(a, b) for a, b in zip(scene, mirrored, strict=True)]
+    if stacked:  # decoder layers stacked in one tensor (n_layers, B, ...) instead of a list
+        for head in both[:4]:
+            for key, layers in head.items():  # type: ignore[union-attr]
+                head[key] = torch.stack([torch.full_like(layers[0], 77.0), layers[0]])  # type: ignore[index]
+    batch = from_sparsedrive(*both[:4], **both[4], centerline_class=3)  # type: ignore[arg-type]
+    _assert_sample_equal(batch, 0, from_sparsedrive(*scene[:4], **scene[4], centerline_class=3))
+    _assert_sample_equal(
+        batch, 1, from_sparsedrive(*mirrored[:4], **mirrored[4], centerline_class=3)
+    )
+    assert batch.ego_traj_modes.shape == (2, 6, T, 2)  # all M = 6 modes of the group
+    assert batch.command.tolist() == [2, 2]
+    torch.testing.assert_close(batch.ego_traj[1], batch.ego_traj[0] * torch.tensor([1.0, -1.0]))
+    lanes = filter_relevant_lanes(
+        batch.centerlines, lane_width=LANE_W, lane_mask=batch.lane_mask, point_mask=batch.point_mask
+    )
+    labels = label_target_lane(lanes, batch.gt_traj, gt_mask=batch.gt_mask)
+    assert labels.tolist() == [LaneSlot.LEFT, LaneSlot.RIGHT]
+
+
+def test_adapter_scores_are_probabilities_and_weight_modes_by_them() -> None:
+    from pgs_supervision import ntps_loss
+
+    outs, gt = _vad_scene(0.0)
+    inp = from_vad(outs, **gt, centerline_class=2)
+    assert inp.agent_score_type == "probabilities"
+    assert inp.agents.score_type == "probabilities"
+    probs = torch.sigmoid(outs["all_traj_cls_scores"])
+    torch.testing.assert_close(inp.agent_scores, probs * inp.agent_mask[..., None])
+    ego = torch.tensor([12.0, -3.5]).expand(1, T, 2)  # stopped in the car's lane, ahead of it
+    got = ntps_loss(ego, inp, agent_modes="weighted")
+    # Reference: per-mode losses weighted by p_k / sum_k p_k, from explicit tensors.
+    per_mode = torch.stack([
+        ntps_loss(ego, inp.agent_traj[:, :, k], inp.agent_size, agent_mask=inp.agent_mask,
+                  agent_start_xy=inp.agent_start_xy,
+                  agent_start_heading=inp.agent_start_heading, ego_size=inp.ego_size,
+                  reduction="none")
+        for k in range(inp.agent_traj.shape[2])
+    ])  # fmt: skip
+    assert per_mode.sum() > 0  # the scene has collisions
+    share = inp.agent_scores / inp.agent_scores.sum(-1, keepdim=True).clamp(min=1e-30)
+    want = sum(
+        ntps_loss(ego, inp.agent_traj[:, a : a + 1, k], inp.agent_size[:, a : a + 1],
+                  agent_mask=inp.agent_mask[:, a : a + 1],
+                  agent_start_xy=inp.agent_start_xy[:, a : a + 1],
+                  agent_start_heading=inp.agent_start_heading[:, a : a + 1],
+                  ego_size=inp.ego_size) * share[0, a, k]
+        for a in range(inp.agent_traj.shape[1]) for k in range(inp.agent_traj.shape[2])
+    )  # fmt: skip
+    torch.testing.assert_close(got, want)
+
+
+def test_pgs_loss_takes_adapter_inputs_and_their_ego_size() -> None:
+    from pgs_supervision import PGSLoss, pgs_loss
+
+    outs, gt = _vad_scene(-0.6)
+    outs["all_bbox_preds"][0, 3, :2] = torch.tensor([0.0, 8.0])  # a parked car ahead
+    outs["all_bbox_preds"][0, 3, 2:4] = torch.tensor([math.log(1.8), math.log(4.5)])
+    outs["all_cls_scores"][0, 3, 0] = LOGIT_HI
+    inp = from_vad(outs, **gt, centerline_class=2)
+    lanes = filter_relevant_lanes(
+        inp.centerlines, lane_width=LANE_W, lane_mask=inp.lane_mask, point_mask=inp.point_mask
+    )
+    logits = torch.zeros(1, 3)
+    direct = PGSLoss()(logits, inp, lanes)
+    explicit = pgs_loss(
+        logits, inp.ego_traj, lanes, inp.gt_traj, gt_mask=inp.gt_mask, agent_traj=inp.agents,
+        ego_size=NUSCENES_EGO_SIZE,
+    )  # fmt: skip
+    for a, b in zip(direct, explicit, strict=True):
+        torch.testing.assert_close(a, b)
+    assert direct.ntps > 0
+    with pytest.raises(ValueError, match="disagrees with the inputs' ego_size"):
+        PGSLoss(ego_size=BENCH2DRIVE_EGO_SIZE)(logits, inp, lanes)
+    with pytest.raises(ValueError, match="do not also pass"):
+        pgs_loss(logits, inp, lanes, inp.gt_traj)
+
+
+def test_huge_log_size_gives_a_finite_loss() -> None:
+    from pgs_supervision import PGSLoss
+
+    outs, gt = _vad_scene(-0.6)
+    outs["all_bbox_preds"][0, 0, 2:4] = 50.0  # an untrained head's log-size
+    inp = from_vad(outs, **gt, centerline_class=2)
+    assert torch.isfinite(inp.agent_size).all() and inp.agent_size.max() <= 50.001
+    lanes = filter_relevant_lanes(
+        inp.centerlines, lane_width=LANE_W, lane_mask=inp.lane_mask, point_mask=inp.point_mask
+    )
+    plan = inp.ego_traj.detach().clone().requires_grad_()
+    out = PGSLoss()(torch.zeros(1, 3), inp._replace(ego_traj=plan), lanes)
+    out.total.backward()
+    assert torch.isfinite(out.total) and plan.grad is not None and torch.isfinite(plan.grad).all()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -393,6 +394,73 @@ class TestClassWeights:
     def test_counter_rejects_float_labels(self) -> None:
         with pytest.raises(TypeError, match="`labels`"):
             LaneClassCounter().update(torch.zeros(3))
+
+    def test_counter_without_labels_has_no_weights(self) -> None:
+        with pytest.raises(ValueError, match="no label was counted"):
+            LaneClassCounter().weights()
+        only_ignored = LaneClassCounter().update(torch.tensor([IGNORE_INDEX]))
+        with pytest.raises(ValueError, match="no label was counted"):
+            only_ignored.weights()
+
+    @pytest.mark.parametrize(
+        ("counts", "error"),
+        [
+            (torch.tensor([3.0, -1.0, 2.0]), ValueError),
+            (torch.tensor([3.0, float("nan"), 2.0]), ValueError),
+            (torch.tensor([3.0, float("inf"), 2.0]), ValueError),
+            (torch.tensor([0, 0, 0]), ValueError),
+            (torch.tensor([True, False, True]), TypeError),
+        ],
+        ids=["negative", "nan", "inf", "zero", "bool"],
+    )
+    def test_bad_counts(self, counts: torch.Tensor, error: type[Exception]) -> None:
+        with pytest.raises(error, match="`counts`"):
+            inverse_frequency_weights(counts)
+
+    def test_old_state_dict_loads(self) -> None:
+        c = LaneClassCounter()
+        c.load_state_dict({"counts": torch.tensor([4, 1, 2])})  # saved by 0.1.0
+        assert c.local_counts.tolist() == [4, 1, 2]
+        assert c.all_reduce().counts.tolist() == [4, 1, 2]
+
+
+def _all_reduce_worker(rank: int, world: int, init_file: str, out_dir: str) -> None:
+    import torch.distributed as dist
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=world)
+    try:
+        c = LaneClassCounter()
+        c.update(torch.tensor([0] * (rank + 1) + [1, 2]))  # rank 0: 0,1,2; rank 1: 0,0,1,2
+        first = c.all_reduce().counts.tolist()
+        second = c.all_reduce().counts.tolist()
+        weights = c.weights().tolist()
+        c.update(torch.tensor([1]))  # counted after a sync: local now, global at the next
+        after = c.all_reduce().counts.tolist()
+        torch.save(
+            {"first": first, "second": second, "weights": weights, "after": after,
+             "local": c.local_counts.tolist()},
+            f"{out_dir}/rank{rank}.pt",
+        )  # fmt: skip
+    finally:
+        dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_counter_all_reduce_is_idempotent_across_two_gloo_processes(tmp_path: Path) -> None:
+    import torch.distributed as dist
+    import torch.multiprocessing as mp
+
+    if not dist.is_available():
+        pytest.skip("torch.distributed is not available")
+    init = tmp_path / "init"
+    mp.spawn(_all_reduce_worker, args=(2, str(init), str(tmp_path)), nprocs=2, join=True)
+    for rank in (0, 1):
+        res = torch.load(tmp_path / f"rank{rank}.pt")
+        assert res["first"] == [3, 2, 2]
+        assert res["second"] == [3, 2, 2]  # a second call does not add the others again
+        torch.testing.assert_close(torch.tensor(res["weights"]), torch.tensor([7 / 3, 3.5, 3.5]))
+        assert res["after"] == [3, 4, 2]
+        assert res["local"] == [rank + 1, 2, 1]
 
 
 # --------------------------------------------------------------------------- snapping
