@@ -158,3 +158,62 @@ def test_existing_axes_is_used() -> None:
     ax = fig.add_subplot(1, 1, 1)
     out = plot_scene(ax, centerlines=_scene()["centerlines"], title=f"{math.pi:.2f}")
     assert out is ax and ax.get_title() == "3.14"
+
+
+# --------------------------------------------------------------------------- issue 14
+
+
+def test_ego_boxes_start_from_the_given_state_with_the_loss_rule() -> None:
+    from pgs_supervision.sat import trajectory_boxes
+    from pgs_supervision.viz import ego_boxes
+
+    # Creeping 2 cm a step sideways: shorter than sat's min_step, so every box keeps the
+    # start heading (pi/2), as the loss's boxes do; a 1 mm rule would turn them by 90 deg.
+    t = torch.arange(1, T + 1, dtype=torch.float64)
+    traj = torch.stack((5.0 + 0.02 * t, torch.full_like(t, 2.0)), -1)[None]
+    start_xy, start_h = torch.tensor([[5.0, 2.0]]), torch.tensor([math.pi / 2])
+    got = ego_boxes(traj, (4.0, 2.0), ego_start_xy=start_xy, ego_start_heading=start_h)
+    want = trajectory_boxes(traj, torch.tensor([[4.0, 2.0]], dtype=torch.float64), start_xy,
+                            start_h)[0]  # fmt: skip
+    np.testing.assert_allclose(got, want.numpy())
+    np.testing.assert_allclose(got[:, 4], math.pi / 2)
+    ax = plot_scene(centerlines=_scene()["centerlines"][:1], ego_traj=traj, ego_size=(4.0, 2.0),
+                    ego_start_xy=start_xy, ego_start_heading=start_h)  # fmt: skip
+    now = next(p for p in ax.patches if p.get_label() == "ego (now)")
+    xy = now.get_xy()  # (-y, x) plot coordinates of the corners, drawn closed
+    np.testing.assert_allclose(xy[:4].mean(0), [-2.0, 5.0], atol=1e-9)
+    assert np.ptp(xy[:, 0]) == pytest.approx(4.0)  # heading pi/2: the length lies along y
+
+
+def _red_box_centres(ax: object) -> list[tuple[float, float]]:
+    from matplotlib.colors import to_rgba
+
+    red = to_rgba("tab:red", 0.5)
+    out = []
+    for p in ax.patches:  # type: ignore[attr-defined]
+        if p.get_fill() and np.allclose(p.get_facecolor(), red):
+            hx, vy = p.get_xy()[:4].mean(0)
+            out.append((float(vy), float(-hx)))  # back to library (x, y)
+    return out
+
+
+def test_agent_modes_all_marks_the_mode_that_collides() -> None:
+    # Mode 0 (the likelier) stays 6 m to the left; mode 1 drives through the ego's path.
+    t = torch.arange(1, T + 1, dtype=torch.float32)
+    ego = torch.stack((2.0 * t, torch.zeros_like(t)), -1)[None]
+    clear = torch.stack((2.0 * t, torch.full_like(t, 6.0)), -1)
+    hit = torch.stack((2.0 * t, torch.full_like(t, 0.5)), -1)
+    agents = torch.stack((clear, hit))[None, None]  # (1, 1, K=2, T, 2)
+    size = torch.tensor([[[4.5, 1.8]]])
+    scores = torch.tensor([[[2.0, 0.0]]])
+    from pgs_supervision import pgs_loss
+
+    out = pgs_loss(None, ego, None, ego, agent_traj=agents, agent_size=size,
+                   agent_scores=scores, agent_modes="all", w_mtps=0, w_stps=0)  # fmt: skip
+    assert out.collisions.any()
+    kwargs = {"centerlines": torch.zeros(1, 1, 2, 2), "ego_traj": ego, "ego_size": (4.9, 1.8),
+              "agent_traj": agents, "agent_size": size, "agent_scores": scores,
+              "collisions": out.collisions}  # fmt: skip
+    centres = _red_box_centres(plot_scene(**kwargs, agent_modes="all"))
+    assert centres and all(abs(y - 0.5) < 1e-6 for _, y in centres)  # the colliding mode
+    assert not _red_box_centres(plot_scene(**kwargs))  # top1 draws the clear mode only
