@@ -14,9 +14,14 @@ import pgs_supervision
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def isort_order(names: list[str]) -> list[str]:
+    """The order ruff's RUF022 keeps: CONSTANTS, then Classes, then functions (each sorted)."""
+    return sorted(names, key=lambda n: (0 if n.isupper() else 1 if n[0].isupper() else 2, n))
+
+
 def test_all_is_sorted_unique_and_importable() -> None:
     names = pgs_supervision.__all__
-    assert names == sorted(names)
+    assert names == isort_order(names)
     assert len(set(names)) == len(names)
     for name in names:
         obj = getattr(pgs_supervision, name)
@@ -28,10 +33,12 @@ def test_version() -> None:
     assert pgs_supervision.__version__ == "0.1.0"
 
 
-@pytest.mark.parametrize("module", ["targets", "losses", "sat"])
+@pytest.mark.parametrize(
+    "module", ["targets", "losses", "sat", "inputs", "adapters", "diagnostics", "viz"]
+)
 def test_submodule_all_is_sorted(module: str) -> None:
     mod = __import__(f"pgs_supervision.{module}", fromlist=["__all__"])
-    assert mod.__all__ == sorted(mod.__all__)
+    assert mod.__all__ == isort_order(mod.__all__)
     for name in mod.__all__:
         assert getattr(mod, name) is getattr(pgs_supervision, name, getattr(mod, name))
 

@@ -164,16 +164,16 @@ def _expert_stats(gt: Tensor, mask: Tensor | None, e: Tensor, h: Tensor) -> dict
     off_heading = fwd.gather(1, far_i[:, None]).squeeze(1) < 0.5 * far  # > 60 degrees
     stats = {}
     stats["frame"], stats["frame_n"] = _frac(off_heading, moving)
-    # Positions: consecutive steps are about as long as the first; per-step offsets: the
-    # differences of consecutive offsets are much shorter than the offsets themselves.
+    # Positions: the longest later step is about as long as the first; per-step offsets:
+    # consecutive offsets differ by a * dt^2, a small fraction of the first offset v * dt.
+    # A first step under 2 m is not judged: a slow car that stops within one step looks
+    # the same in both forms (from 2 m on, that takes braking harder than 6 m/s^2).
     step = torch.linalg.vector_norm(rel[:, 1:] - rel[:, :-1], dim=-1)  # (B, T-1)
     step_ok = valid[:, 1:] & valid[:, :-1]
-    later = torch.where(step_ok, step, torch.zeros_like(step)).sum(-1) / step_ok.sum(-1).clamp(
-        min=1
-    )
+    later = _max(torch.where(step_ok, step, torch.zeros_like(step)), -1)
     first = dist[:, 0] if gt.shape[1] > 0 else far
-    eligible = valid[:, 0] & (first > 0.5) & (step_ok.sum(-1) >= 2)
-    stats["offsets"], stats["offsets_n"] = _frac(later < 0.3 * first, eligible)
+    eligible = valid[:, 0] & (first > 2.0) & (step_ok.sum(-1) >= 2)
+    stats["offsets"], stats["offsets_n"] = _frac(later < 0.2 * first, eligible)
     stats["gt_far"] = _max(far)
     return stats
 
@@ -350,16 +350,21 @@ def _slot_stats(lanes: object, e: Tensor, h: Tensor) -> dict[str, Tensor]:
         beside = f_near.abs() > 2 * l_near.abs()  # (B, 3)
         side_flags, side_ok = beside[:, 1:], valid[:, 1:]
         stats["side"], stats["side_n"] = _frac(side_flags, side_ok)
-        idx = torch.arange(pts.shape[2], device=pts.device)
-        first = (
-            torch.where(pmask, idx, pts.shape[2]).amin(-1, keepdim=True).clamp(max=pts.shape[2] - 1)
-        )
-        last = torch.where(pmask, idx, -1).amax(-1, keepdim=True).clamp(min=0)
-        df = fwd.gather(-1, last) - fwd.gather(-1, first)
-        dl = lat.gather(-1, last) - lat.gather(-1, first)
-        chord = torch.hypot(df, dl).squeeze(-1)
-        off = df.squeeze(-1) < 0.5 * chord  # > 60 degrees from the heading
-        stats["lane_dir"], stats["lane_dir_n"] = _frac(off[:, 0], valid[:, 0] & (chord[:, 0] > 2))
+        # Local lane direction: from the nearest point to the next valid one (or from
+        # the previous one), so curved lanes (roundabouts) are judged where the ego is.
+        num_points = pts.shape[2]
+        idx = torch.arange(num_points, device=pts.device)
+        nxt = torch.where(pmask & (idx > near), idx, num_points).amin(-1, keepdim=True)
+        prv = torch.where(pmask & (idx < near), idx, -1).amax(-1, keepdim=True)
+        has_next = nxt < num_points
+        head = torch.where(has_next, nxt, near).clamp(max=num_points - 1)
+        tail = torch.where(has_next, near, prv).clamp(min=0)
+        df = (fwd.gather(-1, head) - fwd.gather(-1, tail)).squeeze(-1)
+        dl = (lat.gather(-1, head) - lat.gather(-1, tail)).squeeze(-1)
+        seg = torch.hypot(df, dl)
+        off = df < 0.5 * seg  # > 60 degrees from the heading
+        ok = valid[:, 0] & (seg[:, 0] > 1e-3) & (has_next | (prv >= 0)).squeeze(-1)[:, 0]
+        stats["lane_dir"], stats["lane_dir_n"] = _frac(off[:, 0], ok)
     return stats
 
 
