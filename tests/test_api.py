@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import re
 import subprocess
 import sys
@@ -70,3 +71,34 @@ def test_docstring_examples() -> None:
         result = doctest.testmod(mod, optionflags=doctest.ELLIPSIS)
         assert result.failed == 0, module
         assert result.attempted > 0, module
+
+
+def _code_lines(node: ast.FunctionDef | ast.AsyncFunctionDef, lines: list[str]) -> int:
+    """Non-blank, non-comment lines of a function, its docstring excluded."""
+    first = node.body[0]
+    doc: set[int] = set()
+    if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+        doc = set(range(first.lineno, (first.end_lineno or first.lineno) + 1))
+    end = node.end_lineno or node.lineno
+    return sum(
+        1
+        for i in range(node.lineno, end + 1)
+        if i not in doc and lines[i - 1].strip() and not lines[i - 1].strip().startswith("#")
+    )
+
+
+@pytest.mark.parametrize(
+    "module",
+    ["losses", "targets", "adapters", "viz", "_validation", "inputs", "diagnostics", "__init__"],
+)
+def test_functions_fit_in_80_lines(module: str) -> None:
+    path = ROOT / "src" / "pgs_supervision" / f"{module}.py"
+    text = path.read_text()
+    lines = text.splitlines()
+    long = {
+        node.name: n
+        for node in ast.walk(ast.parse(text))
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))
+        and (n := _code_lines(node, lines)) > 80
+    }
+    assert not long, long

@@ -432,130 +432,130 @@ def convert_lidar_outputs(
         - agent_class_scores: (B, A, C); agent_offsets: (B, A, K, T, 2)
         - agent_mode_scores: (B, A, K); gt_offsets: (B, T, 2); gt_masks: (B, T)
     """
-    dims = Dims()
-    dims.check("ego_offsets", ego_offsets, "B M T 2")
-    dims.check("command", command, "B M")
-    dims.check("map_points", map_points, "B V P 2")
-    dims.check("lane_scores", lane_scores, "B V")
-    dims.check("agent_xy", agent_xy, "B A 2")
-    dims.check("agent_heading", agent_heading, "B A")
-    dims.check("agent_size", agent_size, "B A 2")
-    dims.check("agent_class_scores", agent_class_scores, "B A C")
-    dims.check("agent_offsets", agent_offsets, "B A K T 2")
-    dims.check("agent_mode_scores", agent_mode_scores, "B A K")
-    if gt_offsets is not None:
-        dims.check("gt_offsets", gt_offsets, "B T 2")
-    if gt_masks is not None:
-        dims.check("gt_masks", gt_masks, "B T")
-    for name, t in (
-        ("ego_offsets", ego_offsets),
-        ("map_points", map_points),
-        ("agent_xy", agent_xy),
-        ("agent_offsets", agent_offsets),
-    ):
-        check_floating(name, t)
-    check_same_device(
-        "ego_offsets",
-        ego_offsets,
-        command=command,
-        map_points=map_points,
-        lane_scores=lane_scores,
-        agent_xy=agent_xy,
-        agent_heading=agent_heading,
-        agent_size=agent_size,
-        agent_class_scores=agent_class_scores,
-        agent_offsets=agent_offsets,
-        agent_mode_scores=agent_mode_scores,
-        gt_offsets=gt_offsets,
-        gt_masks=gt_masks,
-    )
+    tensors = {
+        "ego_offsets": ego_offsets, "command": command, "map_points": map_points,
+        "lane_scores": lane_scores, "agent_xy": agent_xy, "agent_heading": agent_heading,
+        "agent_size": agent_size, "agent_class_scores": agent_class_scores,
+        "agent_offsets": agent_offsets, "agent_mode_scores": agent_mode_scores,
+        "gt_offsets": gt_offsets, "gt_masks": gt_masks,
+    }  # fmt: skip
+    _check_lidar_outputs(tensors)
     ego_length, ego_width = _check_ego_size(tuple(ego_size))
-    device = ego_offsets.device
-
     # Ego plan: differentiable, commanded mode picked with a gather (no host sync).
     ego_modes = lidar_to_library(ego_offsets.cumsum(dim=-2))
     cmd = command.argmax(dim=-1)
     ego_traj = torch.take_along_dim(ego_modes, cmd[:, None, None, None], dim=1).squeeze(1)
+    gt_traj, gt_mask = _expert(gt_offsets, gt_masks)
+    lanes = _select_lanes(map_points, lane_scores, lane_score_thresh, max_lanes)
+    ok = _agent_ok(agent_class_scores, agent_score_thresh, agent_classes)
+    agents = _select_agents(
+        ok, agent_xy, agent_heading, agent_size, agent_offsets, agent_mode_scores, max_agents
+    )
+    return PGSInputs(
+        *lanes, ego_traj=ego_traj, ego_traj_modes=ego_modes, command=cmd, gt_traj=gt_traj,
+        gt_mask=gt_mask, **agents, ego_size=(ego_length, ego_width),
+        agent_score_type="probabilities",
+    )  # fmt: skip
 
-    # Expert trajectory (a label).
-    gt_traj = gt_mask = None
-    if gt_offsets is not None:
-        gt_traj = lidar_to_library(gt_offsets.detach().cumsum(dim=-2))
-        if gt_masks is None:
-            gt_mask = torch.ones(gt_traj.shape[:2], dtype=torch.bool, device=device)
-        else:
-            gt_mask = gt_masks > 0.5 if gt_masks.dtype != torch.bool else gt_masks
-        gt_mask = gt_mask & _finite(gt_traj, 2)
-        gt_traj = _zero_where_invalid(gt_traj, gt_mask)
 
-    # Lanes: centerline-class vectors by score, fixed-size top-k.
+_SPECS = {
+    "ego_offsets": "B M T 2", "command": "B M", "map_points": "B V P 2", "lane_scores": "B V",
+    "agent_xy": "B A 2", "agent_heading": "B A", "agent_size": "B A 2",
+    "agent_class_scores": "B A C", "agent_offsets": "B A K T 2", "agent_mode_scores": "B A K",
+    "gt_offsets": "B T 2", "gt_masks": "B T",
+}  # fmt: skip
+_FLOATING = ("ego_offsets", "map_points", "agent_xy", "agent_offsets")
+
+
+def _check_lidar_outputs(tensors: dict[str, Tensor | None]) -> None:
+    """Shapes, dtypes and devices of :func:`convert_lidar_outputs`' inputs."""
+    dims = Dims()
+    for name, spec in _SPECS.items():
+        dims.optional(name, tensors[name], spec)
+    for name in _FLOATING:
+        check_floating(name, tensors[name])  # type: ignore[arg-type]  # required, checked above
+    ref = tensors["ego_offsets"]
+    assert ref is not None
+    check_same_device("ego_offsets", ref, **tensors)
+
+
+def _expert(gt_offsets: Tensor | None, gt_masks: Tensor | None) -> tuple[Tensor | None, ...]:
+    """Expert positions (a label, detached) and their validity, or ``(None, None)``."""
+    if gt_offsets is None:
+        return None, None
+    gt_traj = lidar_to_library(gt_offsets.detach().cumsum(dim=-2))
+    if gt_masks is None:
+        gt_mask = torch.ones(gt_traj.shape[:2], dtype=torch.bool, device=gt_traj.device)
+    else:
+        gt_mask = gt_masks > 0.5 if gt_masks.dtype != torch.bool else gt_masks
+    gt_mask = gt_mask & _finite(gt_traj, 2)
+    return _zero_where_invalid(gt_traj, gt_mask), gt_mask
+
+
+def _select_lanes(
+    map_points: Tensor, lane_scores: Tensor, thresh: float, max_lanes: int | None
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Centerline-class vectors by score, fixed-size top-k: the five lane fields."""
     pts = map_points.detach()
     scores = lane_scores.detach()
     point_ok = torch.isfinite(pts).all(dim=-1)
-    lane_ok = (scores >= lane_score_thresh) & torch.isfinite(scores) & point_ok.any(dim=-1)
+    lane_ok = (scores >= thresh) & torch.isfinite(scores) & point_ok.any(dim=-1)
     lane_index, lane_mask = _select_topk(scores, lane_ok, max_lanes)
     centerlines = lidar_to_library(_take(pts, lane_index))
     point_mask = _take(point_ok, lane_index) & lane_mask[..., None]
     centerlines = _zero_where_invalid(centerlines, point_mask)
     sel_scores = _zero_where_invalid(_take(scores, lane_index), lane_mask)
+    return centerlines, lane_mask, point_mask, sel_scores, lane_index
 
-    # Agents: allowed class and score, finite geometry, fixed-size top-k.
-    cls_scores = agent_class_scores.detach()
+
+def _agent_ok(
+    class_scores: Tensor, thresh: float, agent_classes: Sequence[int] | None
+) -> tuple[Tensor, Tensor]:
+    """``(score, ok)`` per agent: the best class score and whether it is an allowed agent."""
+    cls_scores = class_scores.detach()
     a_score, a_class = cls_scores.max(dim=-1)
-    agent_ok = (a_score >= agent_score_thresh) & torch.isfinite(a_score)
-    if agent_classes is not None:
-        num_classes = cls_scores.shape[-1]
-        cls_list = sorted({int(c) for c in agent_classes})
-        if any(c < 0 or c >= num_classes for c in cls_list):
-            raise ValueError(
-                f"`agent_classes` must be indices in [0, {num_classes}), got {cls_list}"
-            )
-        # Comparisons with Python ints: no host-to-device copy of a class table.
-        allowed = torch.zeros_like(agent_ok)
-        for c in cls_list:  # a handful of classes, not a loop over data
-            allowed = allowed | (a_class == c)
-        agent_ok = agent_ok & allowed
+    agent_ok = (a_score >= thresh) & torch.isfinite(a_score)
+    if agent_classes is None:
+        return a_score, agent_ok
+    num_classes = cls_scores.shape[-1]
+    cls_list = sorted({int(c) for c in agent_classes})
+    if any(c < 0 or c >= num_classes for c in cls_list):
+        raise ValueError(f"`agent_classes` must be indices in [0, {num_classes}), got {cls_list}")
+    # Comparisons with Python ints: no host-to-device copy of a class table.
+    allowed = torch.zeros_like(agent_ok)
+    for c in cls_list:  # a handful of classes, not a loop over data
+        allowed = allowed | (a_class == c)
+    return a_score, agent_ok & allowed
+
+
+def _select_agents(
+    score_ok: tuple[Tensor, Tensor],
+    agent_xy: Tensor,
+    agent_heading: Tensor,
+    agent_size: Tensor,
+    agent_offsets: Tensor,
+    agent_mode_scores: Tensor,
+    max_agents: int | None,
+) -> dict[str, Tensor]:
+    """Allowed agents with finite geometry, fixed-size top-k: the agent fields."""
+    a_score, agent_ok = score_ok
     xy = agent_xy.detach()
-    offsets = agent_offsets.detach()
-    positions = xy[:, :, None, None, :] + offsets.cumsum(dim=-2)
+    positions = xy[:, :, None, None, :] + agent_offsets.detach().cumsum(dim=-2)
     heading = lidar_heading_to_library(agent_heading.detach())
     size = agent_size.detach()
     mode_scores = agent_mode_scores.detach()
-    agent_ok = (
-        agent_ok
-        & _finite(positions, 2)
-        & torch.isfinite(heading)
-        & _finite(size, 2)
-        & _finite(mode_scores, 2)
-    )
-    agent_index, agent_mask = _select_topk(a_score, agent_ok, max_agents)
-    agent_traj = _zero_where_invalid(lidar_to_library(_take(positions, agent_index)), agent_mask)
-    agent_start_xy = _zero_where_invalid(lidar_to_library(_take(xy, agent_index)), agent_mask)
-    agent_start_heading = _zero_where_invalid(_take(heading, agent_index), agent_mask)
-    agent_size_sel = _zero_where_invalid(_take(size, agent_index), agent_mask)
-    agent_scores = _zero_where_invalid(_take(mode_scores, agent_index), agent_mask)
-
-    return PGSInputs(
-        centerlines=centerlines,
-        lane_mask=lane_mask,
-        point_mask=point_mask,
-        lane_scores=sel_scores,
-        lane_index=lane_index,
-        ego_traj=ego_traj,
-        ego_traj_modes=ego_modes,
-        command=cmd,
-        gt_traj=gt_traj,
-        gt_mask=gt_mask,
-        agent_traj=agent_traj,
-        agent_size=agent_size_sel,
-        agent_mask=agent_mask,
-        agent_scores=agent_scores,
-        agent_start_xy=agent_start_xy,
-        agent_start_heading=agent_start_heading,
-        agent_index=agent_index,
-        ego_size=(ego_length, ego_width),
-        agent_score_type="probabilities",
-    )
+    finite = _finite(positions, 2) & torch.isfinite(heading) & _finite(size, 2)
+    agent_ok = agent_ok & finite & _finite(mode_scores, 2)
+    index, mask = _select_topk(a_score, agent_ok, max_agents)
+    return {
+        "agent_traj": _zero_where_invalid(lidar_to_library(_take(positions, index)), mask),
+        "agent_size": _zero_where_invalid(_take(size, index), mask),
+        "agent_mask": mask,
+        "agent_scores": _zero_where_invalid(_take(mode_scores, index), mask),
+        "agent_start_xy": _zero_where_invalid(lidar_to_library(_take(xy, index)), mask),
+        "agent_start_heading": _zero_where_invalid(_take(heading, index), mask),
+        "agent_index": index,
+    }
 
 
 # --------------------------------------------------------------------------- VAD

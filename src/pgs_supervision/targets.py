@@ -38,6 +38,7 @@ from ._validation import (
     check_floating,
     check_index,
     check_int,
+    check_number,
     check_same_device,
     check_tensor,
     compute_dtype,
@@ -257,6 +258,25 @@ def filter_relevant_lanes(
     )
 
 
+def _check_filter_inputs(
+    centerlines: Tensor,
+    ego_xy: Tensor | None,
+    ego_heading: Tensor | None,
+    lane_mask: Tensor | None,
+    point_mask: Tensor | None,
+) -> None:
+    dims = Dims()
+    dims.check("centerlines", centerlines, "B L P 2", kind="float")
+    dims.optional("ego_xy", ego_xy, "B 2", kind="float")
+    dims.optional("ego_heading", ego_heading, "B", kind="float")
+    dims.optional("lane_mask", lane_mask, "B L", kind="bool")
+    dims.optional("point_mask", point_mask, "B L P", kind="bool")
+    check_same_device(
+        "centerlines", centerlines, ego_xy=ego_xy, ego_heading=ego_heading,
+        lane_mask=lane_mask, point_mask=point_mask,
+    )  # fmt: skip
+
+
 def _filter_relevant_lanes(
     centerlines: Tensor,
     ego_xy: Tensor | None,
@@ -267,28 +287,12 @@ def _filter_relevant_lanes(
     max_heading_diff: float | None,
 ) -> RelevantLanes:
     """:func:`filter_relevant_lanes` with positional arguments (the eager kernel)."""
-    dims = Dims()
-    dims.check("centerlines", centerlines, "B L P 2", kind="float")
+    _check_filter_inputs(centerlines, ego_xy, ego_heading, lane_mask, point_mask)
+    if max_heading_diff is not None:
+        max_heading_diff = check_number("max_heading_diff", max_heading_diff)
     batch, num_lanes, num_points, _ = centerlines.shape
     dtype = compute_dtype(centerlines, ego_xy, ego_heading)
     dev = centerlines.device
-    dims.optional("ego_xy", ego_xy, "B 2", kind="float")
-    dims.optional("ego_heading", ego_heading, "B", kind="float")
-    dims.optional("lane_mask", lane_mask, "B L", kind="bool")
-    dims.optional("point_mask", point_mask, "B L P", kind="bool")
-    check_same_device(
-        "centerlines",
-        centerlines,
-        ego_xy=ego_xy,
-        ego_heading=ego_heading,
-        lane_mask=lane_mask,
-        point_mask=point_mask,
-    )
-    if max_heading_diff is not None and not (
-        isinstance(max_heading_diff, (int, float)) and max_heading_diff >= 0
-    ):
-        raise ValueError(f"`max_heading_diff` must be a non-negative angle, got {max_heading_diff}")
-
     pts = centerlines.to(dtype)
     width = _as_batch_param("lane_width", lane_width, batch, pts, positive=True)
     if ego_xy is None:
