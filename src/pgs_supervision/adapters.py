@@ -3,8 +3,8 @@
 The core of the library works in one frame (below); real stacks do not. This module holds
 every conversion: frames, the ``pc_range`` normalisation of map points, per-step offsets,
 box encodings, class/score selection. Each ``from_*`` function returns a
-:class:`PGSInputs` whose fields go straight into :func:`~pgs_supervision.filter_relevant_lanes`,
-:func:`~pgs_supervision.label_target_lane` and the losses.
+:class:`PGSInputs` whose fields go straight into :func:`pgs_supervision.filter_relevant_lanes`,
+:func:`pgs_supervision.label_target_lane` and the losses.
 
 Frames (see ``docs/frames.md``)::
 

@@ -15,8 +15,8 @@ become the CURRENT slot. The checks here look at the *values* of one batch and w
 * rows of exactly zero look like unmasked padding (``lane_padding``, ``agent_padding``);
 * agent sizes look swapped (width, length) or log-encoded (``agent_size``).
 
-When: :func:`~pgs_supervision.filter_relevant_lanes` (lane checks) and
-:func:`~pgs_supervision.pgs_loss` (trajectory and agent checks) run them on their first
+When: :func:`pgs_supervision.filter_relevant_lanes` (lane checks) and
+:func:`pgs_supervision.pgs_loss` (trajectory and agent checks) run them on their first
 call and then every ``every``-th call (default 0: the first call only). Each run costs one
 host-device synchronisation (all statistics come back in one ``tolist``); no other call
 synchronises. Never while ``torch.compile`` traces. Switch them off with
@@ -117,7 +117,7 @@ def _warn(findings: list[Finding]) -> None:
 
 
 def due() -> bool:
-    """Whether this :func:`~pgs_supervision.pgs_loss` call is checked (counts the call)."""
+    """Whether this :func:`pgs_supervision.pgs_loss` call is checked (counts the call)."""
     return _due("loss")
 
 
@@ -288,11 +288,11 @@ def diagnose(
     """Check one batch for frame, unit and padding mistakes; one host sync, no warning.
 
     Args:
-        lanes: :class:`~pgs_supervision.RelevantLanes` (its slot geometry is checked).
+        lanes: :class:`pgs_supervision.RelevantLanes` (its slot geometry is checked).
         gt_traj: (B, T, 2) expert trajectory, library frame.
         gt_mask: (B, T) bool valid expert steps.
-        agents: :class:`~pgs_supervision.AgentForecast`.
-        ego_start: :class:`~pgs_supervision.EgoStart` (default origin, heading 0).
+        agents: :class:`pgs_supervision.AgentForecast`.
+        ego_start: :class:`pgs_supervision.EgoStart` (default origin, heading 0).
 
     Returns:
         The findings, empty for a correct scene.

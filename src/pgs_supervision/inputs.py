@@ -142,3 +142,9 @@ class PGSInputs(NamedTuple):
     def ego_start(self) -> EgoStart:
         """The adapters' frame is ego-centred: the ego starts at the origin, heading 0."""
         return EgoStart()
+
+
+# pdoc resolves the generated ``__new__``'s string annotations in the module it names;
+# namedtuple names a synthetic one, where ``Tensor`` is undefined.
+for _cls in (AgentForecast, EgoStart, PGSInputs):
+    _cls.__new__.__module__ = __name__

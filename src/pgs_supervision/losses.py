@@ -105,7 +105,7 @@ def mtps_loss(
     ignore_index: int = IGNORE_INDEX,
     reduction: str = "mean",
 ) -> Tensor:
-    """Target-lane classification loss of MTPS: weighted cross-entropy over lane slots.
+    """Target-lane classification loss of MTPS (paper Eq. 11): weighted cross-entropy.
 
     Logits of empty slots (``valid`` False) are removed from the softmax, so an empty
     slot gets probability exactly 0 and no gradient. With all slots valid this equals
@@ -114,7 +114,7 @@ def mtps_loss(
 
     A sample is supervised when its target is a class index (not ``ignore_index``) whose
     slot is valid; other samples (including a target pointing at an empty slot, which
-    :func:`~pgs_supervision.label_target_lane` never produces) contribute 0 and do not
+    :func:`pgs_supervision.label_target_lane` never produces) contribute 0 and do not
     count in the mean.
 
     Args:
@@ -123,7 +123,7 @@ def mtps_loss(
         valid: (B, C) bool, True for slots that hold a lane (``RelevantLanes.valid``);
             ``None``: all valid.
         class_weights: (C,) per-class weights, e.g. from
-            :func:`~pgs_supervision.inverse_frequency_weights`. ``None``: all 1.
+            :func:`pgs_supervision.inverse_frequency_weights`. ``None``: all 1.
         ignore_index: label of unsupervised samples.
         reduction: ``"none"`` gives (B,) weighted per-sample losses (0 where not
             supervised); ``"mean"`` the weighted mean ``sum_i w_{y_i} l_i / sum_i
@@ -179,7 +179,7 @@ class MTPSLoss(nn.Module):
         class_weights: (3,) class weights, registered as a buffer (moves with
             ``.to(device)``, saved in ``state_dict``); the paper used
             ``[1.074, 32.480, 26.505]``, i.e. 1/frequency on its training set
-            (:class:`~pgs_supervision.LaneClassCounter` computes them for yours).
+            (:class:`pgs_supervision.LaneClassCounter` computes them for yours).
             ``None``: unweighted.
         ignore_index: label of unsupervised samples.
         reduction: ``"none" | "mean" | "sum"``.
@@ -233,14 +233,14 @@ def stps_loss(
     *,
     reduction: str = "mean",
 ) -> Tensor:
-    """Trajectory regression loss of STPS: per-step L1 norm, masked mean (paper Eq. 11).
+    """Trajectory regression loss of STPS: per-step L1 norm, masked mean (paper Eq. 14).
 
     ``loss = (1/N) sum_{b,t valid} ||pred_bt - target_bt||_1`` with N the number of valid
     steps in the batch. Steps whose target is non-finite are invalid.
 
     Args:
         pred: (B, T, 2) planned ego trajectory.
-        target: (B, T, 2) regression target (e.g. :func:`~pgs_supervision.stps_targets`),
+        target: (B, T, 2) regression target (e.g. :func:`pgs_supervision.stps_targets`),
             treated as a constant.
         mask: (B, T) bool valid steps; ``None``: all valid.
         reduction: ``"none"`` gives (B, T) per-step losses (0 at invalid steps);
@@ -368,8 +368,7 @@ def ntps_hinge(distance: Tensor, margin: Tensor | float, overlap: Tensor) -> Ten
     .. math:: \ell_t = \max(0, \beta - \|\hat{x}^{ego}_t - \hat{x}^{agent}_t\|_2)
               \quad \text{for } t \in T_{coll}, \qquad 0 \text{ otherwise}
 
-    (Eq. 15 of the paper's source; the earlier docstrings called it Eq. 12). The sum of
-    these terms over (agent, t) is the NTPS loss of :func:`ntps_loss`.
+    The sum of these terms over (agent, t) is the NTPS loss of :func:`ntps_loss`.
 
     Args:
         distance: (...) centre distance ``||ego_t - agent_t||_2``, metres.
@@ -656,8 +655,8 @@ def ntps_loss(
 
     Future boxes of the ego and of every agent are built from their trajectories and
     sizes, with each step's heading from its offset to the previous point
-    (:func:`~pgs_supervision.sat.trajectory_boxes`). Where the ego box and an agent box
-    overlap at step ``t`` (SAT, :func:`~pgs_supervision.sat.box_overlap`; the mask carries
+    (:func:`pgs_supervision.sat.trajectory_boxes`). Where the ego box and an agent box
+    overlap at step ``t`` (SAT, :func:`pgs_supervision.sat.box_overlap`; the mask carries
     no gradient), the step contributes the hinge of the paper's Eq. 15
     (:func:`ntps_hinge`)
 
@@ -676,7 +675,7 @@ def ntps_loss(
 
     Mode scores: ``agent_score_type="logits"`` (softmax over K gives the probabilities)
     or ``"probabilities"`` (per-mode values in [0, 1] such as VAD's sigmoids; the
-    adapters' :class:`~pgs_supervision.PGSInputs` say so themselves). Non-finite scores
+    adapters' :class:`pgs_supervision.PGSInputs` say so themselves). Non-finite scores
     are never NaN in the result: a NaN logit is -inf (never picked, weight 0), +inf the
     largest float; an agent whose logits are all -inf (or whose probabilities are all 0)
     gets weight 0 under ``"weighted"`` and its first mode under ``"top1"``.
@@ -684,7 +683,7 @@ def ntps_loss(
     Args:
         ego_traj: (B, T, 2) planned ego positions (box centres), metres.
         agent_traj: (B, A, T, 2) or (B, A, K, T, 2) predicted agent positions, or an
-            :class:`~pgs_supervision.AgentForecast` / :class:`~pgs_supervision.PGSInputs`
+            :class:`pgs_supervision.AgentForecast` / :class:`pgs_supervision.PGSInputs`
             holding every agent field (then give none of the agent arguments).
         agent_size: (B, A, 2) agent (length, width); agents with a non-finite size are
             ignored.
@@ -697,7 +696,7 @@ def ntps_loss(
         agent_mask: (B, A) bool real agents; non-finite agent steps are ignored too.
         agent_scores: (B, A, K) mode scores, of type ``agent_score_type``.
         agent_score_type: ``"logits"`` or ``"probabilities"``.
-        ego_start: :class:`~pgs_supervision.EgoStart`, the grouped form of the next two.
+        ego_start: :class:`pgs_supervision.EgoStart`, the grouped form of the next two.
         ego_start_xy: (B, 2) current ego position; default the origin (ego frame).
         ego_start_heading: (B,) current ego heading; default 0.
         agent_start_xy: (B, A, 2) current agent centres; default extrapolated backwards
@@ -1052,24 +1051,22 @@ def pgs_loss(
 
     ``total = w_mtps * MTPS + w_stps * STPS + w_ntps * NTPS + w_imitation * L1(plan, gt)``
     (MTPS Eq. 11, STPS Eq. 14, NTPS Eq. 15). The labels are built here from the
-    :class:`~pgs_supervision.RelevantLanes` the planner used in its forward pass: the
-    target lane (:func:`~pgs_supervision.label_target_lane`) and the STPS target
-    (:func:`~pgs_supervision.stps_targets`). With per-slot ego trajectories (B, 3, T, 2),
+    :class:`pgs_supervision.RelevantLanes` the planner used in its forward pass: the
+    target lane (:func:`pgs_supervision.label_target_lane`) and the STPS target
+    (:func:`pgs_supervision.stps_targets`). With per-slot ego trajectories (B, 3, T, 2),
     the target slot's trajectory is the supervised ``plan``; ignored samples (no target
     lane) supervise the CURRENT slot with the un-snapped expert trajectory. A term whose
     weight is 0 is not computed at all (its entry is a constant 0 outside the graph), so
     the paper's ablations are weight settings:
 
-    ============  ======  ======  ======  ===========
-    variant       w_mtps  w_stps  w_ntps  w_imitation
-    ============  ======  ======  ======  ===========
-    Base          0       0       0       1
-    +STPS         0       0.3     0       1
-    +STPS+MTPS    1       0.3     0       1
-    All           1       0.3     1       1
-    NTPS only     0       0       1       1
-    self          1       0.3     1       0
-    ============  ======  ======  ======  ===========
+    | variant    | w_mtps | w_stps | w_ntps | w_imitation |
+    |------------|--------|--------|--------|-------------|
+    | Base       | 0      | 0      | 0      | 1           |
+    | +STPS      | 0      | 0.3    | 0      | 1           |
+    | +STPS+MTPS | 1      | 0.3    | 0      | 1           |
+    | All        | 1      | 0.3    | 1      | 1           |
+    | NTPS only  | 0      | 0      | 1      | 1           |
+    | self       | 1      | 0.3    | 1      | 0           |
 
     The first call (and every N-th, see :mod:`pgs_supervision.diagnostics`) checks the
     inputs for frame, unit and padding mistakes and warns once per finding.
@@ -1077,19 +1074,19 @@ def pgs_loss(
     Args:
         lane_logits: (B, 3) slot scores; may be ``None`` when ``w_mtps == 0``.
         ego_traj: (B, 3, T, 2) per-slot or (B, T, 2) single planned trajectory, or an
-            adapter's :class:`~pgs_supervision.PGSInputs` (then the expert trajectory,
+            adapter's :class:`pgs_supervision.PGSInputs` (then the expert trajectory,
             agents, ego start and ego size come from it: pass none of them).
         lanes: the planner's relevant lanes; may be ``None`` when ``w_mtps`` and
             ``w_stps`` are 0 (then no target lane is computed).
         gt_traj: (B, T, 2) expert trajectory.
         gt_mask: (B, T) bool valid expert steps.
         agent_traj: (B, A, T, 2) or (B, A, K, T, 2) predicted agent motion, or an
-            :class:`~pgs_supervision.AgentForecast` (needed when ``w_ntps > 0``).
+            :class:`pgs_supervision.AgentForecast` (needed when ``w_ntps > 0``).
         agent_size: (B, A, 2) agent (length, width).
         agent_mask: (B, A) bool real agents.
         agent_scores: (B, A, K) agent mode scores, of type ``agent_score_type``.
         agent_score_type: ``"logits"`` or ``"probabilities"``, see :func:`ntps_loss`.
-        ego_start: :class:`~pgs_supervision.EgoStart`, the grouped form of the next two.
+        ego_start: :class:`pgs_supervision.EgoStart`, the grouped form of the next two.
         ego_start_xy: (B, 2) current ego position (default origin).
         ego_start_heading: (B,) current ego heading (default 0).
         agent_start_xy: (B, A, 2) current agent centres.
@@ -1107,7 +1104,7 @@ def pgs_loss(
             inside the target lane snaps and points of a lane change in progress keep
             the expert's path.
         stps_mode: ``"point"`` (paper) or ``"segment"``, see
-            :func:`~pgs_supervision.snap_to_centerline`.
+            :func:`pgs_supervision.snap_to_centerline`.
         ntps_margin: NTPS hinge margin, see :func:`ntps_loss`.
         ego_size: ego (length, width) in metres; ``None``: the ``PGSInputs``' when given
             one, else :data:`BENCH2DRIVE_EGO_SIZE`. A value that disagrees with the
@@ -1337,3 +1334,9 @@ class PGSLoss(nn.Module):
             f"ntps_margin={self.ntps_margin}, ego_size={self.ego_size}, "
             f"agent_modes={self.agent_modes!r}, detach_agents={self.detach_agents}"
         )
+
+
+# pdoc resolves the generated ``__new__``'s string annotations in the module it names;
+# namedtuple names a synthetic one, where ``Tensor`` is undefined.
+for _cls in (PGSLossOutput,):
+    _cls.__new__.__module__ = __name__

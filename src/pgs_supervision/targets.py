@@ -210,7 +210,7 @@ def filter_relevant_lanes(
     point_mask: Tensor | None = None,
     max_heading_diff: float | None = None,
 ) -> RelevantLanes:
-    """Pick the CURRENT, LEFT and RIGHT lane centerlines around the ego (paper Eq. 7).
+    """Pick the CURRENT, LEFT and RIGHT lane centerlines around the ego (paper Eq. 9).
 
     For each lane ``j``, ``d_j = min_p ||p - ego||`` over its valid points, ``p*_j`` is the
     argmin and ``phi_j = (p*_j - ego) x (cos h, sin h)``. With lane width ``W``:
@@ -619,7 +619,7 @@ def snap_to_centerline(
     point_mask: Tensor | None = None,
     mode: str = "point",
 ) -> Snapped:
-    """Replace trajectory points near a centerline by the centerline (paper Eq. 9-10).
+    """Replace trajectory points near a centerline by the centerline (paper Eq. 12-13).
 
     ``mode="point"`` (paper): the nearest valid centerline *point* replaces ``traj_t``
     when it lies within ``radius``. ``mode="segment"`` (opt-in): the orthogonal
@@ -731,3 +731,9 @@ def stps_targets(
         point_mask=line_mask.squeeze(1) & known.unsqueeze(-1),
         mode=mode,
     )
+
+
+# pdoc resolves the generated ``__new__``'s string annotations in the module it names;
+# namedtuple names a synthetic one, where ``Tensor`` is undefined.
+for _cls in (RelevantLanes, Snapped):
+    _cls.__new__.__module__ = __name__

@@ -97,7 +97,7 @@ def _t(a: Any) -> Tensor:
 def _boxes(traj: np.ndarray, size: np.ndarray, start_xy: Any, start_heading: Any) -> np.ndarray:
     """(..., T, 5) boxes along ``traj``: the loss's rule (:func:`sat.trajectory_boxes`).
 
-    Headings come from :func:`~pgs_supervision.sat.trajectory_headings` with its
+    Headings come from :func:`pgs_supervision.sat.trajectory_headings` with its
     ``min_step`` default, so the picture shows the boxes NTPS tests.
     """
     out = trajectory_boxes(_t(traj), _t(size), _t(start_xy), _t(start_heading))
@@ -112,7 +112,7 @@ def _corners(boxes: np.ndarray) -> np.ndarray:
 def _implicit_start(traj: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Start point/heading of agent trajectories (..., T, 2) without a given start.
 
-    The rule of :func:`~pgs_supervision.ntps_loss`: extrapolated backwards from the first
+    The rule of :func:`pgs_supervision.ntps_loss`: extrapolated backwards from the first
     offset, heading along it.
     """
     x = torch.as_tensor(np.moveaxis(traj[..., 0], -1, 0))
@@ -202,7 +202,7 @@ def draw_slots(
 
     Args:
         ax: matplotlib Axes.
-        lanes: :class:`~pgs_supervision.RelevantLanes` of the scene.
+        lanes: :class:`pgs_supervision.RelevantLanes` of the scene.
         target_lane: (B,) target slot, or IGNORE_INDEX.
         sample: which batch element to draw.
     """
@@ -242,7 +242,7 @@ def draw_expert(
     Args:
         ax: matplotlib Axes.
         gt_traj: (B, T, 2) expert trajectory.
-        stps_target: :class:`~pgs_supervision.Snapped` or (B, T, 2) STPS target; with a
+        stps_target: :class:`pgs_supervision.Snapped` or (B, T, 2) STPS target; with a
             plain tensor the snapped points are those that differ from ``gt_traj``.
         sample: which batch element to draw.
     """
@@ -389,7 +389,7 @@ def draw_agents(
 
     With ``agent_modes="top1"`` the best-scoring mode is boxed, with ``"all"`` or
     ``"weighted"`` every mode (as the loss tests them). A box is red where it overlaps
-    the ego box of its step: tested with :func:`~pgs_supervision.box_overlap` against
+    the ego box of its step: tested with :func:`pgs_supervision.box_overlap` against
     ``ego_boxes`` (per mode, so ``"all"`` shows which mode collides), or, without them,
     read from ``collisions`` for ``"top1"`` (whose boxes are the ones it refers to).
 
