@@ -52,6 +52,18 @@ def test_readme_quickstart_runs() -> None:
     assert scope["label"].tolist() == [1]  # type: ignore[attr-defined]
 
 
+def test_readme_module_quickstart_runs() -> None:
+    """The Module-form example runs as written: every name it uses is defined in it."""
+    text = (ROOT / "README.md").read_text()
+    block = re.findall(r"```python\n(.*?)```", text, re.S)[1]
+    assert "PGSLoss(" in block and "LaneClassCounter()" in block
+    scope: dict[str, object] = {}
+    exec(compile(block, "README.md", "exec"), scope)
+    out = scope["out"]
+    assert out.target_lane.tolist() == [2, 0, 0, 1]  # type: ignore[attr-defined]
+    assert out.total.isfinite() and out.total > 0  # type: ignore[attr-defined]
+
+
 def test_quickstart_example_runs() -> None:
     out = subprocess.run(
         [sys.executable, str(ROOT / "examples" / "quickstart.py")],
@@ -102,3 +114,15 @@ def test_functions_fit_in_80_lines(module: str) -> None:
         and (n := _code_lines(node, lines)) > 80
     }
     assert not long, long
+
+
+def test_license_changelog_and_citation() -> None:
+    license_text = (ROOT / "LICENSE").read_text()
+    assert "Apache License" in license_text and "Version 2.0, January 2004" in license_text
+    assert "TERMS AND CONDITIONS" in license_text
+    assert "## [Unreleased]" in (ROOT / "CHANGELOG.md").read_text()
+    cff = (ROOT / "CITATION.cff").read_text()
+    assert cff.startswith("cff-version: 1.2.0")
+    assert "Prioritizing Perception-Guided Self-Supervision" in cff
+    assert "Apache-2.0" in cff
+    assert re.findall(r"family-names: (\w+)", cff) == ["Huang", "Qu", "Jiang", "Liu", "Zhang"]
