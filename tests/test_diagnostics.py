@@ -283,3 +283,14 @@ def test_reference_planner_data_never_warns(name: str) -> None:
             lanes=lanes, gt_traj=ep["ego_future"], gt_mask=ep["ego_future_mask"], agents=agents
         )
     assert found == []
+
+
+def test_regression_slow_car_stopping_in_one_step_is_not_offsets() -> None:
+    """Shrunk hypothesis example: 2 m/s braking at 3 m/s^2, 0.5 s steps (positions)."""
+    t = torch.arange(1, 4) * 0.5
+    tc = torch.minimum(t, torch.tensor(2.0 / 3.0))
+    gt = torch.stack((2.0 * tc - 1.5 * tc * tc, torch.zeros(3)), -1)[None]
+    assert diag.diagnose(gt_traj=gt) == []
+    # The same first step at highway speed, then constant: per-step offsets.
+    offsets = torch.tensor([[[5.0, 0.0], [5.05, 0.0], [5.1, 0.0]]])
+    assert [f.code for f in diag.diagnose(gt_traj=offsets)] == ["offsets"]

@@ -568,3 +568,24 @@ def test_hinge_eq15_hand_values_and_gradient() -> None:
     )  # fmt: skip
     empty = ntps_hinge(torch.zeros(0), 3.0, torch.zeros(0, dtype=torch.bool))
     assert empty.shape == (0,)
+
+
+@pytest.mark.slow
+def test_hinge_and_grouped_inputs_compile_fullgraph() -> None:
+    from pgs_supervision import AgentForecast, EgoStart, ntps_hinge
+
+    dist, overlap = torch.rand(5) * 4, torch.rand(5) > 0.3
+    torch.testing.assert_close(
+        torch.compile(ntps_hinge, fullgraph=True)(dist, 3.0, overlap),
+        ntps_hinge(dist, 3.0, overlap),
+    )
+    ego, agent, size = head_on()
+    probs = torch.tensor([[[0.9, 0.1]]])
+    agents = AgentForecast(agent.expand(1, 1, 1, 6, 2).repeat(1, 1, 2, 1, 1), size,
+                           scores=probs, score_type="probabilities")  # fmt: skip
+    start = EgoStart(torch.zeros(1, 2), torch.zeros(1))
+
+    def f(e: torch.Tensor) -> torch.Tensor:
+        return ntps_loss(e, agents, agent_modes="weighted", ego_start=start)
+
+    torch.testing.assert_close(torch.compile(f, fullgraph=True)(ego), f(ego))

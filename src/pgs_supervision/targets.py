@@ -477,7 +477,7 @@ def inverse_frequency_weights(counts: Tensor) -> Tensor:
     once.
 
     A setup-time function (once per training run): it checks the values, which reads them
-    on the host.
+    on the host (skipped while ``torch.compile`` traces it).
 
     Args:
         counts: (C,) non-negative, finite class counts (integer or float, not bool) with a
@@ -499,8 +499,15 @@ def inverse_frequency_weights(counts: Tensor) -> Tensor:
         raise TypeError(f"`counts` must be an integer or float tensor, got dtype {counts.dtype}")
     dtype = torch.float64 if counts.dtype == torch.float64 else torch.float32
     c = counts.detach().to(dtype)
+    if not torch.compiler.is_compiling():  # a traced call cannot read values: unchecked
+        _check_counts(c)
+    return c.sum() / c.clamp(min=1)
+
+
+def _check_counts(c: Tensor) -> None:
+    """Raise unless the counts are finite, non-negative and not all zero (one host sync)."""
     finite, negative, total = torch.stack(
-        [torch.isfinite(c).all().to(dtype), (c < 0).any().to(dtype), c.sum()]
+        [torch.isfinite(c).all().to(c.dtype), (c < 0).any().to(c.dtype), c.sum()]
     ).tolist()
     if not finite or negative:
         raise ValueError(f"`counts` must be finite and non-negative, got {c.tolist()}")
@@ -509,7 +516,6 @@ def inverse_frequency_weights(counts: Tensor) -> Tensor:
             "`counts` sum to 0: no label was counted, so there are no class frequencies "
             "(update the LaneClassCounter with labels first)"
         )
-    return c.sum() / c.clamp(min=1)
 
 
 class LaneClassCounter(nn.Module):
