@@ -3,8 +3,8 @@
 The core of the library works in one frame (below); real stacks do not. This module holds
 every conversion: frames, the ``pc_range`` normalisation of map points, per-step offsets,
 box encodings, class/score selection. Each ``from_*`` function returns a
-:class:`PGSInputs` whose fields go straight into :func:`~pgs_supervision.filter_relevant_lanes`,
-:func:`~pgs_supervision.label_target_lane` and the losses.
+:class:`PGSInputs` whose fields go straight into :func:`pgs_supervision.filter_relevant_lanes`,
+:func:`pgs_supervision.label_target_lane` and the losses.
 
 Frames (see ``docs/frames.md``)::
 
@@ -44,13 +44,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 from torch import Tensor
 
 from ._validation import Dims, check_floating, check_same_device
-from .losses import BENCH2DRIVE_EGO_SIZE
+from .inputs import PGSInputs
+from .losses import BENCH2DRIVE_EGO_SIZE, _check_ego_size
 
 # BENCH2DRIVE_EGO_SIZE (re-exported): Bench2DriveZoo's VAD agent feeds the ego as
 # 4.89238167 x 1.83671331 m (team_code/vad_b2d_agent.py); the library rounds to mm.
@@ -61,6 +62,7 @@ __all__ = [
     "BENCH2DRIVE_CLASSES",
     "BENCH2DRIVE_EGO_SIZE",
     "BENCH2DRIVE_MAP_CLASSES",
+    "MAX_AGENT_SIZE",
     "NUSCENES_AGENT_CLASSES",
     "NUSCENES_CLASSES",
     "NUSCENES_EGO_SIZE",
@@ -142,56 +144,6 @@ BENCH2DRIVE_MAP_CLASSES: tuple[str, ...] = (
 
 BENCH2DRIVE_CENTERLINE_CLASS = 3
 """Index of ``Center`` (lane centerlines) in :data:`BENCH2DRIVE_MAP_CLASSES`."""
-
-
-class PGSInputs(NamedTuple):
-    """A planner's outputs in the library frame, ready for the PGS targets and losses.
-
-    Perception fields (lanes, agents) are detached; ``ego_traj`` and ``ego_traj_modes``
-    keep the gradient of the planner's prediction. Invalid entries are zeros with a False
-    mask (never NaN). Indices refer to the stack's own query order, so per-query features
-    can be gathered with the same selection: ``features.gather(1, lane_index[..., None]
-    .expand(-1, -1, D))``.
-
-    Attributes:
-        centerlines: (B, L, P, 2) centerline polylines, metres, library frame.
-        lane_mask: (B, L) bool, centerline-class vectors scoring at least the threshold.
-        point_mask: (B, L, P) bool, finite points of valid lanes.
-        lane_scores: (B, L) centerline-class probability of each selected vector.
-        lane_index: (B, L) long, index of each lane among the stack's map vectors.
-        ego_traj: (B, T, 2) the ego plan of the commanded mode, positions.
-        ego_traj_modes: (B, M, T, 2) every ego mode of the stack, positions.
-        command: (B,) long, the driving command (index of the one-hot ``cmd``).
-        gt_traj: (B, T, 2) expert trajectory, positions; None when no GT was given.
-        gt_mask: (B, T) bool, valid expert steps; None when no GT was given.
-        agent_traj: (B, A, K, T, 2) agents' future centres, absolute positions.
-        agent_size: (B, A, 2) agents' (length, width), metres.
-        agent_mask: (B, A) bool, agents of an allowed class scoring at least the threshold.
-        agent_scores: (B, A, K) mode probabilities of each agent's trajectories.
-        agent_start_xy: (B, A, 2) agents' current box centres.
-        agent_start_heading: (B, A) agents' current headings, radians.
-        agent_index: (B, A) long, index of each agent among the stack's queries.
-        ego_size: (length, width) of the ego in metres, for ``NTPSLoss(ego_size=...)``.
-    """
-
-    centerlines: Tensor
-    lane_mask: Tensor
-    point_mask: Tensor
-    lane_scores: Tensor
-    lane_index: Tensor
-    ego_traj: Tensor
-    ego_traj_modes: Tensor
-    command: Tensor
-    gt_traj: Tensor | None
-    gt_mask: Tensor | None
-    agent_traj: Tensor
-    agent_size: Tensor
-    agent_mask: Tensor
-    agent_scores: Tensor
-    agent_start_xy: Tensor
-    agent_start_heading: Tensor
-    agent_index: Tensor
-    ego_size: tuple[float, float]
 
 
 # --------------------------------------------------------------------------- frames
@@ -459,7 +411,8 @@ def convert_lidar_outputs(
         agent_class_scores: (B, A, C) class probabilities (argmax = class, max = score).
         agent_offsets: (B, A, K, T, 2) agents' trajectories, per-step offsets from the
             box centre.
-        agent_mode_scores: (B, A, K) probabilities of the agents' modes.
+        agent_mode_scores: (B, A, K) probabilities of the agents' modes (the returned
+            ``agent_score_type`` is ``"probabilities"``).
         gt_offsets: (B, T, 2) expert trajectory, per-step offsets; optional.
         gt_masks: (B, T) valid expert steps (bool or 0/1 floats); optional.
         lane_score_thresh: vectors with ``lane_scores >= lane_score_thresh`` are lanes.
@@ -479,130 +432,130 @@ def convert_lidar_outputs(
         - agent_class_scores: (B, A, C); agent_offsets: (B, A, K, T, 2)
         - agent_mode_scores: (B, A, K); gt_offsets: (B, T, 2); gt_masks: (B, T)
     """
-    dims = Dims()
-    dims.check("ego_offsets", ego_offsets, "B M T 2")
-    dims.check("command", command, "B M")
-    dims.check("map_points", map_points, "B V P 2")
-    dims.check("lane_scores", lane_scores, "B V")
-    dims.check("agent_xy", agent_xy, "B A 2")
-    dims.check("agent_heading", agent_heading, "B A")
-    dims.check("agent_size", agent_size, "B A 2")
-    dims.check("agent_class_scores", agent_class_scores, "B A C")
-    dims.check("agent_offsets", agent_offsets, "B A K T 2")
-    dims.check("agent_mode_scores", agent_mode_scores, "B A K")
-    if gt_offsets is not None:
-        dims.check("gt_offsets", gt_offsets, "B T 2")
-    if gt_masks is not None:
-        dims.check("gt_masks", gt_masks, "B T")
-    for name, t in (
-        ("ego_offsets", ego_offsets),
-        ("map_points", map_points),
-        ("agent_xy", agent_xy),
-        ("agent_offsets", agent_offsets),
-    ):
-        check_floating(name, t)
-    check_same_device(
-        "ego_offsets",
-        ego_offsets,
-        command=command,
-        map_points=map_points,
-        lane_scores=lane_scores,
-        agent_xy=agent_xy,
-        agent_heading=agent_heading,
-        agent_size=agent_size,
-        agent_class_scores=agent_class_scores,
-        agent_offsets=agent_offsets,
-        agent_mode_scores=agent_mode_scores,
-        gt_offsets=gt_offsets,
-        gt_masks=gt_masks,
-    )
-    if len(ego_size) != 2:
-        raise ValueError(f"`ego_size` must be (length, width), got {ego_size}")
-    device = ego_offsets.device
-
+    tensors = {
+        "ego_offsets": ego_offsets, "command": command, "map_points": map_points,
+        "lane_scores": lane_scores, "agent_xy": agent_xy, "agent_heading": agent_heading,
+        "agent_size": agent_size, "agent_class_scores": agent_class_scores,
+        "agent_offsets": agent_offsets, "agent_mode_scores": agent_mode_scores,
+        "gt_offsets": gt_offsets, "gt_masks": gt_masks,
+    }  # fmt: skip
+    _check_lidar_outputs(tensors)
+    ego_length, ego_width = _check_ego_size(tuple(ego_size))
     # Ego plan: differentiable, commanded mode picked with a gather (no host sync).
     ego_modes = lidar_to_library(ego_offsets.cumsum(dim=-2))
     cmd = command.argmax(dim=-1)
     ego_traj = torch.take_along_dim(ego_modes, cmd[:, None, None, None], dim=1).squeeze(1)
+    gt_traj, gt_mask = _expert(gt_offsets, gt_masks)
+    lanes = _select_lanes(map_points, lane_scores, lane_score_thresh, max_lanes)
+    ok = _agent_ok(agent_class_scores, agent_score_thresh, agent_classes)
+    agents = _select_agents(
+        ok, agent_xy, agent_heading, agent_size, agent_offsets, agent_mode_scores, max_agents
+    )
+    return PGSInputs(
+        *lanes, ego_traj=ego_traj, ego_traj_modes=ego_modes, command=cmd, gt_traj=gt_traj,
+        gt_mask=gt_mask, **agents, ego_size=(ego_length, ego_width),
+        agent_score_type="probabilities",
+    )  # fmt: skip
 
-    # Expert trajectory (a label).
-    gt_traj = gt_mask = None
-    if gt_offsets is not None:
-        gt_traj = lidar_to_library(gt_offsets.detach().cumsum(dim=-2))
-        if gt_masks is None:
-            gt_mask = torch.ones(gt_traj.shape[:2], dtype=torch.bool, device=device)
-        else:
-            gt_mask = gt_masks > 0.5 if gt_masks.dtype != torch.bool else gt_masks
-        gt_mask = gt_mask & _finite(gt_traj, 2)
-        gt_traj = _zero_where_invalid(gt_traj, gt_mask)
 
-    # Lanes: centerline-class vectors by score, fixed-size top-k.
+_SPECS = {
+    "ego_offsets": "B M T 2", "command": "B M", "map_points": "B V P 2", "lane_scores": "B V",
+    "agent_xy": "B A 2", "agent_heading": "B A", "agent_size": "B A 2",
+    "agent_class_scores": "B A C", "agent_offsets": "B A K T 2", "agent_mode_scores": "B A K",
+    "gt_offsets": "B T 2", "gt_masks": "B T",
+}  # fmt: skip
+_FLOATING = ("ego_offsets", "map_points", "agent_xy", "agent_offsets")
+
+
+def _check_lidar_outputs(tensors: dict[str, Tensor | None]) -> None:
+    """Shapes, dtypes and devices of :func:`convert_lidar_outputs`' inputs."""
+    dims = Dims()
+    for name, spec in _SPECS.items():
+        dims.optional(name, tensors[name], spec)
+    for name in _FLOATING:
+        check_floating(name, tensors[name])  # type: ignore[arg-type]  # required, checked above
+    ref = tensors["ego_offsets"]
+    assert ref is not None
+    check_same_device("ego_offsets", ref, **tensors)
+
+
+def _expert(gt_offsets: Tensor | None, gt_masks: Tensor | None) -> tuple[Tensor | None, ...]:
+    """Expert positions (a label, detached) and their validity, or ``(None, None)``."""
+    if gt_offsets is None:
+        return None, None
+    gt_traj = lidar_to_library(gt_offsets.detach().cumsum(dim=-2))
+    if gt_masks is None:
+        gt_mask = torch.ones(gt_traj.shape[:2], dtype=torch.bool, device=gt_traj.device)
+    else:
+        gt_mask = gt_masks > 0.5 if gt_masks.dtype != torch.bool else gt_masks
+    gt_mask = gt_mask & _finite(gt_traj, 2)
+    return _zero_where_invalid(gt_traj, gt_mask), gt_mask
+
+
+def _select_lanes(
+    map_points: Tensor, lane_scores: Tensor, thresh: float, max_lanes: int | None
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Centerline-class vectors by score, fixed-size top-k: the five lane fields."""
     pts = map_points.detach()
     scores = lane_scores.detach()
     point_ok = torch.isfinite(pts).all(dim=-1)
-    lane_ok = (scores >= lane_score_thresh) & torch.isfinite(scores) & point_ok.any(dim=-1)
+    lane_ok = (scores >= thresh) & torch.isfinite(scores) & point_ok.any(dim=-1)
     lane_index, lane_mask = _select_topk(scores, lane_ok, max_lanes)
     centerlines = lidar_to_library(_take(pts, lane_index))
     point_mask = _take(point_ok, lane_index) & lane_mask[..., None]
     centerlines = _zero_where_invalid(centerlines, point_mask)
     sel_scores = _zero_where_invalid(_take(scores, lane_index), lane_mask)
+    return centerlines, lane_mask, point_mask, sel_scores, lane_index
 
-    # Agents: allowed class and score, finite geometry, fixed-size top-k.
-    cls_scores = agent_class_scores.detach()
+
+def _agent_ok(
+    class_scores: Tensor, thresh: float, agent_classes: Sequence[int] | None
+) -> tuple[Tensor, Tensor]:
+    """``(score, ok)`` per agent: the best class score and whether it is an allowed agent."""
+    cls_scores = class_scores.detach()
     a_score, a_class = cls_scores.max(dim=-1)
-    agent_ok = (a_score >= agent_score_thresh) & torch.isfinite(a_score)
-    if agent_classes is not None:
-        num_classes = cls_scores.shape[-1]
-        cls_list = sorted({int(c) for c in agent_classes})
-        if any(c < 0 or c >= num_classes for c in cls_list):
-            raise ValueError(
-                f"`agent_classes` must be indices in [0, {num_classes}), got {cls_list}"
-            )
-        # Comparisons with Python ints: no host-to-device copy of a class table.
-        allowed = torch.zeros_like(agent_ok)
-        for c in cls_list:  # a handful of classes, not a loop over data
-            allowed = allowed | (a_class == c)
-        agent_ok = agent_ok & allowed
+    agent_ok = (a_score >= thresh) & torch.isfinite(a_score)
+    if agent_classes is None:
+        return a_score, agent_ok
+    num_classes = cls_scores.shape[-1]
+    cls_list = sorted({int(c) for c in agent_classes})
+    if any(c < 0 or c >= num_classes for c in cls_list):
+        raise ValueError(f"`agent_classes` must be indices in [0, {num_classes}), got {cls_list}")
+    # Comparisons with Python ints: no host-to-device copy of a class table.
+    allowed = torch.zeros_like(agent_ok)
+    for c in cls_list:  # a handful of classes, not a loop over data
+        allowed = allowed | (a_class == c)
+    return a_score, agent_ok & allowed
+
+
+def _select_agents(
+    score_ok: tuple[Tensor, Tensor],
+    agent_xy: Tensor,
+    agent_heading: Tensor,
+    agent_size: Tensor,
+    agent_offsets: Tensor,
+    agent_mode_scores: Tensor,
+    max_agents: int | None,
+) -> dict[str, Tensor]:
+    """Allowed agents with finite geometry, fixed-size top-k: the agent fields."""
+    a_score, agent_ok = score_ok
     xy = agent_xy.detach()
-    offsets = agent_offsets.detach()
-    positions = xy[:, :, None, None, :] + offsets.cumsum(dim=-2)
+    positions = xy[:, :, None, None, :] + agent_offsets.detach().cumsum(dim=-2)
     heading = lidar_heading_to_library(agent_heading.detach())
     size = agent_size.detach()
     mode_scores = agent_mode_scores.detach()
-    agent_ok = (
-        agent_ok
-        & _finite(positions, 2)
-        & torch.isfinite(heading)
-        & _finite(size, 2)
-        & _finite(mode_scores, 2)
-    )
-    agent_index, agent_mask = _select_topk(a_score, agent_ok, max_agents)
-    agent_traj = _zero_where_invalid(lidar_to_library(_take(positions, agent_index)), agent_mask)
-    agent_start_xy = _zero_where_invalid(lidar_to_library(_take(xy, agent_index)), agent_mask)
-    agent_start_heading = _zero_where_invalid(_take(heading, agent_index), agent_mask)
-    agent_size_sel = _zero_where_invalid(_take(size, agent_index), agent_mask)
-    agent_scores = _zero_where_invalid(_take(mode_scores, agent_index), agent_mask)
-
-    return PGSInputs(
-        centerlines=centerlines,
-        lane_mask=lane_mask,
-        point_mask=point_mask,
-        lane_scores=sel_scores,
-        lane_index=lane_index,
-        ego_traj=ego_traj,
-        ego_traj_modes=ego_modes,
-        command=cmd,
-        gt_traj=gt_traj,
-        gt_mask=gt_mask,
-        agent_traj=agent_traj,
-        agent_size=agent_size_sel,
-        agent_mask=agent_mask,
-        agent_scores=agent_scores,
-        agent_start_xy=agent_start_xy,
-        agent_start_heading=agent_start_heading,
-        agent_index=agent_index,
-        ego_size=(float(ego_size[0]), float(ego_size[1])),
-    )
+    finite = _finite(positions, 2) & torch.isfinite(heading) & _finite(size, 2)
+    agent_ok = agent_ok & finite & _finite(mode_scores, 2)
+    index, mask = _select_topk(a_score, agent_ok, max_agents)
+    return {
+        "agent_traj": _zero_where_invalid(lidar_to_library(_take(positions, index)), mask),
+        "agent_size": _zero_where_invalid(_take(size, index), mask),
+        "agent_mask": mask,
+        "agent_scores": _zero_where_invalid(_take(mode_scores, index), mask),
+        "agent_start_xy": _zero_where_invalid(lidar_to_library(_take(xy, index)), mask),
+        "agent_start_heading": _zero_where_invalid(_take(heading, index), mask),
+        "agent_index": index,
+    }
 
 
 # --------------------------------------------------------------------------- VAD
@@ -670,8 +623,8 @@ def from_vad(
     Dims().check("outs['all_bbox_preds']", boxes, "B A 10")
     gt = None if ego_fut_trajs is None else _squeeze_to("ego_fut_trajs", ego_fut_trajs, 3)
     masks = None if ego_fut_masks is None else _squeeze_to("ego_fut_masks", ego_fut_masks, 2)
-    length = boxes[..., 3].exp()
-    width = boxes[..., 2].exp()
+    length = _exp_size(boxes[..., 3])
+    width = _exp_size(boxes[..., 2])
     heading = mmdet3d_yaw_to_heading(torch.atan2(boxes[..., 6], boxes[..., 7]))
     return convert_lidar_outputs(
         ego_offsets=ego,
@@ -825,7 +778,8 @@ def from_sparsedrive(
     mot_cls = _last(motion_output["classification"], 3, "motion_output['classification']")
     mot_reg = _last(motion_output["prediction"], 5, "motion_output['prediction']")
     plan_cls = _last(planning_output["classification"], 3, "planning_output['classification']")
-    plan_reg = _last(planning_output["prediction"], 4, "planning_output['prediction']")
+    # (B, 1, 3*M, T, 2) per layer: 5-D, so a stacked tensor of layers is 6-D.
+    plan_reg = _last(planning_output["prediction"], 5, "planning_output['prediction']")
     cmd = _squeeze_to("gt_ego_fut_cmd", gt_ego_fut_cmd, 2)
     _check_centerline_class(centerline_class, map_cls)
     if det_box.shape[-1] < 8:
@@ -833,6 +787,7 @@ def from_sparsedrive(
             f"`det_output['prediction']` must have shape (B, A, 11), got {tuple(det_box.shape)}"
         )
     batch, num_cmd = cmd.shape
+    Dims().check("planning_output['prediction']", plan_reg, f"{batch} 1 N T 2")
     steps = plan_reg.shape[-2]
     plan_reg = plan_reg.reshape(batch, num_cmd, -1, steps, 2)
     plan_cls = plan_cls.reshape(batch, num_cmd, -1)
@@ -852,7 +807,7 @@ def from_sparsedrive(
         lane_scores=map_cls.detach().sigmoid()[..., centerline_class],
         agent_xy=det_box[..., 0:2],
         agent_heading=torch.atan2(det_box[..., 6], det_box[..., 7]),
-        agent_size=det_box[..., 3:5].exp(),
+        agent_size=_exp_size(det_box[..., 3:5]),
         agent_class_scores=det_cls.detach().sigmoid(),
         agent_offsets=mot_reg[..., :steps, :],
         agent_mode_scores=mot_cls.detach().sigmoid(),
@@ -865,6 +820,16 @@ def from_sparsedrive(
         max_agents=max_agents,
         ego_size=ego_size,
     )
+
+
+MAX_AGENT_SIZE = 50.0
+"""Largest decoded agent length or width, metres (a log-size is clamped at its log): an
+untrained head's log-size of 50 would otherwise decode to 5e21 m and an infinite loss."""
+
+
+def _exp_size(log_size: Tensor) -> Tensor:
+    """``exp`` of a box log-size, clamped to :data:`MAX_AGENT_SIZE`."""
+    return log_size.clamp(max=math.log(MAX_AGENT_SIZE)).exp()
 
 
 def _check_centerline_class(centerline_class: int, map_cls: Tensor) -> None:
