@@ -72,6 +72,9 @@ CASES: dict[str, Callable[[], Any]] = {
     ),
     "mtps_loss": lambda: pgs.mtps_loss(S["logits"], torch.tensor([0, 2, -100]), S["rel"].valid),
     "stps_loss": lambda: pgs.stps_loss(S["gt"] + 1, S["gt"]),
+    "ntps_hinge": lambda: pgs.ntps_hinge(
+        torch.tensor([1.0, 4.0, 1.0]), 3.0, torch.tensor([True, True, False])
+    ),
     "ntps_loss": lambda: pgs.ntps_loss(
         S["gt"], S["agents"].expand(-1, -1, 6, -1), torch.ones(3, 5, 2) * 2
     ),

@@ -19,6 +19,7 @@ from typing import Any, NamedTuple
 import torch
 from torch import Tensor, nn
 
+from . import _ops, _reference
 from . import diagnostics as _diagnostics
 from ._validation import (
     Dims,
@@ -445,23 +446,21 @@ def _mode_weights(scores: Tensor, score_type: str) -> Tensor:
 
 
 def _top1_time_major(agents: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
-    """X and y of each agent's best-scoring mode, time-major.
+    """X and y of each agent's best-scoring mode, time-major (the ``top1_modes`` op).
 
     Args:
         agents: (B, A, K, T, 2) multi-modal agent trajectories.
         scores: (B, A, K) cleaned mode scores (the first maximum wins, as ``argmax``).
 
     Returns:
-        ``(x, y)``, each (T, B, 1, A), contiguous; differentiable in ``agents``.
+        ``(x, y)``, each (T, B, 1, A), contiguous; differentiable in ``agents`` (through
+        the reference's gather) when they require a gradient.
     """
-    batch, num_agents, num_modes = scores.shape
-    best = scores.argmax(dim=-1)  # (B, A)
-    # One row per (b, a): index_select on the flattened modes is ~3x faster than gather
-    # or advanced indexing here, and differentiable like them.
-    rows = torch.arange(batch * num_agents, device=scores.device) * num_modes + best.reshape(-1)
-    flat = agents.reshape(batch * num_agents * num_modes, *agents.shape[3:])
-    sel = flat.index_select(0, rows).view(batch, num_agents, 1, *agents.shape[3:])
-    x, y = (sel[..., i].permute(3, 0, 2, 1).contiguous() for i in (0, 1))
+    if torch.is_grad_enabled() and agents.requires_grad:
+        picked = _reference.top1_modes(agents, scores)
+    else:
+        picked = _ops.top1_modes(agents, scores)
+    x, y = picked.unsqueeze(3).unbind(0)
     return x, y
 
 

@@ -32,6 +32,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from . import _ops
 from . import diagnostics as _diagnostics
 from ._validation import (
     Dims,
@@ -305,25 +306,11 @@ def _filter_relevant_lanes(
         else torch.nan_to_num(ego_heading.to(dtype))
     )
 
-    # One pass over the (B, L, P) points: squared distances are non-finite exactly where a
-    # coordinate is, so they double as the finiteness test; the sqrt is taken per lane.
-    # Separate x / y components: kernels on (..., 2)-last tensors run inner loops of
-    # length 2 (3-4x slower here, measured at B=32, L=100, P=20).
-    rel_x = pts[..., 0] - ego[:, None, None, 0]  # (B, L, P)
-    rel_y = pts[..., 1] - ego[:, None, None, 1]
-    dist2 = rel_x * rel_x + rel_y * rel_y
-    valid = torch.isfinite(dist2)
-    if point_mask is not None:
-        valid = valid & point_mask
-    if lane_mask is not None:
-        valid = valid & lane_mask.unsqueeze(-1)
-    d2, arg = _masked_argmin(dist2, valid, dim=-1)  # (B, L)
+    # One pass over the (B, L, P) points (the ``lane_nearest`` op: validity, nearest valid
+    # point and its offset from the ego); the labels it feeds are computed without gradient.
+    valid, d2, arg, near = _ops.lane_nearest(pts.detach(), point_mask, lane_mask, ego.detach())
     d = d2.sqrt()
-    if num_points > 0:
-        near_x = rel_x.gather(2, arg.unsqueeze(-1)).squeeze(2)  # (B, L)
-        near_y = rel_y.gather(2, arg.unsqueeze(-1)).squeeze(2)
-    else:
-        near_x = near_y = torch.zeros(batch, num_lanes, dtype=dtype, device=dev)
+    near_x, near_y = near.unbind(0)
     cos_h, sin_h = torch.cos(heading)[:, None], torch.sin(heading)[:, None]
     phi = near_x * sin_h - near_y * cos_h  # (B, L)
 
