@@ -26,8 +26,8 @@ from hypothesis import HealthCheck, assume, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from torch import Tensor  # noqa: E402
 
-from pgs_supervision import sat  # noqa: E402
 from pgs_supervision import _triton as _loaded  # noqa: E402
+from pgs_supervision import sat  # noqa: E402
 
 
 def _kernels() -> ModuleType:
@@ -49,7 +49,9 @@ def _kernels() -> ModuleType:
 
 K = _kernels()
 # NumPy (the interpreter) warns where NaN/Inf inputs meet; the tests want exactly those.
-pytestmark = pytest.mark.filterwarnings("ignore:(invalid value|overflow) encountered:RuntimeWarning")
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:(invalid value|overflow) encountered:RuntimeWarning"
+)
 DEVICE = torch.device("cuda" if CUDA else "cpu")
 SETTINGS = settings(
     max_examples=50,
@@ -306,6 +308,16 @@ def test_backward_hand_computed() -> None:
     torch.testing.assert_close(gb, 2.0 * expect_b, rtol=0, atol=1e-6)
 
 
+def test_backward_all_gaps_tie() -> None:
+    """Aligned squares offset diagonally: g1 = g2 = g3 = g4 = 1, and g1 carries the gradient."""
+    a = torch.tensor([0.0, 0.0, 2.0, 2.0, 0.0], device=DEVICE)
+    b = torch.tensor([3.0, 3.0, 2.0, 2.0, 0.0], device=DEVICE)
+    ga, gb = K.box_separation_backward(a, b, torch.tensor(1.0, device=DEVICE))
+    # g1 = |dx ca + dy sa| - la/2 - lb/2 c - wb/2 s: d/d ha = sign(p1) p2 = dy = 3.
+    torch.testing.assert_close(ga, torch.tensor([-1.0, 0.0, -0.5, 0.0, 3.0], device=DEVICE))
+    torch.testing.assert_close(gb, torch.tensor([1.0, 0.0, -0.5, 0.0, 0.0], device=DEVICE))
+
+
 def test_backward_huge_headings_finite() -> None:
     a = rand_boxes(6, seed=13)
     a[:, 4] = torch.tensor([1e8, -1e8, 1e30, -3e38, 3e38, 1e4])
@@ -455,3 +467,23 @@ def test_trajectory_overlap_cases() -> None:
     assert K.trajectory_overlap(*empty, sat._DEFAULT_MIN_STEP).shape == (0, b, m, a)
     with pytest.raises(TypeError, match="float32"):
         K.trajectory_overlap(*(x.double() for x in args), sat._DEFAULT_MIN_STEP)
+
+
+def test_trajectory_overlap_ego_rules() -> None:
+    """The ego's start heading, its NaN step (no overlap, nan_to_num'ed for the next offset)."""
+    ex = torch.tensor([0.0, 0.0, math.nan, 2.0])[:, None]
+    ey = torch.tensor([0.0, 0.01, 0.0, 2.0])[:, None]
+    e_start = torch.tensor([[0.0], [0.0], [math.pi / 2]])  # facing +y, standing still
+    e_size = torch.tensor([[4.0], [0.2]])
+    # Agent 0 lies on the ego's 45-degree heading of step 3 (from (0, 0) after the NaN);
+    # agent 1 on its start heading.
+    pos = torch.tensor([[3.2, 0.0], [3.2, 1.5]])  # (x, y) x agent
+    ax = pos[0].view(1, 1, 1, 2).repeat(4, 1, 1, 1)
+    ay = pos[1].view(1, 1, 1, 2).repeat(4, 1, 1, 1)
+    a_start = torch.stack([ax[0], ay[0], torch.zeros(1, 1, 2)])
+    a_size = torch.full((2, 1, 2), 0.5)
+    args = tuple(x.to(DEVICE) for x in (ax, ay, ex, ey, a_start, e_start, a_size, e_size))
+    out = K.trajectory_overlap(*args, sat._DEFAULT_MIN_STEP)
+    expect = torch.tensor([[False, True], [False, True], [False, False], [True, False]])
+    assert torch.equal(sat._trajectory_overlap_eager(*args)[0][:, 0, 0].cpu(), expect)
+    assert torch.equal(out[:, 0, 0].cpu(), expect)
