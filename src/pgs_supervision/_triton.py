@@ -20,6 +20,10 @@ the public arguments live elsewhere. The maths is the eager reference's
 Box pairs are read in place through up to :data:`MAX_DIMS` strided batch dims (after
 merging the dims that step together), so a broadcast operand (stride 0) is never copied;
 only layouts with more strided dims are copied to contiguous rows first.
+
+The kernels use only Triton builtins (no ``@triton.jit`` helpers of ``triton.language``'s
+standard library), so a copy of this module executed with ``TRITON_INTERPRET=1`` runs
+interpreted even when ``triton`` itself was imported without it (see the tests).
 """
 
 from __future__ import annotations
@@ -233,11 +237,10 @@ def _box_grad_kernel(
     t2 = ~t1 & (e2 >= e3) & (e2 >= e4)
     t3 = ~t1 & ~t2 & (e3 >= e4)
     t4 = ~t1 & ~t2 & ~t3
-    zero = tl.zeros_like(grad)
-    w1 = tl.where(t1, grad, zero)
-    w2 = tl.where(t2, grad, zero)
-    w3 = tl.where(t3, grad, zero)
-    w4 = tl.where(t4, grad, zero)
+    w1 = tl.where(t1, grad, 0.0)
+    w2 = tl.where(t2, grad, 0.0)
+    w3 = tl.where(t3, grad, 0.0)
+    w4 = tl.where(t4, grad, 0.0)
     q1 = w1 * _sign(p1)
     q2 = w2 * _sign(p2)
     q3 = w3 * _sign(p3)
