@@ -27,7 +27,7 @@ from hypothesis import strategies as st  # noqa: E402
 from torch import Tensor  # noqa: E402
 
 from pgs_supervision import _triton as _loaded  # noqa: E402
-from pgs_supervision import sat  # noqa: E402
+from pgs_supervision import _reference, sat  # noqa: E402
 
 
 def _kernels() -> ModuleType:
@@ -75,7 +75,7 @@ def _small_blocks() -> Iterator[None]:
 
 
 def ref_sep(a: Tensor, b: Tensor) -> Tensor:
-    return sat._box_sep_fields(*a.unbind(-1), *b.unbind(-1))
+    return _reference.box_sep_fields(a, b)
 
 
 def scale(a: Tensor, b: Tensor) -> Tensor:
@@ -338,14 +338,14 @@ def traj_reference(
     ax, ay, ex, ey, a_start, e_start, a_size, e_size = args
     agent_ok = torch.isfinite(ax) & torch.isfinite(ay)
     ego_ok = torch.isfinite(ex) & torch.isfinite(ey)
-    ac, as_ = sat._trajectory_directions(
+    ac, as_ = _reference.trajectory_directions(
         ax, ay, a_start[0], a_start[1], a_start[2], min_step=min_step, dim=0
     )
     ex0, ey0 = torch.nan_to_num(ex), torch.nan_to_num(ey)
-    ec, es = sat._trajectory_directions(
+    ec, es = _reference.trajectory_directions(
         ex0, ey0, e_start[0], e_start[1], e_start[2], min_step=min_step, dim=0
     )
-    sep = sat._box_sep_dirs(
+    sep = _reference.box_sep_dirs(
         torch.where(agent_ok, ax, 0.0) - ex0[:, :, None, None],
         torch.where(agent_ok, ay, 0.0) - ey0[:, :, None, None],
         e_size[0, None, :, None, None],
@@ -359,8 +359,8 @@ def traj_reference(
     )
     mask = (sep <= 0) & agent_ok & ego_ok[:, :, None, None]
     lens = (
-        sat._step_offsets(ax, ay, a_start[0], a_start[1], min_step, dim=0)[2],
-        sat._step_offsets(ex0, ey0, e_start[0], e_start[1], min_step, dim=0)[2],
+        _reference.step_offsets(ax, ay, a_start[0], a_start[1], min_step, dim=0)[2],
+        _reference.step_offsets(ex0, ey0, e_start[0], e_start[1], min_step, dim=0)[2],
     )
     return mask, sep, lens
 
@@ -425,7 +425,9 @@ def check_trajectories(args: tuple[Tensor, ...], min_step: float) -> None:
 @given(trajectories())
 def test_trajectory_overlap_matches_reference(args: tuple[Tensor, ...]) -> None:
     mask, _, _ = traj_reference(args, sat._DEFAULT_MIN_STEP)
-    assert torch.equal(mask, sat._trajectory_overlap_eager(*args)[0])  # the oracle itself
+    assert torch.equal(
+        mask, _reference.trajectory_overlap(*args, sat._DEFAULT_MIN_STEP)
+    )  # the oracle itself
     check_trajectories(args, sat._DEFAULT_MIN_STEP)
 
 
@@ -456,12 +458,13 @@ def test_trajectory_overlap_cases() -> None:
     args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
     args = tuple(x.to(DEVICE) for x in args)
     out = K.trajectory_overlap(*args, sat._DEFAULT_MIN_STEP)
-    ref = sat._trajectory_overlap_eager(*args)[0]
+    ref = _reference.trajectory_overlap(*args, sat._DEFAULT_MIN_STEP)
     assert torch.equal(out, ref)
     assert out[:, 0, 0, 0].all() and not out[:, 1, :, 2].any() and not out[1, 1].any()
     one = tuple(x[:1] if x.dim() in (2, 4) and x.shape[0] == t else x for x in args)
     assert torch.equal(
-        K.trajectory_overlap(*one, sat._DEFAULT_MIN_STEP), sat._trajectory_overlap_eager(*one)[0]
+        K.trajectory_overlap(*one, sat._DEFAULT_MIN_STEP),
+        _reference.trajectory_overlap(*one, sat._DEFAULT_MIN_STEP),
     )
     empty = tuple(x[:0] if x.dim() in (2, 4) and x.shape[0] == t else x for x in args)
     assert K.trajectory_overlap(*empty, sat._DEFAULT_MIN_STEP).shape == (0, b, m, a)
@@ -485,5 +488,7 @@ def test_trajectory_overlap_ego_rules() -> None:
     args = tuple(x.to(DEVICE) for x in (ax, ay, ex, ey, a_start, e_start, a_size, e_size))
     out = K.trajectory_overlap(*args, sat._DEFAULT_MIN_STEP)
     expect = torch.tensor([[False, True], [False, True], [False, False], [True, False]])
-    assert torch.equal(sat._trajectory_overlap_eager(*args)[0][:, 0, 0].cpu(), expect)
+    assert torch.equal(
+        _reference.trajectory_overlap(*args, sat._DEFAULT_MIN_STEP)[:, 0, 0].cpu(), expect
+    )
     assert torch.equal(out[:, 0, 0].cpu(), expect)
