@@ -9,8 +9,8 @@ Per method the report gives each install's median over rounds of its per-round m
 ``intersects`` of polygons built from the same box parameters) is timed in the first
 install's children at 1e6 pairs for the "x shapely" column.
 
-    python benchmarks/compare_installs.py --python /old/venv/bin/python \\
-        --python .venv/bin/python --sizes 1e6,1e7 --rounds 5
+    python benchmarks/compare_installs.py --python /old/venv/bin/python
+        --python .venv/bin/python --sizes 1e6,1e7 --rounds 5   (one command line)
 """
 
 from __future__ import annotations

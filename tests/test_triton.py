@@ -26,8 +26,8 @@ from hypothesis import HealthCheck, assume, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from torch import Tensor  # noqa: E402
 
-from pgs_supervision import _triton as _loaded  # noqa: E402
 from pgs_supervision import _reference, sat  # noqa: E402
+from pgs_supervision import _triton as _loaded  # noqa: E402
 
 
 def _kernels() -> ModuleType:
