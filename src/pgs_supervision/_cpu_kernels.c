@@ -506,10 +506,9 @@ CLONES static void top1_range(const void *ctx, int64_t r0, int64_t r1) {
         float top = s[0];
         for (int64_t k = 1; k < p->modes; k++) { /* torch.argmax: the first maximum, NaN first */
             float v = s[k];
-            if (top == top && (v > top || v != v)) {
-                best = k;
-                top = v;
-            }
+            int better = (top == top) & ((v > top) | (v != v)); /* branch-free: random winners */
+            best = better ? k : best;
+            top = better ? v : top;
         }
         const float *src = p->agents + (r * p->modes + best) * p->steps * 2;
         float *ox = p->out + r, *oy = p->out + p->steps * plane + r;
