@@ -411,7 +411,8 @@ def test_lane_nearest_kernel_equals_the_reference_bit_for_bit(
     ref = _reference.lane_nearest(pts, point_mask, lane_mask, ego)
     for got, want in zip(out, ref, strict=True):
         assert got.shape == want.shape and got.dtype == want.dtype
-        assert torch.equal(got, want)
+        # bit for bit; a lane without valid points reports its (NaN) first point in both
+        torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True)
 
 
 # --------------------------------------------------------------------------- torch integration
