@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 #: The calling convention this module speaks (``PGS_ABI_VERSION`` of the C source).
-_ABI_VERSION = 4
+_ABI_VERSION = 5
 #: Outputs per thread below which a call stays on one thread (a thread start costs
 #: ~20-50 us; 2**15 box pairs take ~80 us).
 _PAIRS_PER_THREAD = 1 << 15
@@ -42,6 +42,8 @@ _SIGNATURES = {
     ),
     "pgs_top1_modes": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I64, _I64, _I32]),
     "pgs_lane_nearest": (ctypes.c_int, [_P] * 8 + [_I64] * 3 + [_I32]),
+    "pgs_ntps_hinge": (ctypes.c_int, [_P] * 8 + [_I64] * 4 + [_I32]),
+    "pgs_ntps_hinge_grad": (ctypes.c_int, [_P] * 13 + [_I64] * 4 + [_I32]),
 }
 
 
@@ -284,3 +286,49 @@ def lane_nearest(
             _threads(batch * lanes * points),
         )  # fmt: skip
     return valid, d2, arg, near
+
+
+def _hinge_operands(*args: Tensor) -> list[Tensor] | None:
+    """The NTPS hinge's operands, contiguous, if all are float32 on CPU (the mask bool)."""
+    floats = [t for i, t in enumerate(args) if i != 4]  # 4: the overlap mask
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in floats):
+        return None
+    if args[4].dtype != torch.bool or library() is None:
+        return None
+    return [t.contiguous() for t in args]
+
+
+def ntps_hinge(*args: Tensor) -> Tensor | None:
+    """``_reference.ntps_hinge_sum`` (same arguments, float32 on CPU) in one C pass."""
+    dense = _hinge_operands(*args)
+    lib = library()
+    if dense is None or lib is None:
+        return None
+    steps, batch, modes, agents = dense[0].shape
+    out = torch.empty(batch, dtype=torch.float32)
+    lib.pgs_ntps_hinge(
+        *(t.data_ptr() for t in dense), out.data_ptr(), steps, batch, modes, agents,
+        _threads(dense[0].numel()),
+    )  # fmt: skip
+    return out
+
+
+def ntps_hinge_grad(*args: Tensor) -> list[Tensor] | None:
+    """``_reference.ntps_hinge_sum_backward`` (same arguments, float32 on CPU) in one pass."""
+    dense = _hinge_operands(*args)
+    lib = library()
+    if dense is None or lib is None:
+        return None
+    steps, batch, modes, agents = dense[0].shape
+    grads = [
+        torch.empty_like(dense[0]),
+        torch.empty_like(dense[1]),
+        torch.empty_like(dense[2]),
+        torch.empty_like(dense[3]),
+        torch.empty_like(dense[6]),
+    ]
+    lib.pgs_ntps_hinge_grad(
+        *(t.data_ptr() for t in dense), *(g.data_ptr() for g in grads), steps, batch, modes,
+        agents, _threads(dense[0].numel()),
+    )  # fmt: skip
+    return grads

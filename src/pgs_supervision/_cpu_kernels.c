@@ -30,7 +30,7 @@
 #include <string.h>
 
 /* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
-#define PGS_ABI_VERSION 4
+#define PGS_ABI_VERSION 5
 
 #define TILE 64
 #define MAX_DIMS 8
@@ -597,5 +597,109 @@ int pgs_lane_nearest(const float *pts, const uint8_t *point_mask, const uint8_t 
                      int64_t batch, int64_t lanes, int64_t points, int32_t threads) {
     lanes_t p = {pts, ego, point_mask, lane_mask, d2, near, arg, valid, batch, lanes, points};
     parallel_for(lane_range, &p, batch * lanes, threads);
+    return 0;
+}
+
+/* --------------------------------------------------------------------------- NTPS hinge */
+
+typedef struct {
+    const float *ax, *ay, *ex, *ey, *beta, *weight, *grad;
+    const uint8_t *overlap;
+    float *out, *g_ax, *g_ay, *g_ex, *g_ey, *g_w;
+    int64_t steps, batch, modes, agents;
+} hinge_t;
+
+/* Offset agent - ego of one pair, the agent's non-finite coordinates zeroed (as
+ * torch.nan_to_num(..., 0, 0, 0)), its length (0 at 0) and the hinge beta - length. */
+static inline float pair_gap(float x, float y, float ex, float ey, float *dx, float *dy) {
+    *dx = (is_finite(x) ? x : 0.0f) - ex;
+    *dy = (is_finite(y) ? y : 0.0f) - ey;
+    float d2 = *dx * *dx + *dy * *dy;
+    return d2 > 0.0f ? sqrtf(d2) : 0.0f;
+}
+
+CLONES static void hinge_range(const void *ctx, int64_t b0, int64_t b1) {
+    const hinge_t *p = (const hinge_t *)ctx;
+    int64_t row = p->modes * p->agents, plane = p->batch * row;
+    for (int64_t b = b0; b < b1; b++) {
+        float acc = 0.0f;
+        for (int64_t t = 0; t < p->steps; t++) {
+            float ex = p->ex[t * p->batch + b], ey = p->ey[t * p->batch + b];
+            int64_t base = t * plane + b * row;
+            for (int64_t j = 0; j < row; j++) {
+                if (!p->overlap[base + j]) continue;
+                float dx, dy, d = pair_gap(p->ax[base + j], p->ay[base + j], ex, ey, &dx, &dy);
+                float h = p->beta[b * p->agents + j % p->agents] - d;
+                acc += h > 0.0f ? h * p->weight[b * row + j] : 0.0f;
+            }
+        }
+        p->out[b] = acc;
+    }
+}
+
+/*
+ * NTPS's hinge sums (paper Eq. 15): out[b] = sum over (t, m, a) with overlap of
+ * weight[b, m, a] * max(0, beta[b, a] - |agent - ego|), the agent's non-finite
+ * coordinates taken as 0. ax, ay, overlap (T, B, M, A); ex, ey (T, B); beta (B, A);
+ * weight (B, M, A); out (B,). All contiguous. Returns 0.
+ */
+int pgs_ntps_hinge(const float *ax, const float *ay, const float *ex, const float *ey,
+                   const uint8_t *overlap, const float *beta, const float *weight, float *out,
+                   int64_t steps, int64_t batch, int64_t modes, int64_t agents, int32_t threads) {
+    hinge_t p = {ax,   ay,   ex,   ey,   beta,  weight, NULL,  overlap, out,
+                 NULL, NULL, NULL, NULL, NULL,  steps,  batch, modes,   agents};
+    parallel_for(hinge_range, &p, batch, threads);
+    return 0;
+}
+
+CLONES static void hinge_grad_range(const void *ctx, int64_t b0, int64_t b1) {
+    const hinge_t *p = (const hinge_t *)ctx;
+    int64_t row = p->modes * p->agents, plane = p->batch * row;
+    for (int64_t b = b0; b < b1; b++) {
+        float g = p->grad[b];
+        for (int64_t j = 0; j < row; j++) p->g_w[b * row + j] = 0.0f;
+        for (int64_t t = 0; t < p->steps; t++) {
+            float ex = p->ex[t * p->batch + b], ey = p->ey[t * p->batch + b];
+            float sx = 0.0f, sy = 0.0f;
+            int64_t base = t * plane + b * row;
+            for (int64_t j = 0; j < row; j++) {
+                float x = p->ax[base + j], y = p->ay[base + j], gx = 0.0f, gy = 0.0f;
+                if (p->overlap[base + j]) {
+                    float dx, dy, d = pair_gap(x, y, ex, ey, &dx, &dy);
+                    float h = p->beta[b * p->agents + j % p->agents] - d;
+                    if (h > 0.0f) {
+                        float w = p->weight[b * row + j];
+                        p->g_w[b * row + j] += g * h;
+                        if (d > 0.0f) { /* d h / d(agent) = -(agent - ego) / d */
+                            gx = -g * w * dx / d;
+                            gy = -g * w * dy / d;
+                        }
+                    }
+                }
+                sx -= gx;
+                sy -= gy;
+                /* nan_to_num passes no gradient to a non-finite coordinate */
+                p->g_ax[base + j] = is_finite(x) ? gx : 0.0f;
+                p->g_ay[base + j] = is_finite(y) ? gy : 0.0f;
+            }
+            p->g_ex[t * p->batch + b] = sx;
+            p->g_ey[t * p->batch + b] = sy;
+        }
+    }
+}
+
+/*
+ * Gradients of sum_b grad[b] * out[b] of pgs_ntps_hinge with respect to ax, ay (T, B, M, A),
+ * ex, ey (T, B) and weight (B, M, A) (beta and the mask carry none; the hinge's and the
+ * distance's subgradients at 0 are 0, as torch's relu and the losses' safe sqrt). Returns 0.
+ */
+int pgs_ntps_hinge_grad(const float *ax, const float *ay, const float *ex, const float *ey,
+                        const uint8_t *overlap, const float *beta, const float *weight,
+                        const float *grad, float *g_ax, float *g_ay, float *g_ex, float *g_ey,
+                        float *g_w, int64_t steps, int64_t batch, int64_t modes, int64_t agents,
+                        int32_t threads) {
+    hinge_t p = {ax,   ay,   ex,   ey,   beta, weight, grad,  overlap, NULL,
+                 g_ax, g_ay, g_ex, g_ey, g_w,  steps,  batch, modes,   agents};
+    parallel_for(hinge_grad_range, &p, batch, threads);
     return 0;
 }

@@ -13,6 +13,7 @@ op                                     CPU (float32)         CUDA (float32, floa
 ``trajectory_overlap(..., min_step)``  C                     Triton
 ``top1_modes(agents, scores)``         C                     (reference)
 ``lane_nearest(pts, masks, ego)``      C                     (reference)
+``ntps_hinge_sum(...)`` + backward      C                     (reference)
 =====================================  ====================  =========================
 
 Every other device and dtype (float64 on CPU, MPS, CUDA without Triton) runs the chunked
@@ -51,6 +52,14 @@ _LIB.define(
     "lane_nearest(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor ego) "
     "-> (Tensor, Tensor, Tensor, Tensor)"
 )
+_LIB.define(
+    "ntps_hinge_sum(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
+    "Tensor weight) -> Tensor"
+)
+_LIB.define(
+    "ntps_hinge_sum_backward(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, "
+    "Tensor beta, Tensor weight, Tensor grad) -> Tensor[]"
+)
 _OPS = torch.ops.pgs_supervision
 box_separation = _OPS.box_separation.default
 box_overlap = _OPS.box_overlap.default
@@ -58,6 +67,8 @@ box_separation_backward = _OPS.box_separation_backward.default
 trajectory_overlap = _OPS.trajectory_overlap.default
 top1_modes = _OPS.top1_modes.default
 lane_nearest = _OPS.lane_nearest.default
+ntps_hinge_sum = _OPS.ntps_hinge_sum.default
+ntps_hinge_sum_backward = _OPS.ntps_hinge_sum_backward.default
 _ANY = "CompositeExplicitAutograd"  # every device without its own kernel: the reference
 
 
@@ -407,3 +418,56 @@ def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Ten
         pts.new_empty((batch, lanes), dtype=torch.long),
         pts.new_empty((2, batch, lanes)),
     )
+
+
+# --------------------------------------------------------------------------- NTPS hinge
+
+
+@_kernel("ntps_hinge_sum", _ANY)
+def _(*args: Tensor) -> Tensor:
+    """NTPS's hinge sums per sample: see ``_reference.ntps_hinge_sum``."""
+    return _reference.ntps_hinge_sum(*args)
+
+
+@_kernel("ntps_hinge_sum", "CPU")
+def _(*args: Tensor) -> Tensor:
+    out = _cpu.ntps_hinge(*args) if _use_kernels() else None
+    return _reference.ntps_hinge_sum(*args) if out is None else out
+
+
+@_kernel("ntps_hinge_sum_backward", _ANY)
+def _(*args: Tensor) -> list[Tensor]:
+    return _reference.ntps_hinge_sum_backward(*args)
+
+
+@_kernel("ntps_hinge_sum_backward", "CPU")
+def _(*args: Tensor) -> list[Tensor]:
+    out = _cpu.ntps_hinge_grad(*args) if _use_kernels() else None
+    return _reference.ntps_hinge_sum_backward(*args) if out is None else out
+
+
+@_fake("ntps_hinge_sum")
+def _(*args: Tensor) -> Tensor:
+    return args[0].new_empty(args[0].shape[1])
+
+
+@_fake("ntps_hinge_sum_backward")
+def _(*args: Tensor) -> list[Tensor]:
+    return [torch.empty_like(args[i]) for i in (0, 1, 2, 3, 6)]
+
+
+def _hinge_setup(ctx: Any, inputs: tuple[Tensor, ...], output: Tensor) -> None:
+    ctx.save_for_backward(*inputs)
+
+
+def _hinge_backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+    saved = ctx.saved_tensors
+    g_ax, g_ay, g_ex, g_ey, g_w = ntps_hinge_sum_backward(*saved, grad.contiguous())
+    need = ctx.needs_input_grad
+    grads = (g_ax, g_ay, g_ex, g_ey, None, None, g_w)
+    return tuple(g if n and g is not None else None for g, n in zip(grads, need, strict=True))
+
+
+torch.library.register_autograd(
+    "pgs_supervision::ntps_hinge_sum", _hinge_backward, setup_context=_hinge_setup, lib=_LIB
+)

@@ -347,3 +347,62 @@ def lane_nearest(
     near_x = rel_x.gather(2, arg.unsqueeze(-1)).squeeze(2)
     near_y = rel_y.gather(2, arg.unsqueeze(-1)).squeeze(2)
     return valid, d2, arg, torch.stack([near_x, near_y])
+
+
+# --------------------------------------------------------------------------- NTPS hinge
+
+
+def hinge(distance: Tensor, margin: Tensor | float, overlap: Tensor) -> Tensor:
+    """``max(0, margin - distance)`` where ``overlap``, else 0 (the paper's Eq. 15 term)."""
+    h = torch.relu(margin - distance)
+    return torch.where(overlap, h, torch.zeros_like(h))
+
+
+def safe_sqrt(sq: Tensor) -> Tensor:
+    """``sqrt`` of a squared norm with a finite (zero) gradient at 0 (coinciding centres)."""
+    nonzero = sq > 0
+    return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), sq)
+
+
+def ntps_hinge_sum(
+    ax: Tensor,
+    ay: Tensor,
+    ex: Tensor,
+    ey: Tensor,
+    overlap: Tensor,
+    beta: Tensor,
+    weight: Tensor,
+) -> Tensor:
+    """NTPS's per-sample hinge sums (Eq. 15), differentiable in ``ax, ay, ex, ey, weight``.
+
+    ``sum over (t, m, a) with overlap of weight * max(0, beta - |agent - ego|)``, the
+    agents' non-finite coordinates taken as 0 (they never overlap; zeroed so that the
+    value and the gradient stay finite).
+
+    Shape:
+        ax, ay, overlap: (T, B, M, A); ex, ey: (T, B); beta: (B, A); weight: (B, M, A)
+        -> (B,).
+    """
+    dx = torch.nan_to_num(ax, nan=0.0, posinf=0.0, neginf=0.0) - ex[:, :, None, None]
+    dy = torch.nan_to_num(ay, nan=0.0, posinf=0.0, neginf=0.0) - ey[:, :, None, None]
+    terms = hinge(safe_sqrt(dx * dx + dy * dy), beta[None, :, None, :], overlap)
+    return (terms * weight[None]).sum(dim=(0, 2, 3))
+
+
+def ntps_hinge_sum_backward(
+    ax: Tensor,
+    ay: Tensor,
+    ex: Tensor,
+    ey: Tensor,
+    overlap: Tensor,
+    beta: Tensor,
+    weight: Tensor,
+    grad: Tensor,
+) -> list[Tensor]:
+    """Gradients of ``sum(grad * ntps_hinge_sum(...))`` w.r.t. ``ax, ay, ex, ey, weight``."""
+
+    def value(ax: Tensor, ay: Tensor, ex: Tensor, ey: Tensor, weight: Tensor) -> Tensor:
+        return ntps_hinge_sum(ax, ay, ex, ey, overlap, beta, weight)
+
+    vjp = torch.func.vjp(value, ax, ay, ex, ey, weight)[1]
+    return list(vjp(grad))

@@ -357,12 +357,6 @@ def _size_tensor(size: tuple[float, float] | Tensor, batch: int, like: Tensor) -
     return torch.tensor(size, dtype=like.dtype, device=like.device).expand(batch, 2)
 
 
-def _safe_sqrt(sq: Tensor) -> Tensor:
-    """``sqrt`` of a squared norm with a finite (zero) gradient at 0 (coinciding centres)."""
-    nonzero = sq > 0
-    return torch.where(nonzero, torch.sqrt(torch.where(nonzero, sq, torch.ones_like(sq))), sq)
-
-
 def ntps_hinge(distance: Tensor, margin: Tensor | float, overlap: Tensor) -> Tensor:
     r"""The per-step NTPS term of the paper's Eq. 15: a hinge on the centre distance.
 
@@ -389,8 +383,7 @@ def ntps_hinge(distance: Tensor, margin: Tensor | float, overlap: Tensor) -> Ten
         >>> ntps_hinge(torch.tensor([1.0, 4.0, 1.0]), 3.0, torch.tensor([True, True, False]))
         tensor([2., 0., 0.])
     """
-    hinge = torch.relu(margin - distance)
-    return torch.where(overlap, hinge, torch.zeros_like(hinge))
+    return _reference.hinge(distance, margin, overlap)
 
 
 def _default_start(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -607,10 +600,6 @@ def _ntps_terms(
         scores = None if scores is None else scores.detach()
     traj = traj if multimodal else traj.unsqueeze(2)  # (B, A, K, T, 2)
     ax, ay, mode_weight = _select_modes(traj, scores, agents.score_type, cfg.agent_modes)
-    # Centre offsets agent - ego (T, B, M, A). Non-finite agent steps never overlap (the
-    # mask tests them); zeroed here only so that their hinge and gradient are finite.
-    dx = torch.nan_to_num(ax, nan=0.0, posinf=0.0, neginf=0.0) - ego[..., 0].t()[..., None, None]
-    dy = torch.nan_to_num(ay, nan=0.0, posinf=0.0, neginf=0.0) - ego[..., 1].t()[..., None, None]
     with torch.no_grad():
         ax_d, ay_d = ax.detach(), ay.detach()
         a_start, e_start = _start_states(ax_d, ay_d, agents, start, batch)
@@ -620,13 +609,17 @@ def _ntps_terms(
         if cfg.margin is None:  # hypot: no overflow for huge (mis-decoded) sizes
             r_ego = 0.5 * torch.hypot(esize[..., 0], esize[..., 1])  # (B,)
             r_agent = 0.5 * torch.hypot(asize[..., 0], asize[..., 1])  # (B, A)
-            beta: Tensor | float = (r_ego[:, None] + r_agent)[None, :, None]  # (1, B, 1, A)
+            beta = r_ego[:, None] + r_agent  # (B, A)
         else:
-            beta = cfg.margin
-    contrib = ntps_hinge(_safe_sqrt(dx * dx + dy * dy), beta, overlap)
-    if mode_weight is not None:
-        contrib = contrib * mode_weight
-    per_sample = contrib.sum(dim=(0, 2, 3))
+            beta = torch.full((batch, ax.shape[-1]), cfg.margin, dtype=dtype, device=ego.device)
+    if mode_weight is None:
+        mode_weight = torch.ones((), dtype=dtype, device=ego.device).expand(ax.shape[1:])
+    # Eq. 15 summed over (t, mode, agent) per sample: the ntps_hinge_sum op (one C pass
+    # forward and backward on CPU; the reference's ntps_hinge chain elsewhere).
+    hinge_sum = (
+        _reference.ntps_hinge_sum if _ops.under_autodiff_transform() else _ops.ntps_hinge_sum
+    )
+    per_sample = hinge_sum(ax, ay, ego[..., 0].t(), ego[..., 1].t(), overlap, beta, mode_weight)
     collisions = overlap.any(dim=2).permute(1, 2, 0)  # (B, A, T)
     return _NTPSTerms(per_sample, collisions, overlap.sum())
 
