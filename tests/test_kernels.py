@@ -415,6 +415,73 @@ def test_lane_nearest_kernel_equals_the_reference_bit_for_bit(
         torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True)
 
 
+def hinge_args(seed: int, t: int, b: int, m: int, a: int, dtype: torch.dtype) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    ax = torch.randn(t, b, m, a, generator=g, dtype=dtype) * 3
+    ay = torch.randn(t, b, m, a, generator=g, dtype=dtype) * 3
+    if ax.numel():
+        ax.view(-1)[:: max(1, ax.numel() // 5)] = math.nan  # never in the sum, no gradient
+        ay.view(-1)[1 :: max(1, ay.numel() // 4)] = math.inf
+    ex = torch.randn(t, b, generator=g, dtype=dtype)
+    ey = torch.randn(t, b, generator=g, dtype=dtype)
+    overlap = torch.rand(t, b, m, a, generator=g) > 0.4
+    beta = torch.rand(b, a, generator=g, dtype=dtype) * 6
+    weight = torch.rand(b, m, a, generator=g, dtype=dtype)
+    return [ax, ay, ex, ey, overlap, beta, weight]
+
+
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(0, 6),
+    st.integers(1, 4),
+    st.integers(1, 3),
+    st.integers(0, 90),
+)
+def test_ntps_hinge_kernel_equals_the_reference(seed: int, t: int, b: int, m: int, a: int) -> None:
+    args = hinge_args(seed, t, b, m, a, torch.float32)
+    leaves = [x.clone().requires_grad_() if i in (0, 1, 2, 3, 6) else x for i, x in enumerate(args)]
+    out = OPS.ntps_hinge_sum(*leaves)
+    ref_leaves = [
+        x.clone().requires_grad_() if i in (0, 1, 2, 3, 6) else x for i, x in enumerate(args)
+    ]
+    ref = _reference.ntps_hinge_sum(*ref_leaves)
+    assert out.shape == (b,) and torch.isfinite(out).all()
+    torch.testing.assert_close(out, ref, atol=1e-4, rtol=1e-5)
+    w = torch.linspace(0.5, 1.5, b)
+    grads = torch.autograd.grad(
+        (out * w).sum(), [leaves[i] for i in (0, 1, 2, 3, 6)], allow_unused=True
+    )
+    ref_grads = torch.autograd.grad(
+        (ref * w).sum(), [ref_leaves[i] for i in (0, 1, 2, 3, 6)], allow_unused=True
+    )
+    for got, want in zip(grads, ref_grads, strict=True):
+        if want is None:
+            assert got is None or not got.any()
+            continue
+        assert got is not None and torch.isfinite(got).all()
+        torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_ntps_hinge_gradcheck_and_hand_case() -> None:
+    """One overlapping pair 1 m apart with beta 3: value 2 w, gradient -w along the offset."""
+    ax = torch.tensor([[[[1.0]]]], requires_grad=True)
+    ay = torch.zeros(1, 1, 1, 1, requires_grad=True)
+    ex = torch.zeros(1, 1, requires_grad=True)
+    ey = torch.zeros(1, 1, requires_grad=True)
+    args = [ax, ay, ex, ey, torch.ones(1, 1, 1, 1, dtype=torch.bool), torch.full((1, 1), 3.0)]
+    w = torch.full((1, 1, 1), 0.5, requires_grad=True)
+    out = OPS.ntps_hinge_sum(*args, w)
+    assert out.tolist() == [1.0]
+    out.sum().backward()
+    assert ax.grad is not None and ex.grad is not None and w.grad is not None
+    assert ax.grad.item() == -0.5 and ex.grad.item() == 0.5 and w.grad.item() == 2.0
+    leaves = hinge_args(3, 3, 2, 2, 4, torch.float64)
+    leaves = [x.nan_to_num(0.0, 0.0, 0.0) if i < 2 else x for i, x in enumerate(leaves)]
+    for i in (0, 1, 2, 3, 6):
+        leaves[i].requires_grad_()
+    assert torch.autograd.gradcheck(lambda *xs: OPS.ntps_hinge_sum(*xs), leaves, atol=1e-6)
+
+
 # --------------------------------------------------------------------------- torch integration
 
 
@@ -431,7 +498,7 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
     ops = ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap")
-    for op in (*ops, "top1_modes", "lane_nearest"):
+    for op in (*ops, "top1_modes", "lane_nearest", "ntps_hinge_sum"):
         torch.library.opcheck(
             getattr(OPS, op),
             _opcheck_args(op),
@@ -447,6 +514,8 @@ def _opcheck_args(op: str) -> tuple[Any, ...]:
         return (*trajectory_args(0, a=9), 0.05)
     if op == "top1_modes":
         return (torch.randn(2, 7, 3, 4, 2), torch.randn(2, 7, 3))
+    if op == "ntps_hinge_sum":
+        return tuple(hinge_args(0, 3, 2, 2, 5, torch.float32))
     if op == "lane_nearest":
         pts = torch.randn(2, 5, 4, 2)
         return (pts, torch.rand(2, 5, 4) > 0.2, None, torch.randn(2, 2))
