@@ -13,10 +13,10 @@ A = 300 agents x K = 6 modes x T = 6 steps), for B = 8 and 32:
   on CPU the growth of the process's peak resident set (``ru_maxrss``) in a fresh
   subprocess that has already built its inputs.
 
+* the first call of a fresh process (``first_call_ms``: import and inputs first, then one
+  forward + backward timed alone): nothing is built or compiled on first use.
+
 Timings are medians (and IQR) from ``torch.utils.benchmark.Timer.blocked_autorange``.
-The library's fused CPU kernels are compiled for the first batch size they see and
-recompiled with dynamic shapes for the next, so a later batch size in the same process
-measures the (slower) dynamic kernels: run one ``--batch`` per process for clean figures.
 
 Usage::
 
@@ -155,10 +155,26 @@ print((after - before) / 1024)
     return float(out.stdout.strip().splitlines()[-1])
 
 
+def first_call_ms(b: int) -> float:
+    """Milliseconds of the first PGSLoss forward + backward in a fresh process."""
+    code = f"""
+import sys, time, torch
+sys.path.insert(0, {str(ROOT / "benchmarks")!r})
+from loss_overhead import vad_scale_inputs, loss_step
+from pgs_supervision import PGSLoss
+torch.set_num_threads(1)
+x = vad_scale_inputs({b})
+loss = PGSLoss(w_imitation=1.0, label_horizon=4)
+t0 = time.perf_counter()
+loss_step(loss, x)
+print(1e3 * (time.perf_counter() - t0))
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    # The fused kernels specialise to the first shape and go dynamic (slower) on the next:
-    # largest batch first, as in training; pass one --batch per process for clean figures.
     parser.add_argument("--batch", type=int, nargs="+", default=[32, 8])
     parser.add_argument("--threads", type=int, default=1, help="0 = all threads")
     parser.add_argument("--compile", action="store_true", help="also time torch.compile(PGSLoss)")
@@ -190,20 +206,24 @@ def main() -> None:
             res["loss_fraction"] = res["loss_ms"] / res["planner_ms"]
         if device == "cpu" and not args.quick:
             res["peak_mem_mib"] = peak_memory_cpu(b)
+            res["first_call_ms"] = first_call_ms(b)
         rows.append(res)
         print(json.dumps(res))
     print()
     print(
         "| B | threads | PGSLoss fwd+bwd (ms, median) | filter+gather (ms) "
-        "| planner fwd+bwd (ms) | loss / planner | peak mem (MiB) |"
+        "| planner fwd+bwd (ms) | loss / planner | peak mem (MiB) | first call (ms) "
+        "| compiled PGSLoss (ms) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['B']} | {r['threads']} | {r['loss_ms']:.2f} +- {r['loss_iqr_ms']:.2f} | "
             f"{r['filter_ms']:.2f} | {r.get('planner_ms', float('nan')):.1f} | "
             f"{100 * r.get('loss_fraction', float('nan')):.1f} % | "
-            f"{r.get('peak_mem_mib', float('nan')):.1f} |"
+            f"{r.get('peak_mem_mib', float('nan')):.1f} | "
+            f"{r.get('first_call_ms', float('nan')):.0f} | "
+            f"{r.get('compiled_loss_ms', float('nan')):.2f} |"
         )
     if args.json:
         meta = {

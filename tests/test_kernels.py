@@ -575,6 +575,46 @@ def test_inductor_compiled_gradient_equals_eager() -> None:
     torch.testing.assert_close(ac.grad, ag.grad)
 
 
+@pytest.mark.slow
+def test_compiled_pgs_loss_keeps_the_ops_and_its_gradients() -> None:
+    """PGSLoss under torch.compile(fullgraph=True) keeps the ops.
+
+    The ops appear in the graph; values and gradients (forward and backward through
+    inductor) equal eager's.
+    """
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from loss_overhead import vad_scale_inputs
+
+    x = vad_scale_inputs(4, lanes=12, points=20, agents=20, modes=3)
+    loss = pgs.PGSLoss(w_imitation=1.0, label_horizon=4)
+
+    def step(logits: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        lanes = pgs.filter_relevant_lanes(x["centerlines"], lane_mask=x["lane_mask"])
+        out = loss(
+            logits, ego, lanes, x["gt"], gt_mask=x["gt_mask"], agent_traj=x["agent_traj"],
+            agent_size=x["agent_size"], agent_mask=x["agent_mask"],
+            agent_scores=x["agent_scores"],
+        )  # fmt: skip
+        return out.total
+
+    torch._dynamo.reset()
+    rec = _Recorder()
+    torch.compile(step, fullgraph=True, backend=rec)(x["logits"], x["ego"])
+    assert {"pgs_supervision.lane_nearest.default", "pgs_supervision.top1_modes.default",
+            "pgs_supervision.trajectory_overlap.default",
+            "pgs_supervision.ntps_hinge_sum.default"} <= rec.ops()  # fmt: skip
+    torch._dynamo.reset()
+    grads = []
+    for fn in (step, torch.compile(step, fullgraph=True)):
+        logits = x["logits"].detach().clone().requires_grad_()
+        ego = x["ego"].detach().clone().requires_grad_()
+        total = fn(logits, ego)
+        total.backward()
+        grads.append((total.detach(), logits.grad, ego.grad))
+    for eager, compiled in zip(*grads, strict=True):
+        torch.testing.assert_close(compiled, eager, atol=1e-5, rtol=1e-5)
+
+
 def test_torch_export_keeps_the_op() -> None:
     class Collide(torch.nn.Module):
         def forward(self, ego: torch.Tensor, agents: torch.Tensor) -> torch.Tensor:

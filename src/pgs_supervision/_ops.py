@@ -453,7 +453,7 @@ def _(*args: Tensor) -> Tensor:
 
 @_fake("ntps_hinge_sum_backward")
 def _(*args: Tensor) -> list[Tensor]:
-    return [torch.empty_like(args[i]) for i in (0, 1, 2, 3, 6)]
+    return [args[i].new_empty(args[i].shape) for i in (0, 1, 2, 3, 6)]  # contiguous
 
 
 def _hinge_setup(ctx: Any, inputs: tuple[Tensor, ...], output: Tensor) -> None:

@@ -399,10 +399,13 @@ def ntps_hinge_sum_backward(
     weight: Tensor,
     grad: Tensor,
 ) -> list[Tensor]:
-    """Gradients of ``sum(grad * ntps_hinge_sum(...))`` w.r.t. ``ax, ay, ex, ey, weight``."""
+    """Gradients of ``sum(grad * ntps_hinge_sum(...))`` w.r.t. ``ax, ay, ex, ey, weight``.
+
+    Contiguous, with the shapes of those inputs.
+    """
 
     def value(ax: Tensor, ay: Tensor, ex: Tensor, ey: Tensor, weight: Tensor) -> Tensor:
         return ntps_hinge_sum(ax, ay, ex, ey, overlap, beta, weight)
 
     vjp = torch.func.vjp(value, ax, ay, ex, ey, weight)[1]
-    return list(vjp(grad))
+    return [g.contiguous() for g in vjp(grad)]

@@ -621,7 +621,7 @@ def _ntps_terms(
     )
     per_sample = hinge_sum(ax, ay, ego[..., 0].t(), ego[..., 1].t(), overlap, beta, mode_weight)
     collisions = overlap.any(dim=2).permute(1, 2, 0)  # (B, A, T)
-    return _NTPSTerms(per_sample, collisions, overlap.sum())
+    return _NTPSTerms(per_sample, collisions, torch.count_nonzero(overlap))
 
 
 def ntps_loss(
