@@ -94,18 +94,6 @@ static inline void axis_any(float h, float *c, float *s) {
     }
 }
 
-/* Axes of a tile's headings: one vectorised polynomial pass, then libm for the (rare)
- * headings beyond the polynomial's range. */
-static inline void tile_axes(const float *h, float *c, float *s) {
-#pragma omp simd
-    for (int t = 0; t < TILE; t++) axis_poly(h[t], &c[t], &s[t]);
-    for (int t = 0; t < TILE; t++)
-        if (__builtin_expect(__builtin_fabsf(h[t]) > PGS_POLY_MAX_HEADING, 0)) {
-            c[t] = cosf(h[t]);
-            s[t] = sinf(h[t]);
-        }
-}
-
 /* Signed separation of box a (unit axis ca, sa) and box b (cb, sb), centre offset
  * dx, dy = b - a, over the four box axes; NaN if any gap is NaN. */
 static inline float box_sep_dirs(float dx, float dy, float la, float wa, float ca, float sa,
@@ -295,21 +283,40 @@ static inline void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t 
         gather(p->b, i, count, p->ndim, p->shape, p->sb, 5, rb);
 }
 
+/* 1 if the heading needs libm (beyond the polynomial's range; NaN does not). */
+static inline int big_heading(float h) { return __builtin_fabsf(h) > PGS_POLY_MAX_HEADING; }
+
+/* Separation of pair t of a tile with exact (libm) axes: the rare large headings. */
+static inline float tile_sep_exact(const rows_t ra, const rows_t rb, int t) {
+    float ca, sa, cb, sb;
+    axis_any(ra[4][t], &ca, &sa);
+    axis_any(rb[4][t], &cb, &sb);
+    return box_sep_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t], ca, sa,
+                        rb[2][t], rb[3][t], cb, sb);
+}
+
 CLONES static void box_pairs_range(const void *ctx, int64_t q0, int64_t q1) {
     const pairs_t *p = (const pairs_t *)ctx;
     for (int64_t q = q0; q < q1; q++) {
         rows_t ra __attribute__((aligned(64)));
         rows_t rb __attribute__((aligned(64)));
-        float ca[TILE], sa[TILE], cb[TILE], sb[TILE], sep[TILE];
+        float sep[TILE] __attribute__((aligned(64)));
         int64_t i = q * TILE;
         int64_t count = p->n - i < TILE ? p->n - i : TILE;
         load_tile(p, i, count, ra, rb);
-        tile_axes(ra[4], ca, sa);
-        tile_axes(rb[4], cb, sb);
-#pragma omp simd
-        for (int t = 0; t < TILE; t++)
+        int big = 0;
+#pragma omp simd reduction(| : big)
+        for (int t = 0; t < TILE; t++) {
+            float ca, sa, cb, sb;
+            axis_poly(ra[4][t], &ca, &sa);
+            axis_poly(rb[4][t], &cb, &sb);
             sep[t] = box_sep_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
-                                  ca[t], sa[t], rb[2][t], rb[3][t], cb[t], sb[t]);
+                                  ca, sa, rb[2][t], rb[3][t], cb, sb);
+            big |= big_heading(ra[4][t]) | big_heading(rb[4][t]);
+        }
+        if (__builtin_expect(big, 0))
+            for (int t = 0; t < TILE; t++)
+                if (big_heading(ra[4][t]) | big_heading(rb[4][t])) sep[t] = tile_sep_exact(ra, rb, t);
         if (p->mask) {
             uint8_t *o = (uint8_t *)p->out + i;
             for (int64_t t = 0; t < count; t++) o[t] = sep[t] <= 0.0f;
@@ -340,19 +347,31 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
         rows_t ra __attribute__((aligned(64)));
         rows_t rb __attribute__((aligned(64)));
         rows_t rg __attribute__((aligned(64)));
-        float ca[TILE], sa[TILE], cb[TILE], sb[TILE];
         rows_t ga __attribute__((aligned(64)));
         rows_t gb __attribute__((aligned(64)));
         int64_t i = q * TILE;
         int64_t count = p->n - i < TILE ? p->n - i : TILE;
         load_tile(p, i, count, ra, rb);
         gather(p->grad, i, count, p->ndim, p->shape, p->sg, 1, rg);
-        tile_axes(ra[4], ca, sa);
-        tile_axes(rb[4], cb, sb);
-#pragma omp simd
-        for (int t = 0; t < TILE; t++)
-            box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t], ca[t],
-                          sa[t], rb[2][t], rb[3][t], cb[t], sb[t], rg[0][t], ga, gb, t);
+        int big = 0;
+#pragma omp simd reduction(| : big)
+        for (int t = 0; t < TILE; t++) {
+            float ca, sa, cb, sb;
+            axis_poly(ra[4][t], &ca, &sa);
+            axis_poly(rb[4][t], &cb, &sb);
+            box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t], ca, sa,
+                          rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
+            big |= big_heading(ra[4][t]) | big_heading(rb[4][t]);
+        }
+        if (__builtin_expect(big, 0))
+            for (int t = 0; t < TILE; t++)
+                if (big_heading(ra[4][t]) | big_heading(rb[4][t])) {
+                    float ca, sa, cb, sb;
+                    axis_any(ra[4][t], &ca, &sa);
+                    axis_any(rb[4][t], &cb, &sb);
+                    box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
+                                  ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
+                }
         float *oa = (float *)p->out + 5 * i, *ob = (float *)p->out_b + 5 * i;
         for (int64_t t = 0; t < count; t++)
             for (int f = 0; f < 5; f++) {
