@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib.machinery
+import math
 import warnings
 from pathlib import Path
 
@@ -27,6 +28,9 @@ _ABI_VERSION = 3
 #: ~20-50 us; 2**15 box pairs take ~80 us).
 _PAIRS_PER_THREAD = 1 << 15
 _MAX_DIMS = 8  # MAX_DIMS of the C source
+#: Candidate-agent-step pairs of ``first_collision`` that cost about one box pair of
+#: ``box_pairs`` (most are rejected by a bounding-circle test), for the thread count.
+_SCORE_PAIRS_PER_PAIR = 4
 
 _Grid = tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...], tuple[int, ...]]
 _P = ctypes.c_void_p
@@ -41,6 +45,7 @@ _SIGNATURES = {
         [_P] * 9 + [_I64] * 4 + [ctypes.c_float, _I32],
     ),
     "pgs_top1_modes": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I64, _I64, _I32]),
+    "pgs_first_collision": (ctypes.c_int, [_P] * 6 + [_I64] * 8 + [_I32]),
 }
 
 
@@ -253,3 +258,56 @@ def top1_modes(agents: Tensor, scores: Tensor) -> Tensor | None:
             steps, _threads(rows * modes * steps),
         )  # fmt: skip
     return out
+
+
+def _batched(x: Tensor, inner: int) -> tuple[Tensor, int]:
+    """``x`` with its last ``inner`` dims contiguous, and its dim-0 stride (0: one block)."""
+    if x.shape[0] > 1 and x.stride(0) == 0 and x[0].is_contiguous():
+        return x, 0
+    if x.shape[0] == 1 and x[0].is_contiguous():
+        return x, 0
+    x = x.contiguous()
+    return x, math.prod(x.shape[1:])
+
+
+def first_collision(
+    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
+) -> tuple[Tensor, Tensor] | None:
+    """``_reference.first_collision`` (float32 boxes on CPU) in one C pass, or ``None``.
+
+    Per-box quantities (axes, bounding radii) are computed once per box; a bounding-circle
+    test (with a relative safety margin) skips the steps where no agent can touch the
+    candidate, and the separating-axis test of the other steps is that of
+    :func:`box_pairs`, operand for operand, so the answers are those of ``box_overlap``.
+
+    Shape:
+        ego: (B, N, T, 5), agents: (B, A, T, 5), ego_mask: (B, N, T) bool or ``None``,
+        agent_mask: (B, A, T) bool or ``None`` -> step, agent: (B, N) long.
+    """
+    tensors = [t for t in (ego, agents, ego_mask, agent_mask) if t is not None]
+    if any(t.device.type != "cpu" for t in tensors):
+        return None
+    if ego.dtype != torch.float32 or agents.dtype != torch.float32:
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    batch, num, steps, _ = ego.shape
+    num_agents = agents.shape[1]
+    out = torch.empty((2, batch, num), dtype=torch.long)
+    ego, ego_bs = _batched(ego, 3)
+    agents, agents_bs = _batched(agents, 3)
+    em, em_bs = _batched(ego_mask, 2) if ego_mask is not None else (None, 0)
+    am, am_bs = _batched(agent_mask, 2) if agent_mask is not None else (None, 0)
+    pairs = batch * num * num_agents * steps
+    rc = lib.pgs_first_collision(
+        ego.data_ptr(), agents.data_ptr(), None if em is None else em.data_ptr(),
+        None if am is None else am.data_ptr(), out[0].data_ptr(), out[1].data_ptr(),
+        batch, num, num_agents, steps, ego_bs, agents_bs, em_bs, am_bs,
+        _threads(pairs // _SCORE_PAIRS_PER_PAIR),
+    )  # fmt: skip
+    if rc == -2:
+        raise MemoryError("pgs_first_collision could not allocate its per-agent tables")
+    if rc != 0:
+        raise RuntimeError(f"pgs_first_collision failed ({rc})")
+    return out[0], out[1]

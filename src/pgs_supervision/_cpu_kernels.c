@@ -532,3 +532,194 @@ int pgs_top1_modes(const float *agents, const float *scores, float *out, int64_t
     parallel_for(top1_range, &p, batch * agents_n, threads);
     return 0;
 }
+
+/* --------------------------------------------------------------------------- trajectory sets */
+
+/*
+ * First collision of N candidate ego trajectories against A agent forecasts (the
+ * reduction of box_overlap(ego[:, :, None], agents[:, None]) over agents and steps).
+ *
+ * Per-box work is done once per box: the agents' axes, half-diagonals and validity go into
+ * a table (B, T, SCORE_FIELDS, A padded to SCORE_LANES), time-major, before the threads
+ * start; each candidate's axes are computed in tiles of TILE boxes. A step is skipped when
+ * the bounding circles of the candidate's box and of every valid agent are apart. The
+ * circle radii are enlarged by SCORE_MARGIN (relative) and SCORE_ABS, far beyond the
+ * rounding of the radii, of the centre distance and of the separation (a few ulp): two
+ * rectangles whose centres are d apart have a gap of at least (d - r_a - r_b) / sqrt(2)
+ * on one of their four axes, so a skipped step is one where box_sep_dirs certainly finds
+ * every gap > 0. Comparisons with NaN never skip. The steps that are not skipped run
+ * box_sep_dirs on every agent with the operands of box_pairs_range (box a = ego, b =
+ * agent, offset = agent - ego, the same tile_axes), so the answers are those of
+ * pgs_box_pairs bit for bit, in every target_clones variant. The steps of a candidate run
+ * in order and stop at the first collision.
+ */
+#include <stdlib.h>
+
+#define SCORE_MARGIN (1.0f + 0x1p-10f)
+#define SCORE_ABS 1e-15f
+#define SCORE_LANES 16
+
+enum { SC_X, SC_Y, SC_L, SC_W, SC_C, SC_S, SC_R, SC_OK, SCORE_FIELDS };
+
+typedef struct {
+    const float *ego, *agents;
+    const uint8_t *ego_mask, *agent_mask;
+    float *table; /* (B, T, SCORE_FIELDS, a_pad) */
+    int64_t *step, *agent;
+    int64_t batch, num, agents_n, a_pad, steps, ego_bs, agents_bs, ego_mask_bs, agent_mask_bs;
+} score_t;
+
+/* Half-diagonal of a box, enlarged by the rejection's relative margin. */
+static inline float score_radius(float l, float w) {
+    return 0.5f * sqrtf(l * l + w * w) * SCORE_MARGIN;
+}
+
+/* Table rows r = b * T + t: the agents' fields at step t of batch b. */
+CLONES static void score_table(const score_t *p, int64_t r0, int64_t r1) {
+    int64_t steps = p->steps, a_pad = p->a_pad;
+    for (int64_t r = r0; r < r1; r++) {
+        int64_t b = r / steps, t = r % steps;
+        float *row = p->table + r * SCORE_FIELDS * a_pad;
+        const float *base = p->agents + b * p->agents_bs;
+        const uint8_t *mask = p->agent_mask ? p->agent_mask + b * p->agent_mask_bs : NULL;
+        for (int64_t a0 = 0; a0 < a_pad; a0 += TILE) {
+            float h[TILE], c[TILE], s[TILE];
+            for (int k = 0; k < TILE; k++) {
+                int64_t a = a0 + k;
+                h[k] = 0.0f;
+                if (a >= a_pad) continue;
+                if (a < p->agents_n) {
+                    const float *box = base + (a * steps + t) * 5;
+                    h[k] = box[4];
+                    row[SC_X * a_pad + a] = box[0];
+                    row[SC_Y * a_pad + a] = box[1];
+                    row[SC_L * a_pad + a] = box[2];
+                    row[SC_W * a_pad + a] = box[3];
+                    row[SC_R * a_pad + a] = score_radius(box[2], box[3]);
+                    row[SC_OK * a_pad + a] = (!mask || mask[a * steps + t]) ? 1.0f : 0.0f;
+                } else { /* padding: never valid */
+                    for (int f = 0; f < SCORE_FIELDS; f++) row[f * a_pad + a] = 0.0f;
+                }
+            }
+            tile_axes(h, c, s);
+            for (int k = 0; k < TILE && a0 + k < a_pad; k++) {
+                row[SC_C * a_pad + a0 + k] = c[k];
+                row[SC_S * a_pad + a0 + k] = s[k];
+            }
+        }
+    }
+}
+
+/* First colliding step in [t0, t0 + nt) of the candidate with boxes e (T x 5 floats) and
+ * step mask em (or NULL) in batch b; ca, sa: the axes of those nt steps. -1 if none. */
+static inline int64_t score_steps(const score_t *p, int64_t b, const float *e,
+                                  const uint8_t *em, int64_t t0, int64_t nt, const float *ca,
+                                  const float *sa, int64_t *who) {
+    int64_t a_pad = p->a_pad;
+    for (int64_t j = 0; j < nt; j++) {
+        int64_t t = t0 + j;
+        if (em && !em[t]) continue;
+        const float *box = e + 5 * t;
+        float ex = box[0], ey = box[1], el = box[2], ew = box[3], ec = ca[j], es = sa[j];
+        float er = score_radius(el, ew) + SCORE_ABS;
+        const float *row = p->table + (b * p->steps + t) * SCORE_FIELDS * a_pad;
+        const float *ax = row + SC_X * a_pad, *ay = row + SC_Y * a_pad;
+        const float *al = row + SC_L * a_pad, *aw = row + SC_W * a_pad;
+        const float *ac = row + SC_C * a_pad, *as = row + SC_S * a_pad;
+        const float *ar = row + SC_R * a_pad, *ok = row + SC_OK * a_pad;
+        int near = 0;
+#pragma omp simd reduction(| : near)
+        for (int64_t k = 0; k < a_pad; k++) {
+            float dx = ax[k] - ex, dy = ay[k] - ey, r = ar[k] + er;
+            near |= !(dx * dx + dy * dy > r * r) & (ok[k] != 0.0f);
+        }
+        if (!near) continue;
+        for (int64_t k0 = 0; k0 < a_pad; k0 += TILE) {
+            float sep[TILE];
+            int count = a_pad - k0 < TILE ? (int)(a_pad - k0) : TILE;
+            const float *bx = ax + k0, *by = ay + k0, *bl = al + k0, *bw = aw + k0;
+            const float *bc = ac + k0, *bs = as + k0;
+#pragma omp simd
+            for (int k = 0; k < count; k++)
+                sep[k] = box_sep_dirs(bx[k] - ex, by[k] - ey, el, ew, ec, es, bl[k], bw[k], bc[k],
+                                      bs[k]);
+            for (int k = 0; k < count; k++)
+                if (ok[k0 + k] != 0.0f && sep[k] <= 0.0f) {
+                    *who = k0 + k;
+                    return t;
+                }
+        }
+    }
+    return -1;
+}
+
+CLONES static void score_range(const void *ctx, int64_t i0, int64_t i1) {
+    const score_t *p = (const score_t *)ctx;
+    int64_t steps = p->steps, num = p->num;
+    float h[TILE], c[TILE], s[TILE];
+    for (int64_t i = i0; i < i1;) {
+        /* Candidates per tile of axes (1 when a candidate has more steps than a tile). */
+        int64_t m = steps <= TILE ? TILE / steps : 1;
+        if (m > i1 - i) m = i1 - i;
+        for (int64_t t0 = 0; t0 < steps; t0 += TILE) {
+            int64_t nt = steps - t0 < TILE ? steps - t0 : TILE;
+            int64_t todo = 0; /* candidates of this tile still without a collision */
+            int k = 0;
+            for (int64_t j = 0; j < m; j++) {
+                int64_t n = i + j;
+                if (t0 > 0 && p->step[n] >= 0) continue;
+                todo++;
+                const float *e = p->ego + (n / num) * p->ego_bs + (n % num) * steps * 5;
+                for (int64_t u = 0; u < nt; u++) h[k++] = e[5 * (t0 + u) + 4];
+            }
+            if (!todo) break;
+            for (int u = k; u < TILE; u++) h[u] = 0.0f;
+            tile_axes(h, c, s);
+            k = 0;
+            for (int64_t j = 0; j < m; j++) {
+                int64_t n = i + j, b = n / num, who = -1;
+                if (t0 > 0 && p->step[n] >= 0) continue;
+                const float *e = p->ego + b * p->ego_bs + (n % num) * steps * 5;
+                const uint8_t *em =
+                    p->ego_mask ? p->ego_mask + b * p->ego_mask_bs + (n % num) * steps : NULL;
+                int64_t st = score_steps(p, b, e, em, t0, nt, c + k, s + k, &who);
+                k += (int)nt;
+                p->step[n] = st;
+                p->agent[n] = who;
+            }
+        }
+        i += m;
+    }
+}
+
+/*
+ * First collision of each candidate: ego (B, N, T, 5) and agents (B, A, T, 5) boxes, each
+ * batch's (N, T, 5) / (A, T, 5) block contiguous, ego_bs / agents_bs floats apart (0: the
+ * same block for every batch); ego_mask (B, N, T) and agent_mask (B, A, T) uint8 0/1 (or
+ * NULL: all valid), blocks likewise ego_mask_bs / agent_mask_bs bytes apart. Out: step and
+ * agent (B, N) int64: the first step where any valid agent's box overlaps the valid
+ * candidate box (box_overlap: touching overlaps, NaN does not) and the lowest such agent,
+ * -1 for both if none. Returns 0, or -2 if the agent table could not be allocated.
+ */
+int pgs_first_collision(const float *ego, const float *agents, const uint8_t *ego_mask,
+                        const uint8_t *agent_mask, int64_t *step, int64_t *agent,
+                        int64_t batch, int64_t num, int64_t agents_n, int64_t steps,
+                        int64_t ego_bs, int64_t agents_bs, int64_t ego_mask_bs,
+                        int64_t agent_mask_bs, int32_t threads) {
+    int64_t total = batch * num;
+    if (steps == 0 || agents_n == 0) {
+        for (int64_t i = 0; i < total; i++) step[i] = agent[i] = -1;
+        return 0;
+    }
+    if (total == 0) return 0;
+    int64_t a_pad = (agents_n + SCORE_LANES - 1) / SCORE_LANES * SCORE_LANES;
+    float *table = (float *)malloc((size_t)(batch * steps * SCORE_FIELDS * a_pad) * sizeof(float));
+    if (!table) return -2;
+    score_t p = {ego,   agents, ego_mask, agent_mask, table,  step,     agent,       batch,
+                 num,   agents_n, a_pad,  steps,      ego_bs, agents_bs, ego_mask_bs,
+                 agent_mask_bs};
+    score_table(&p, 0, batch * steps);
+    parallel_for(score_range, &p, total, threads);
+    free(table);
+    return 0;
+}

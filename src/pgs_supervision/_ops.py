@@ -373,3 +373,93 @@ def _top1_vmap(info: Any, in_dims: tuple[int | None, ...], agents: Tensor, score
 
 
 torch.library.register_vmap("pgs_supervision::top1_modes", _top1_vmap, lib=_LIB)
+
+
+# --------------------------------------------------------------------------- trajectory sets
+
+_LIB.define(
+    "first_collision(Tensor ego, Tensor agents, Tensor? ego_mask, Tensor? agent_mask) "
+    "-> (Tensor, Tensor)"
+)
+first_collision = _OPS.first_collision.default
+#: Box pairs per block of the CUDA path (its (n, A, T) mask block: 16 MB of bool).
+_CUDA_BLOCK = 1 << 24
+
+
+@_kernel("first_collision", _ANY)
+def _(
+    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """First collision per candidate: (B, N, T, 5), (B, A, T, 5) -> 2 x (B, N) long."""
+    return _reference.first_collision(ego, agents, ego_mask, agent_mask)
+
+
+@_kernel("first_collision", "CPU")
+def _(
+    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    out = _cpu.first_collision(ego, agents, ego_mask, agent_mask) if _use_kernels() else None
+    return _reference.first_collision(ego, agents, ego_mask, agent_mask) if out is None else out
+
+
+@_kernel("first_collision", "CUDA")
+def _(
+    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """Blocks of candidates through the ``box_overlap`` op (Triton), reduced on the device."""
+    batch, num, steps, _ = ego.shape
+    num_agents = agents.shape[1]
+    step = torch.full((batch, num), -1, dtype=torch.long, device=ego.device)
+    agent = torch.full((batch, num), -1, dtype=torch.long, device=ego.device)
+    if steps == 0 or num_agents == 0 or num == 0:
+        return step, agent
+    t_index = torch.arange(steps, device=ego.device)
+    a_index = torch.arange(num_agents, device=ego.device)
+    rows = max(1, _CUDA_BLOCK // (num_agents * steps))
+    for b in range(batch):
+        for n0 in range(0, num, rows):
+            s = slice(n0, min(n0 + rows, num))
+            hit = box_overlap(ego[b, s, None], agents[b, None])  # (n, A, T)
+            if ego_mask is not None:
+                hit &= ego_mask[b, s, None]
+            if agent_mask is not None:
+                hit &= agent_mask[b, None]
+            first = torch.where(hit.any(1), t_index, steps).amin(-1)
+            found = first < steps
+            index = first.clamp(max=steps - 1)[:, None, None].expand(-1, num_agents, 1)
+            who = torch.where(hit.gather(2, index)[..., 0], a_index, num_agents).amin(-1)
+            step[b, s] = torch.where(found, first, -1)
+            agent[b, s] = torch.where(found, who, -1)
+    return step, agent
+
+
+@_fake("first_collision")
+def _(
+    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    shape = ego.shape[:2]
+    return ego.new_empty(shape, dtype=torch.long), ego.new_empty(shape, dtype=torch.long)
+
+
+def _first_collision_vmap(
+    info: Any,
+    in_dims: tuple[int | None, ...],
+    ego: Tensor,
+    agents: Tensor,
+    ego_mask: Tensor | None,
+    agent_mask: Tensor | None,
+) -> tuple[tuple[Tensor, Tensor], tuple[int, int]]:
+    """Fold the vmapped dim into the batch (dim 0 of every operand)."""
+    size = info.batch_size
+
+    def fold(x: Tensor, dim: int | None) -> Tensor:
+        x = x.unsqueeze(0).expand(size, *x.shape) if dim is None else x.movedim(dim, 0)
+        return x.reshape(size * x.shape[1], *x.shape[2:])
+
+    em = None if ego_mask is None else fold(ego_mask, in_dims[2])
+    am = None if agent_mask is None else fold(agent_mask, in_dims[3])
+    step, agent = first_collision(fold(ego, in_dims[0]), fold(agents, in_dims[1]), em, am)
+    return (step.view(size, -1, step.shape[-1]), agent.view(size, -1, agent.shape[-1])), (0, 0)
+
+
+torch.library.register_vmap("pgs_supervision::first_collision", _first_collision_vmap, lib=_LIB)

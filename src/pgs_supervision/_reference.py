@@ -309,3 +309,48 @@ def top1_modes(agents: Tensor, scores: Tensor) -> Tensor:
     index = best[:, :, None, None, None].expand(batch, num_agents, 1, steps, 2)
     sel = agents.gather(2, index)[:, :, 0]  # (B, A, T, 2)
     return sel.permute(3, 2, 0, 1).contiguous()
+
+
+# --------------------------------------------------------------------------- trajectory sets
+
+
+def first_collision(
+    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """First colliding step of each candidate trajectory and the agent it hits (no gradient).
+
+    The definition: ``box_overlap(ego[:, :, None], agents[:, None])`` (box a = ego, box b
+    = agent, touching overlaps, NaN does not), masked by both masks, then reduced: the
+    smallest step with any colliding agent, and at that step the smallest agent index;
+    ``-1`` for both where a candidate never collides. Computed in blocks of candidates, so
+    the (N, A, T) mask is never formed for more than one block.
+
+    Shape:
+        ego: (B, N, T, 5), agents: (B, A, T, 5), ego_mask: (B, N, T) bool or ``None``,
+        agent_mask: (B, A, T) bool or ``None`` -> step (B, N) long, agent (B, N) long.
+    """
+    batch, num, steps, _ = ego.shape
+    num_agents = agents.shape[1]
+    step = torch.full((batch, num), -1, dtype=torch.long, device=ego.device)
+    agent = torch.full((batch, num), -1, dtype=torch.long, device=ego.device)
+    if steps == 0 or num_agents == 0 or num == 0:
+        return step, agent
+    t_index = torch.arange(steps, device=ego.device)
+    a_index = torch.arange(num_agents, device=ego.device)
+    rows = max(1, _BLOCK // (num_agents * steps))
+    with torch.no_grad():
+        for b in range(batch):
+            for n0 in range(0, num, rows):
+                s = slice(n0, min(n0 + rows, num))
+                hit = box_sep_fields(ego[b, s, None], agents[b, None]) <= 0  # (n, A, T)
+                if ego_mask is not None:
+                    hit &= ego_mask[b, s, None]
+                if agent_mask is not None:
+                    hit &= agent_mask[b, None]
+                first = torch.where(hit.any(1), t_index, steps).amin(-1)  # (n,)
+                found = first < steps
+                index = first.clamp(max=steps - 1)[:, None, None].expand(-1, num_agents, 1)
+                who = torch.where(hit.gather(2, index)[..., 0], a_index, num_agents).amin(-1)
+                step[b, s] = torch.where(found, first, -1)
+                agent[b, s] = torch.where(found, who, -1)
+    return step, agent

@@ -39,6 +39,7 @@ in blocks when no gradient is needed, so memory stays linear in the number of pa
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -48,9 +49,11 @@ from ._reference import last_valid_step, step_offsets
 from ._validation import Dims, check_floating, check_same_device, compute_dtype
 
 __all__ = [
+    "FirstCollision",
     "box_corners",
     "box_overlap",
     "box_separation",
+    "first_collision",
     "sat_overlap",
     "sat_separation",
     "trajectory_boxes",
@@ -421,3 +424,119 @@ def trajectory_boxes(
     xy = traj.to(heading.dtype).expand(*batch, steps, 2)
     wl = size.to(heading.dtype).unsqueeze(-2).expand(*batch, steps, 2)
     return torch.cat([xy, wl, heading.expand(*batch, steps).unsqueeze(-1)], dim=-1)
+
+
+# --------------------------------------------------------------------------- trajectory sets
+
+
+class FirstCollision(NamedTuple):
+    """The first collision of each candidate trajectory (see :func:`first_collision`).
+
+    Attributes:
+        step: (..., N) long, the first step at which the candidate's box overlaps any
+            agent's box; ``-1`` if it never does.
+        agent: (..., N) long, the lowest index of the agents overlapping it at ``step``;
+            ``-1`` if it never collides.
+    """
+
+    step: Tensor
+    agent: Tensor
+
+
+def _flat_batch(x: Tensor, lead: torch.Size, tail: int) -> Tensor:
+    """``x`` broadcast to ``(*lead, *x.shape[-tail:])`` with the leading dims folded into one.
+
+    An operand shared by the whole batch stays one block (a stride-0 view, not copied).
+    """
+    inner = x.shape[x.dim() - tail :]
+    size = math.prod(lead)
+    if math.prod(x.shape[: x.dim() - tail]) == 1:
+        return x.reshape(1, *inner).expand(size, *inner)
+    return x.expand(*lead, *inner).reshape(size, *inner)
+
+
+def first_collision(
+    ego_boxes: Tensor,
+    agent_boxes: Tensor,
+    *,
+    ego_mask: Tensor | None = None,
+    agent_mask: Tensor | None = None,
+) -> FirstCollision:
+    """First collision of each of N candidate ego trajectories with A agent forecasts.
+
+    Scores a trajectory set (a planner's vocabulary of candidates, sampled rollouts, the
+    modes of a multi-modal head) against the agents' predicted boxes, step by step. The
+    result is exactly the reduction of the broadcast overlap mask::
+
+        hit = box_overlap(ego_boxes[..., :, None, :, :], agent_boxes[..., None, :, :, :])
+        hit &= ego_mask[..., :, None, :] & agent_mask[..., None, :, :]   # (..., N, A, T)
+        step = first t with hit[..., n, :, t].any(), agent = first a with hit[..., n, a, step]
+
+    (touching boxes collide, boxes with a NaN field never do), but the (N, A, T) mask is
+    not formed: on CPU (float32) one C pass computes each box's axes once, skips the
+    steps where the bounding circles of the candidate and of every agent are apart (a
+    test with a safety margin, so it never skips a colliding or touching pair) and stops
+    each candidate at its first collision; elsewhere the boxes go through
+    :func:`box_overlap` in blocks of candidates. Computed without gradient.
+
+    Args:
+        ego_boxes: ``(x, y, length, width, heading)`` boxes of every candidate at every
+            step (e.g. from :func:`trajectory_boxes`), metres and radians.
+        agent_boxes: the agents' boxes at the same steps.
+        ego_mask: True where a candidate's step is valid (padding: False); invalid steps
+            never collide. ``None``: all valid.
+        agent_mask: True where an agent (``(..., A)``) or an agent's step
+            (``(..., A, T)``) is valid, with as many leading dims as ``agent_boxes``
+            (size 1 broadcasts). ``None``: all valid.
+
+    Returns:
+        :class:`FirstCollision` ``(step, agent)``, long tensors, ``-1`` where a candidate
+        never collides.
+
+    Shape:
+        ego_boxes: (..., N, T, 5), agent_boxes: (..., A, T, 5), ego_mask: (..., N, T),
+        agent_mask: (..., A, T) or (..., A) -> step, agent: (..., N), leading dims
+        broadcast.
+
+    Example:
+        >>> ego = torch.tensor([[[0.0, 0.0, 4.0, 2.0, 0.0], [5.0, 0.0, 4.0, 2.0, 0.0]]])
+        >>> agent = torch.tensor([[[20.0, 0.0, 4.0, 2.0, 0.0], [9.0, 0.0, 4.0, 2.0, 0.0]]])
+        >>> first_collision(ego, agent)  # the candidate's step 1 touches agent 0
+        FirstCollision(step=tensor([1]), agent=tensor([0]))
+    """
+    dims = Dims()
+    dims.check("ego_boxes", ego_boxes, "... N T 5", kind="float")
+    dims.check("agent_boxes", agent_boxes, "... A T 5", kind="float")
+    dims.optional("ego_mask", ego_mask, "... N T", kind="bool")
+    if agent_mask is not None:
+        rank = agent_boxes.dim() - 1
+        if isinstance(agent_mask, Tensor) and agent_mask.dim() == rank - 1:
+            dims.check("agent_mask", agent_mask, "... A", kind="bool")
+            agent_mask = agent_mask.unsqueeze(-1)
+        elif isinstance(agent_mask, Tensor) and agent_mask.dim() != rank:
+            dots = "".join(f"{n}, " for n in agent_boxes.shape[:-3])
+            raise ValueError(
+                f"`agent_mask` must have shape ({dots}A, T) or ({dots}A) with A, T = "
+                f"{tuple(agent_boxes.shape[-3:-1])}, got {tuple(agent_mask.shape)}"
+            )
+        dims.check("agent_mask", agent_mask, "... A T", kind="bool")
+    check_same_device(
+        "ego_boxes", ego_boxes, agent_boxes=agent_boxes, ego_mask=ego_mask, agent_mask=agent_mask
+    )
+    lead = _broadcast("ego_boxes", ego_boxes.shape[:-3], "agent_boxes", agent_boxes.shape[:-3])
+    if ego_mask is not None:
+        lead = _broadcast("ego_boxes", lead, "ego_mask", ego_mask.shape[:-2])
+    if agent_mask is not None:
+        lead = _broadcast("ego_boxes", lead, "agent_mask", agent_mask.shape[:-2])
+    dtype = compute_dtype(ego_boxes, agent_boxes)
+    steps = ego_boxes.shape[-2]
+    ego = _flat_batch(ego_boxes.detach().to(dtype), lead, 3)
+    agents = _flat_batch(agent_boxes.detach().to(dtype), lead, 3)
+    em = None if ego_mask is None else _flat_batch(ego_mask, lead, 2)
+    am = None
+    if agent_mask is not None:
+        am = agent_mask.expand(*agent_mask.shape[:-1], steps)
+        am = _flat_batch(am, lead, 2)
+    step, agent = _ops.first_collision(ego, agents, em, am)
+    shape = (*lead, ego_boxes.shape[-3])
+    return FirstCollision(step.view(shape), agent.view(shape))
