@@ -294,7 +294,8 @@ def first_collision(
         return None
     batch, num, steps, _ = ego.shape
     num_agents = agents.shape[1]
-    out = torch.empty((2, batch, num), dtype=torch.long)
+    step = torch.empty((batch, num), dtype=torch.long)
+    agent = torch.empty((batch, num), dtype=torch.long)
     ego, ego_bs = _batched(ego, 3)
     agents, agents_bs = _batched(agents, 3)
     em, em_bs = _batched(ego_mask, 2) if ego_mask is not None else (None, 0)
@@ -302,7 +303,7 @@ def first_collision(
     pairs = batch * num * num_agents * steps
     rc = lib.pgs_first_collision(
         ego.data_ptr(), agents.data_ptr(), None if em is None else em.data_ptr(),
-        None if am is None else am.data_ptr(), out[0].data_ptr(), out[1].data_ptr(),
+        None if am is None else am.data_ptr(), step.data_ptr(), agent.data_ptr(),
         batch, num, num_agents, steps, ego_bs, agents_bs, em_bs, am_bs,
         _threads(pairs // _SCORE_PAIRS_PER_PAIR),
     )  # fmt: skip
@@ -310,4 +311,4 @@ def first_collision(
         raise MemoryError("pgs_first_collision could not allocate its per-agent tables")
     if rc != 0:
         raise RuntimeError(f"pgs_first_collision failed ({rc})")
-    return out[0], out[1]
+    return step, agent

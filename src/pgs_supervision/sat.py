@@ -512,7 +512,7 @@ def first_collision(
         rank = agent_boxes.dim() - 1
         if isinstance(agent_mask, Tensor) and agent_mask.dim() == rank - 1:
             dims.check("agent_mask", agent_mask, "... A", kind="bool")
-            agent_mask = agent_mask.unsqueeze(-1)
+            agent_mask = agent_mask.unsqueeze(-1).expand(*agent_mask.shape, agent_boxes.shape[-2])
         elif isinstance(agent_mask, Tensor) and agent_mask.dim() != rank:
             dots = "".join(f"{n}, " for n in agent_boxes.shape[:-3])
             raise ValueError(
@@ -529,14 +529,10 @@ def first_collision(
     if agent_mask is not None:
         lead = _broadcast("ego_boxes", lead, "agent_mask", agent_mask.shape[:-2])
     dtype = compute_dtype(ego_boxes, agent_boxes)
-    steps = ego_boxes.shape[-2]
     ego = _flat_batch(ego_boxes.detach().to(dtype), lead, 3)
     agents = _flat_batch(agent_boxes.detach().to(dtype), lead, 3)
     em = None if ego_mask is None else _flat_batch(ego_mask, lead, 2)
-    am = None
-    if agent_mask is not None:
-        am = agent_mask.expand(*agent_mask.shape[:-1], steps)
-        am = _flat_batch(am, lead, 2)
+    am = None if agent_mask is None else _flat_batch(agent_mask, lead, 2)
     step, agent = _ops.first_collision(ego, agents, em, am)
     shape = (*lead, ego_boxes.shape[-3])
     return FirstCollision(step.view(shape), agent.view(shape))
