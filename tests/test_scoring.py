@@ -201,12 +201,18 @@ def test_bounding_circle_rejection_keeps_boundary_pairs() -> None:
     """
     g = torch.Generator().manual_seed(7)
     ego = random_boxes((4000, 1, 1), g)
+    index = torch.arange(4000)  # pairs 100 m apart: no other box is near a pair
+    ego[:, 0, 0, 0] += 100.0 * (index % 64)
+    ego[:, 0, 0, 1] += 100.0 * (index // 64)
     scale = 0.5 + torch.rand(4000, 1, 1, 1, generator=g)
     agents = touching_copy(ego, g, ego[..., 2:4] * scale, corner_only=True)
     hit = sat.box_overlap(ego, agents)
     assert 0.05 < hit.float().mean().item() < 0.95
     out = sat.first_collision(ego, agents)
     assert torch.equal(out.step, torch.where(hit[..., 0], 0, -1))
+    # the outer-product kernel of the broadcast box_overlap has the same circle test
+    outer = sat.box_overlap(ego[:, None, 0], agents[None, :, 0])  # (4000, 4000, 1)
+    assert torch.equal(outer.diagonal()[0], hit[:, 0, 0])
 
 
 def test_hand_computed_cases() -> None:
@@ -405,3 +411,60 @@ def test_bad_inputs_name_the_argument(kwargs: dict, error: type, match: str) -> 
     ego, agents = args.pop("ego_boxes"), args.pop("agent_boxes")
     with pytest.raises(error, match=match):
         sat.first_collision(ego, agents, **args)
+
+
+# --------------------------------------------------------------------------- the full mask
+
+
+def _regular(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """box_overlap on dense copies: the elementwise kernel, not the outer-product one."""
+    shape = torch.broadcast_shapes(a.shape, b.shape)
+    return sat.box_overlap(a.expand(shape).contiguous(), b.expand(shape).contiguous())
+
+
+@needs_kernels
+@pytest.mark.parametrize("lead", [(), (3,)])
+@pytest.mark.parametrize("steps", [1, 5, 70])
+def test_broadcast_box_overlap_equals_the_elementwise_kernel(
+    lead: tuple[int, ...], steps: int
+) -> None:
+    """The broadcast box_overlap of trajectory sets equals the elementwise kernel.
+
+    ``box_overlap(ego[..., :, None], agents[..., None])`` takes the outer-product kernel
+    (per-box work once, the circle test) and gives the elementwise kernel's masks bit for
+    bit, near-touching pairs (agent n touches candidate n) included.
+    """
+    g = torch.Generator().manual_seed(steps)
+    num = 120
+    ego = random_boxes((*lead, num, steps), g, 30.0)
+    size = random_boxes((*lead, num, steps), g)[..., 2:4]
+    agents = touching_copy(ego, g, size)
+    a, b = ego.unsqueeze(-3), agents.unsqueeze(-4)
+    shape = torch.broadcast_shapes(a.shape, b.shape)
+    grid = _cpu._grid(shape[:-1], a.expand(shape).stride()[:-1], b.expand(shape).stride()[:-1])
+    assert _cpu._outer_grid(grid) is not None  # the outer-product kernel runs
+    fast = sat.box_overlap(a, b)
+    diagonal = fast.diagonal(dim1=-3, dim2=-2)
+    assert 0.05 < diagonal.float().mean().item() < 0.95  # boundary pairs, both answers
+    assert torch.equal(fast, _regular(a, b))
+    assert fast.float().mean().item() < 0.5  # far pairs too
+
+
+@needs_kernels
+def test_broadcast_box_overlap_special_values() -> None:
+    g = torch.Generator().manual_seed(9)
+    ego, agents = random_boxes((64, 3), g), random_boxes((33, 3), g)
+    ego[5, 1, 0] = math.nan
+    ego[6, 2, 4] = math.inf
+    agents[7, 0, 2] = math.inf
+    agents[8, 1, 1] = -math.inf
+    agents[9, 2, 3] = math.nan
+    agents[10] = ego[11]  # identical boxes overlap
+    fast = sat.box_overlap(ego[:, None], agents[None])
+    assert fast[11, 10].all()
+    assert torch.equal(fast, _regular(ego[:, None], agents[None]))
+    # a 2-D outer product (one box per row and column) and the transposed broadcast
+    assert torch.equal(sat.box_overlap(ego[:, None, 0], agents[None, :, 0]), fast[..., 0])
+    assert torch.equal(
+        sat.box_overlap(agents[:, None], ego[None]), _regular(agents[:, None], ego[None])
+    )

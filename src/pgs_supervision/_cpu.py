@@ -46,6 +46,7 @@ _SIGNATURES = {
     ),
     "pgs_top1_modes": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I64, _I64, _I32]),
     "pgs_first_collision": (ctypes.c_int, [_P] * 6 + [_I64] * 8 + [_I32]),
+    "pgs_box_outer": (ctypes.c_int, [_P] * 3 + [_I64] * 10 + [_I32]),
 }
 
 
@@ -169,6 +170,10 @@ def box_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
     lib = library()
     if lib is None:
         return None
+    if mask:  # trajectory sets: a[:, None] against b[None] (see box_outer)
+        outer = _outer_grid(grid)
+        if outer is not None:
+            return box_outer(a, b, batch, outer)
     out = torch.empty(batch, dtype=torch.bool if mask else torch.float32)
     n = out.numel()
     if n:
@@ -312,3 +317,52 @@ def first_collision(
     if rc != 0:
         raise RuntimeError(f"pgs_first_collision failed ({rc})")
     return step, agent
+
+
+#: Rows of a below which box_outer's table of b (32 bytes per box) is not worth building.
+_OUTER_MIN_ROWS = 32
+
+
+def _outer_grid(grid: tuple[tuple[int, ...], ...]) -> tuple[int, ...] | None:
+    """Where the pair grid is an outer product, ``(B, P, Q, R, *a strides, *b strides)``.
+
+    The merged grid has dims ``[B,] P, Q [, R]`` with ``a`` constant along Q and ``b``
+    along P (``box_overlap(a[:, None], b[None])``); the strides are those of B, P or Q,
+    and R. ``None`` for any other grid, or fewer than ``_OUTER_MIN_ROWS`` rows.
+    """
+    shape, sa, sb = grid
+    for p in range(len(shape) - 1):
+        q = p + 1
+        if not (sb[p] == 0 and sa[q] == 0 and sa[p] != 0 and sb[q] != 0):
+            continue
+        if p > 1 or len(shape) - q - 1 > 1 or shape[p] < _OUTER_MIN_ROWS:
+            return None
+        n, a_b, b_b = (shape[0], sa[0], sb[0]) if p == 1 else (1, 0, 0)
+        r, a_r, b_r = (shape[q + 1], sa[q + 1], sb[q + 1]) if q + 1 < len(shape) else (1, 0, 0)
+        return (n, shape[p], shape[q], r, a_b, sa[p], a_r, b_b, sb[q], b_r)
+    return None
+
+
+def box_outer(a: Tensor, b: Tensor, batch: tuple[int, ...], outer: tuple[int, ...]) -> Tensor:
+    """Overlap masks of an outer product of boxes (:func:`_outer_grid`) in one C pass.
+
+    The answers are :func:`box_pairs`' (the same pair test, operand for operand); the boxes
+    of ``b`` get their axes and bounding radii once, each box of ``a`` its axes once, and a
+    bounding-circle test (with a safety margin) skips the rows of ``b`` far from a box.
+
+    Shape:
+        a, b: broadcast views of (..., 5) boxes -> batch bool.
+    """
+    lib = library()
+    assert lib is not None
+    out = torch.empty(batch, dtype=torch.bool)
+    rows, cols, steps = outer[1:4]
+    rc = lib.pgs_box_outer(
+        a.data_ptr(), b.data_ptr(), out.data_ptr(), outer[0], rows, cols, steps, *outer[4:],
+        _threads(out.numel() // _SCORE_PAIRS_PER_PAIR),
+    )  # fmt: skip
+    if rc == -2:
+        raise MemoryError("pgs_box_outer could not allocate its table of boxes")
+    if rc != 0:
+        raise RuntimeError(f"pgs_box_outer failed ({rc})")
+    return out

@@ -566,7 +566,10 @@ typedef struct {
     const uint8_t *ego_mask, *agent_mask;
     float *table; /* (B, T, SCORE_FIELDS, a_pad) */
     int64_t *step, *agent;
-    int64_t batch, num, agents_n, a_pad, steps, ego_bs, agents_bs, ego_mask_bs, agent_mask_bs;
+    uint8_t *out; /* pgs_box_outer's mask */
+    int64_t batch, num, agents_n, a_pad, steps;
+    /* strides in floats (boxes) or bytes (masks): batch, candidate / agent, step */
+    int64_t ego_bs, ego_ns, ego_ts, agents_bs, agents_ns, agents_ts, ego_mask_bs, agent_mask_bs;
 } score_t;
 
 /* Half-diagonal of a box, enlarged by the rejection's relative margin. */
@@ -589,7 +592,7 @@ CLONES static void score_table(const score_t *p, int64_t r0, int64_t r1) {
                 h[k] = 0.0f;
                 if (a >= a_pad) continue;
                 if (a < p->agents_n) {
-                    const float *box = base + (a * steps + t) * 5;
+                    const float *box = base + a * p->agents_ns + t * p->agents_ts;
                     h[k] = box[4];
                     row[SC_X * a_pad + a] = box[0];
                     row[SC_Y * a_pad + a] = box[1];
@@ -619,7 +622,7 @@ static inline int64_t score_steps(const score_t *p, int64_t b, const float *e,
     for (int64_t j = 0; j < nt; j++) {
         int64_t t = t0 + j;
         if (em && !em[t]) continue;
-        const float *box = e + 5 * t;
+        const float *box = e + t * p->ego_ts;
         float ex = box[0], ey = box[1], el = box[2], ew = box[3], ec = ca[j], es = sa[j];
         float er = score_radius(el, ew) + SCORE_ABS;
         const float *row = p->table + (b * p->steps + t) * SCORE_FIELDS * a_pad;
@@ -669,8 +672,8 @@ CLONES static void score_range(const void *ctx, int64_t i0, int64_t i1) {
                 int64_t n = i + j;
                 if (t0 > 0 && p->step[n] >= 0) continue;
                 todo++;
-                const float *e = p->ego + (n / num) * p->ego_bs + (n % num) * steps * 5;
-                for (int64_t u = 0; u < nt; u++) h[k++] = e[5 * (t0 + u) + 4];
+                const float *e = p->ego + (n / num) * p->ego_bs + (n % num) * p->ego_ns;
+                for (int64_t u = 0; u < nt; u++) h[k++] = e[(t0 + u) * p->ego_ts + 4];
             }
             if (!todo) break;
             for (int u = k; u < TILE; u++) h[u] = 0.0f;
@@ -679,7 +682,7 @@ CLONES static void score_range(const void *ctx, int64_t i0, int64_t i1) {
             for (int64_t j = 0; j < m; j++) {
                 int64_t n = i + j, b = n / num, who = -1;
                 if (t0 > 0 && p->step[n] >= 0) continue;
-                const float *e = p->ego + b * p->ego_bs + (n % num) * steps * 5;
+                const float *e = p->ego + b * p->ego_bs + (n % num) * p->ego_ns;
                 const uint8_t *em =
                     p->ego_mask ? p->ego_mask + b * p->ego_mask_bs + (n % num) * steps : NULL;
                 int64_t st = score_steps(p, b, e, em, t0, nt, c + k, s + k, &who);
@@ -715,11 +718,106 @@ int pgs_first_collision(const float *ego, const float *agents, const uint8_t *eg
     int64_t a_pad = (agents_n + SCORE_LANES - 1) / SCORE_LANES * SCORE_LANES;
     float *table = (float *)malloc((size_t)(batch * steps * SCORE_FIELDS * a_pad) * sizeof(float));
     if (!table) return -2;
-    score_t p = {ego,   agents, ego_mask, agent_mask, table,  step,     agent,       batch,
-                 num,   agents_n, a_pad,  steps,      ego_bs, agents_bs, ego_mask_bs,
-                 agent_mask_bs};
+    score_t p = {ego,       agents,     ego_mask,      agent_mask, table,       step,
+                 agent,     NULL,       batch,         num,        agents_n,    a_pad,
+                 steps,     ego_bs,     steps * 5,     5,          agents_bs,   steps * 5,
+                 5,         ego_mask_bs, agent_mask_bs};
     score_table(&p, 0, batch * steps);
     parallel_for(score_range, &p, total, threads);
+    free(table);
+    return 0;
+}
+
+/* Rows r = b * num + n of pgs_box_outer: the overlap of box (b, n, t) of a with every box
+ * (b, q, t) of b, each step t, into out[r][q][t] (zeroed first; the circle test skips the
+ * steps where no box of b is near). */
+CLONES static void outer_range(const void *ctx, int64_t i0, int64_t i1) {
+    const score_t *p = (const score_t *)ctx;
+    int64_t steps = p->steps, num = p->num, cols = p->agents_n, a_pad = p->a_pad;
+    float h[TILE], c[TILE], s[TILE], sep[TILE] = {0};
+    for (int64_t i = i0; i < i1;) {
+        int64_t m = steps <= TILE ? TILE / steps : 1;
+        if (m > i1 - i) m = i1 - i;
+        memset(p->out + i * cols * steps, 0, (size_t)(m * cols * steps));
+        for (int64_t t0 = 0; t0 < steps; t0 += TILE) {
+            int64_t nt = steps - t0 < TILE ? steps - t0 : TILE;
+            int k = 0;
+            for (int64_t j = 0; j < m; j++) {
+                const float *e = p->ego + ((i + j) / num) * p->ego_bs + ((i + j) % num) * p->ego_ns;
+                for (int64_t u = 0; u < nt; u++) h[k++] = e[(t0 + u) * p->ego_ts + 4];
+            }
+            for (int u = k; u < TILE; u++) h[u] = 0.0f;
+            tile_axes(h, c, s);
+            k = 0;
+            for (int64_t j = 0; j < m; j++) {
+                int64_t n = i + j, b = n / num;
+                const float *e = p->ego + b * p->ego_bs + (n % num) * p->ego_ns;
+                uint8_t *o = p->out + n * cols * steps;
+                for (int64_t u = 0; u < nt; u++, k++) {
+                    int64_t t = t0 + u;
+                    const float *box = e + t * p->ego_ts;
+                    float ex = box[0], ey = box[1], el = box[2], ew = box[3], ec = c[k], es = s[k];
+                    float er = score_radius(el, ew) + SCORE_ABS;
+                    const float *row = p->table + (b * steps + t) * SCORE_FIELDS * a_pad;
+                    const float *ax = row + SC_X * a_pad, *ay = row + SC_Y * a_pad;
+                    const float *al = row + SC_L * a_pad, *aw = row + SC_W * a_pad;
+                    const float *ac = row + SC_C * a_pad, *as = row + SC_S * a_pad;
+                    const float *ar = row + SC_R * a_pad, *ok = row + SC_OK * a_pad;
+                    int near = 0;
+#pragma omp simd reduction(| : near)
+                    for (int64_t q = 0; q < a_pad; q++) {
+                        float dx = ax[q] - ex, dy = ay[q] - ey, r = ar[q] + er;
+                        near |= !(dx * dx + dy * dy > r * r) & (ok[q] != 0.0f);
+                    }
+                    if (!near) continue;
+                    for (int64_t q0 = 0; q0 < cols; q0 += TILE) {
+                        int count = cols - q0 < TILE ? (int)(cols - q0) : TILE;
+                        const float *bx = ax + q0, *by = ay + q0, *bl = al + q0, *bw = aw + q0;
+                        const float *bc = ac + q0, *bs = as + q0;
+#pragma omp simd
+                        for (int q = 0; q < count; q++)
+                            sep[q] = box_sep_dirs(bx[q] - ex, by[q] - ey, el, ew, ec, es, bl[q],
+                                                  bw[q], bc[q], bs[q]);
+                        uint8_t hit[TILE];
+#pragma omp simd
+                        for (int q = 0; q < TILE; q++) hit[q] = q < count && sep[q] <= 0.0f;
+                        for (int w = 0; w < TILE; w += 8) { /* most words have no hit */
+                            uint64_t word;
+                            memcpy(&word, hit + w, sizeof word);
+                            if (!word) continue;
+                            for (int q = w; q < w + 8; q++)
+                                if (hit[q]) o[(q0 + q) * steps + t] = 1;
+                        }
+                    }
+                }
+            }
+        }
+        i += m;
+    }
+}
+
+/*
+ * Overlap masks of an outer product of boxes, as pgs_box_pairs(mask = 1) on the grid
+ * (B, P, Q, R) where a does not depend on q and b does not depend on p (the broadcast
+ * box_overlap(a[:, None], b[None]) of trajectory sets): a box (b, p, r) at a + b * sa_b +
+ * p * sa_p + r * sa_r, b's box (b, q, r) at b + b * sb_b + q * sb_q + r * sb_r (floats),
+ * out (B, P, Q, R) uint8 0/1, contiguous. The boxes of b get their table once (as the
+ * agents of pgs_first_collision), each box of a its axes once, and the bounding-circle
+ * test skips the steps (p, r) with no near box of b; the pair test is box_pairs_range's.
+ * Returns 0, or -2 if the table could not be allocated.
+ */
+int pgs_box_outer(const float *a, const float *b, uint8_t *out, int64_t batch, int64_t rows,
+                  int64_t cols, int64_t steps, int64_t sa_b, int64_t sa_p, int64_t sa_r,
+                  int64_t sb_b, int64_t sb_q, int64_t sb_r, int32_t threads) {
+    int64_t total = batch * rows;
+    if (total == 0 || cols == 0 || steps == 0) return 0;
+    int64_t a_pad = (cols + SCORE_LANES - 1) / SCORE_LANES * SCORE_LANES;
+    float *table = (float *)malloc((size_t)(batch * steps * SCORE_FIELDS * a_pad) * sizeof(float));
+    if (!table) return -2;
+    score_t p = {a,    b,     NULL,  NULL, table, NULL, NULL, out,  batch, rows, cols, a_pad,
+                 steps, sa_b, sa_p, sa_r, sb_b,  sb_q, sb_r, 0,    0};
+    score_table(&p, 0, batch * steps);
+    parallel_for(outer_range, &p, total, threads);
     free(table);
     return 0;
 }
