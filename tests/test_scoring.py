@@ -468,3 +468,26 @@ def test_broadcast_box_overlap_special_values() -> None:
     assert torch.equal(
         sat.box_overlap(agents[:, None], ego[None]), _regular(agents[:, None], ego[None])
     )
+
+
+@pytest.mark.slow
+def test_compiles_fullgraph() -> None:
+    """The op is traced (fake kernel), not its reference: equal answers, no graph break."""
+    g = torch.Generator().manual_seed(6)
+    ego, agents = random_boxes((2, 40, 6), g, 30.0), random_boxes((2, 9, 6), g, 30.0)
+    mask = torch.rand(2, 9, generator=g) < 0.8
+
+    def score(e: torch.Tensor, a: torch.Tensor, m: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return tuple(sat.first_collision(e, a, agent_mask=m))
+
+    torch._dynamo.reset()
+    compiled = torch.compile(score, fullgraph=True)(ego, agents, mask)
+    eager = score(ego, agents, mask)
+    assert (eager[0] >= 0).any() and (eager[0] < 0).any()
+    assert torch.equal(compiled[0], eager[0]) and torch.equal(compiled[1], eager[1])
+
+
+def test_empty_batch() -> None:
+    ego, agents = torch.zeros(0, 4, 6, 5), torch.zeros(0, 3, 6, 5)
+    out = sat.first_collision(ego, agents, agent_mask=torch.ones(0, 3, dtype=torch.bool))
+    assert out.step.shape == (0, 4) and out.agent.shape == (0, 4)

@@ -559,7 +559,9 @@ int pgs_top1_modes(const float *agents, const float *scores, float *out, int64_t
 #define SCORE_ABS 1e-15f
 #define SCORE_LANES 16
 
-enum { SC_X, SC_Y, SC_L, SC_W, SC_C, SC_S, SC_R, SC_OK, SCORE_FIELDS };
+/* Table fields; SC_NX is x for the circle test, +inf where the agent is invalid (or
+ * padding), so that test needs no mask. */
+enum { SC_X, SC_Y, SC_L, SC_W, SC_C, SC_S, SC_R, SC_OK, SC_NX, SCORE_FIELDS };
 
 typedef struct {
     const float *ego, *agents;
@@ -599,9 +601,12 @@ CLONES static void score_table(const score_t *p, int64_t r0, int64_t r1) {
                     row[SC_L * a_pad + a] = box[2];
                     row[SC_W * a_pad + a] = box[3];
                     row[SC_R * a_pad + a] = score_radius(box[2], box[3]);
-                    row[SC_OK * a_pad + a] = (!mask || mask[a * steps + t]) ? 1.0f : 0.0f;
+                    int ok = !mask || mask[a * steps + t];
+                    row[SC_OK * a_pad + a] = ok ? 1.0f : 0.0f;
+                    row[SC_NX * a_pad + a] = ok ? box[0] : __builtin_inff();
                 } else { /* padding: never valid */
                     for (int f = 0; f < SCORE_FIELDS; f++) row[f * a_pad + a] = 0.0f;
+                    row[SC_NX * a_pad + a] = __builtin_inff();
                 }
             }
             tile_axes(h, c, s);
@@ -617,24 +622,25 @@ CLONES static void score_table(const score_t *p, int64_t r0, int64_t r1) {
  * step mask em (or NULL) in batch b; ca, sa: the axes of those nt steps. -1 if none. */
 static inline int64_t score_steps(const score_t *p, int64_t b, const float *e,
                                   const uint8_t *em, int64_t t0, int64_t nt, const float *ca,
-                                  const float *sa, int64_t *who) {
+                                  const float *sa, const float *radius, int64_t *who) {
     int64_t a_pad = p->a_pad;
     for (int64_t j = 0; j < nt; j++) {
         int64_t t = t0 + j;
         if (em && !em[t]) continue;
         const float *box = e + t * p->ego_ts;
         float ex = box[0], ey = box[1], el = box[2], ew = box[3], ec = ca[j], es = sa[j];
-        float er = score_radius(el, ew) + SCORE_ABS;
+        float er = radius[j];
         const float *row = p->table + (b * p->steps + t) * SCORE_FIELDS * a_pad;
         const float *ax = row + SC_X * a_pad, *ay = row + SC_Y * a_pad;
         const float *al = row + SC_L * a_pad, *aw = row + SC_W * a_pad;
         const float *ac = row + SC_C * a_pad, *as = row + SC_S * a_pad;
         const float *ar = row + SC_R * a_pad, *ok = row + SC_OK * a_pad;
+        const float *nx = row + SC_NX * a_pad;
         int near = 0;
 #pragma omp simd reduction(| : near)
         for (int64_t k = 0; k < a_pad; k++) {
-            float dx = ax[k] - ex, dy = ay[k] - ey, r = ar[k] + er;
-            near |= !(dx * dx + dy * dy > r * r) & (ok[k] != 0.0f);
+            float dx = nx[k] - ex, dy = ay[k] - ey, r = ar[k] + er;
+            near |= !(dx * dx + dy * dy > r * r);
         }
         if (!near) continue;
         for (int64_t k0 = 0; k0 < a_pad; k0 += TILE) {
@@ -659,7 +665,7 @@ static inline int64_t score_steps(const score_t *p, int64_t b, const float *e,
 CLONES static void score_range(const void *ctx, int64_t i0, int64_t i1) {
     const score_t *p = (const score_t *)ctx;
     int64_t steps = p->steps, num = p->num;
-    float h[TILE], c[TILE], s[TILE];
+    float h[TILE], c[TILE], s[TILE], len[TILE], wid[TILE], rad[TILE];
     for (int64_t i = i0; i < i1;) {
         /* Candidates per tile of axes (1 when a candidate has more steps than a tile). */
         int64_t m = steps <= TILE ? TILE / steps : 1;
@@ -673,11 +679,18 @@ CLONES static void score_range(const void *ctx, int64_t i0, int64_t i1) {
                 if (t0 > 0 && p->step[n] >= 0) continue;
                 todo++;
                 const float *e = p->ego + (n / num) * p->ego_bs + (n % num) * p->ego_ns;
-                for (int64_t u = 0; u < nt; u++) h[k++] = e[(t0 + u) * p->ego_ts + 4];
+                for (int64_t u = 0; u < nt; u++, k++) {
+                    const float *box = e + (t0 + u) * p->ego_ts;
+                    len[k] = box[2];
+                    wid[k] = box[3];
+                    h[k] = box[4];
+                }
             }
             if (!todo) break;
-            for (int u = k; u < TILE; u++) h[u] = 0.0f;
+            for (int u = k; u < TILE; u++) h[u] = len[u] = wid[u] = 0.0f;
             tile_axes(h, c, s);
+#pragma omp simd
+            for (int u = 0; u < TILE; u++) rad[u] = score_radius(len[u], wid[u]) + SCORE_ABS;
             k = 0;
             for (int64_t j = 0; j < m; j++) {
                 int64_t n = i + j, b = n / num, who = -1;
@@ -685,7 +698,7 @@ CLONES static void score_range(const void *ctx, int64_t i0, int64_t i1) {
                 const float *e = p->ego + b * p->ego_bs + (n % num) * p->ego_ns;
                 const uint8_t *em =
                     p->ego_mask ? p->ego_mask + b * p->ego_mask_bs + (n % num) * steps : NULL;
-                int64_t st = score_steps(p, b, e, em, t0, nt, c + k, s + k, &who);
+                int64_t st = score_steps(p, b, e, em, t0, nt, c + k, s + k, rad + k, &who);
                 k += (int)nt;
                 p->step[n] = st;
                 p->agent[n] = who;
@@ -734,7 +747,7 @@ int pgs_first_collision(const float *ego, const float *agents, const uint8_t *eg
 CLONES static void outer_range(const void *ctx, int64_t i0, int64_t i1) {
     const score_t *p = (const score_t *)ctx;
     int64_t steps = p->steps, num = p->num, cols = p->agents_n, a_pad = p->a_pad;
-    float h[TILE], c[TILE], s[TILE], sep[TILE] = {0};
+    float h[TILE], c[TILE], s[TILE], len[TILE], wid[TILE], rad[TILE], sep[TILE] = {0};
     for (int64_t i = i0; i < i1;) {
         int64_t m = steps <= TILE ? TILE / steps : 1;
         if (m > i1 - i) m = i1 - i;
@@ -744,10 +757,17 @@ CLONES static void outer_range(const void *ctx, int64_t i0, int64_t i1) {
             int k = 0;
             for (int64_t j = 0; j < m; j++) {
                 const float *e = p->ego + ((i + j) / num) * p->ego_bs + ((i + j) % num) * p->ego_ns;
-                for (int64_t u = 0; u < nt; u++) h[k++] = e[(t0 + u) * p->ego_ts + 4];
+                for (int64_t u = 0; u < nt; u++, k++) {
+                    const float *box = e + (t0 + u) * p->ego_ts;
+                    len[k] = box[2];
+                    wid[k] = box[3];
+                    h[k] = box[4];
+                }
             }
-            for (int u = k; u < TILE; u++) h[u] = 0.0f;
+            for (int u = k; u < TILE; u++) h[u] = len[u] = wid[u] = 0.0f;
             tile_axes(h, c, s);
+#pragma omp simd
+            for (int u = 0; u < TILE; u++) rad[u] = score_radius(len[u], wid[u]) + SCORE_ABS;
             k = 0;
             for (int64_t j = 0; j < m; j++) {
                 int64_t n = i + j, b = n / num;
@@ -757,17 +777,17 @@ CLONES static void outer_range(const void *ctx, int64_t i0, int64_t i1) {
                     int64_t t = t0 + u;
                     const float *box = e + t * p->ego_ts;
                     float ex = box[0], ey = box[1], el = box[2], ew = box[3], ec = c[k], es = s[k];
-                    float er = score_radius(el, ew) + SCORE_ABS;
+                    float er = rad[k];
                     const float *row = p->table + (b * steps + t) * SCORE_FIELDS * a_pad;
                     const float *ax = row + SC_X * a_pad, *ay = row + SC_Y * a_pad;
                     const float *al = row + SC_L * a_pad, *aw = row + SC_W * a_pad;
                     const float *ac = row + SC_C * a_pad, *as = row + SC_S * a_pad;
-                    const float *ar = row + SC_R * a_pad, *ok = row + SC_OK * a_pad;
+                    const float *ar = row + SC_R * a_pad, *nx = row + SC_NX * a_pad;
                     int near = 0;
 #pragma omp simd reduction(| : near)
                     for (int64_t q = 0; q < a_pad; q++) {
-                        float dx = ax[q] - ex, dy = ay[q] - ey, r = ar[q] + er;
-                        near |= !(dx * dx + dy * dy > r * r) & (ok[q] != 0.0f);
+                        float dx = nx[q] - ex, dy = ay[q] - ey, r = ar[q] + er;
+                        near |= !(dx * dx + dy * dy > r * r);
                     }
                     if (!near) continue;
                     for (int64_t q0 = 0; q0 < cols; q0 += TILE) {
