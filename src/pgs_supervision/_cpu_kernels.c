@@ -636,27 +636,38 @@ static inline int64_t score_steps(const score_t *p, int64_t b, const float *e,
         const float *ac = row + SC_C * a_pad, *as = row + SC_S * a_pad;
         const float *ar = row + SC_R * a_pad, *ok = row + SC_OK * a_pad;
         const float *nx = row + SC_NX * a_pad;
-        int near = 0;
-#pragma omp simd reduction(| : near)
+        int any = 0;
+#pragma omp simd reduction(| : any)
         for (int64_t k = 0; k < a_pad; k++) {
             float dx = nx[k] - ex, dy = ay[k] - ey, r = ar[k] + er;
-            near |= !(dx * dx + dy * dy > r * r);
+            any |= !(dx * dx + dy * dy > r * r);
         }
-        if (!near) continue;
+        if (!any) continue; /* most steps: no agent near */
         for (int64_t k0 = 0; k0 < a_pad; k0 += TILE) {
-            float sep[TILE];
             int count = a_pad - k0 < TILE ? (int)(a_pad - k0) : TILE;
-            const float *bx = ax + k0, *by = ay + k0, *bl = al + k0, *bw = aw + k0;
-            const float *bc = ac + k0, *bs = as + k0;
+            uint8_t near[TILE] = {0};
 #pragma omp simd
-            for (int k = 0; k < count; k++)
-                sep[k] = box_sep_dirs(bx[k] - ex, by[k] - ey, el, ew, ec, es, bl[k], bw[k], bc[k],
-                                      bs[k]);
-            for (int k = 0; k < count; k++)
-                if (ok[k0 + k] != 0.0f && sep[k] <= 0.0f) {
-                    *who = k0 + k;
-                    return t;
+            for (int k = 0; k < count; k++) {
+                float dx = nx[k0 + k] - ex, dy = ay[k0 + k] - ey, r = ar[k0 + k] + er;
+                near[k] = !(dx * dx + dy * dy > r * r);
+            }
+            /* The near agents in index order (count is a multiple of 8): the separating-axis
+             * test of each, the first overlap is the lowest colliding agent. */
+            for (int w = 0; w < count; w += 8) {
+                uint64_t word;
+                memcpy(&word, near + w, sizeof word);
+                while (word) {
+                    int k = w + __builtin_ctzll(word) / 8;
+                    word &= word - 1; /* each flag is one bit, the lowest of its byte */
+                    int64_t a = k0 + k;
+                    float sep = box_sep_dirs(ax[a] - ex, ay[a] - ey, el, ew, ec, es, al[a], aw[a],
+                                             ac[a], as[a]);
+                    if (ok[a] != 0.0f && sep <= 0.0f) {
+                        *who = a;
+                        return t;
+                    }
                 }
+            }
         }
     }
     return -1;
@@ -747,7 +758,7 @@ int pgs_first_collision(const float *ego, const float *agents, const uint8_t *eg
 CLONES static void outer_range(const void *ctx, int64_t i0, int64_t i1) {
     const score_t *p = (const score_t *)ctx;
     int64_t steps = p->steps, num = p->num, cols = p->agents_n, a_pad = p->a_pad;
-    float h[TILE], c[TILE], s[TILE], len[TILE], wid[TILE], rad[TILE], sep[TILE] = {0};
+    float h[TILE], c[TILE], s[TILE], len[TILE], wid[TILE], rad[TILE];
     for (int64_t i = i0; i < i1;) {
         int64_t m = steps <= TILE ? TILE / steps : 1;
         if (m > i1 - i) m = i1 - i;
@@ -783,30 +794,33 @@ CLONES static void outer_range(const void *ctx, int64_t i0, int64_t i1) {
                     const float *al = row + SC_L * a_pad, *aw = row + SC_W * a_pad;
                     const float *ac = row + SC_C * a_pad, *as = row + SC_S * a_pad;
                     const float *ar = row + SC_R * a_pad, *nx = row + SC_NX * a_pad;
-                    int near = 0;
-#pragma omp simd reduction(| : near)
+                    int any = 0;
+#pragma omp simd reduction(| : any)
                     for (int64_t q = 0; q < a_pad; q++) {
                         float dx = nx[q] - ex, dy = ay[q] - ey, r = ar[q] + er;
-                        near |= !(dx * dx + dy * dy > r * r);
+                        any |= !(dx * dx + dy * dy > r * r);
                     }
-                    if (!near) continue;
-                    for (int64_t q0 = 0; q0 < cols; q0 += TILE) {
-                        int count = cols - q0 < TILE ? (int)(cols - q0) : TILE;
-                        const float *bx = ax + q0, *by = ay + q0, *bl = al + q0, *bw = aw + q0;
-                        const float *bc = ac + q0, *bs = as + q0;
+                    if (!any) continue;
+                    for (int64_t q0 = 0; q0 < a_pad; q0 += TILE) {
+                        int count = a_pad - q0 < TILE ? (int)(a_pad - q0) : TILE;
+                        uint8_t near[TILE] = {0};
 #pragma omp simd
-                        for (int q = 0; q < count; q++)
-                            sep[q] = box_sep_dirs(bx[q] - ex, by[q] - ey, el, ew, ec, es, bl[q],
-                                                  bw[q], bc[q], bs[q]);
-                        uint8_t hit[TILE];
-#pragma omp simd
-                        for (int q = 0; q < TILE; q++) hit[q] = q < count && sep[q] <= 0.0f;
-                        for (int w = 0; w < TILE; w += 8) { /* most words have no hit */
+                        for (int q = 0; q < count; q++) {
+                            float dx = nx[q0 + q] - ex, dy = ay[q0 + q] - ey;
+                            float r = ar[q0 + q] + er;
+                            near[q] = !(dx * dx + dy * dy > r * r);
+                        }
+                        for (int w = 0; w < count; w += 8) { /* the near columns only */
                             uint64_t word;
-                            memcpy(&word, hit + w, sizeof word);
-                            if (!word) continue;
-                            for (int q = w; q < w + 8; q++)
-                                if (hit[q]) o[(q0 + q) * steps + t] = 1;
+                            memcpy(&word, near + w, sizeof word);
+                            while (word) {
+                                int64_t a = q0 + w + __builtin_ctzll(word) / 8;
+                                word &= word - 1;
+                                if (a >= cols) break; /* padding */
+                                float sep = box_sep_dirs(ax[a] - ex, ay[a] - ey, el, ew, ec, es,
+                                                         al[a], aw[a], ac[a], as[a]);
+                                o[a * steps + t] = sep <= 0.0f;
+                            }
                         }
                     }
                 }
