@@ -196,8 +196,9 @@ def test_bounding_circle_rejection_keeps_boundary_pairs() -> None:
     """Similar boxes (one aspect ratio) corner to corner on their diagonal.
 
     The centre distance equals the sum of the half diagonals, so the circle test is on its
-    boundary to within an ulp; without its safety margin it would skip pairs that
-    box_overlap calls touching.
+    boundary to within an ulp: a circle test even 1e-6 (relative) tighter than the boxes'
+    would skip pairs that box_overlap calls touching (the margin keeps it on the safe side
+    of every rounding).
     """
     g = torch.Generator().manual_seed(7)
     ego = random_boxes((4000, 1, 1), g)
