@@ -14,8 +14,9 @@ inputs for every method:
   broadphase, chosen once per size), which returns each trajectory's first collision step.
 
 Answers are checked against each other (commonroad in float64 on the float32 values).
-Timings alternate the methods within each repeat and report medians (the machine may be
-shared: medians of interleaved runs are robust to load that comes and goes). Rows for one
+Timings alternate the methods within each repeat (each timed call after an untimed warm
+one) and report medians (the machine may be shared: medians of interleaved runs are robust
+to load that comes and goes). Rows for one
 thread and for all threads (``torch.set_num_threads``; commonroad is single-threaded), and
 a CUDA row when a GPU is available. Output: a markdown table (and ``--json``).
 
@@ -139,19 +140,25 @@ def peer(data: dict[str, np.ndarray], method: str) -> list[int]:
 
 
 def median_ms(
-    fns: dict[str, Callable[[], Any]], repeats: int, sync: Callable[[], None]
+    fns: dict[str, Callable[[], Any]],
+    repeats: int,
+    sync: Callable[[], None],
+    clock: Callable[[], float] = time.perf_counter,
 ) -> dict[str, float]:
-    """Median wall time of each function, the functions interleaved within each repeat."""
+    """Median wall time of each function, the functions interleaved within each repeat.
+
+    Each timed call follows an untimed call of the same function, so every method is timed
+    warm (its own data in cache) rather than after the previous method evicted it.
+    """
     times: dict[str, list[float]] = {k: [] for k in fns}
-    for fn in fns.values():  # warm-up
-        fn()
-    sync()
     for _ in range(repeats):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
             fn()
             sync()
-            times[name].append(1e3 * (time.perf_counter() - t0))
+            t0 = clock()
+            fn()
+            sync()
+            times[name].append(1e3 * (clock() - t0))
     return {k: statistics.median(v) for k, v in times.items()}
 
 
@@ -190,7 +197,9 @@ def measure(num: int, args: argparse.Namespace) -> list[dict[str, Any]]:
         }
         if method is not None:
             fns["commonroad"] = partial(peer, data, method)
-        ms = median_ms(fns, repeats, _no_sync)
+        # one thread: optionally the thread's CPU time, immune to preemption on a shared machine
+        clock = time.thread_time if threads == 1 and args.cpu_clock else time.perf_counter
+        ms = median_ms(fns, repeats, _no_sync, clock)
         rows.append(
             {"device": "cpu", "threads": threads, "N": num, "ms": ms, "method": method,
              "colliding": colliding, "disagreements": agree}
@@ -224,6 +233,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--methods", nargs="+", default=["fcl", "box2d", "grid"])
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument(
+        "--cpu-clock",
+        action="store_true",
+        help="time the one-thread rows by the thread's CPU time (a loaded, shared machine)",
+    )
     args = parser.parse_args()
     if pycrcc is None:
         print(
@@ -235,9 +249,10 @@ def main() -> None:
         rows += measure(num, args)
     torch.set_num_threads(args.threads)
     pairs = lambda r: r["N"] * args.agents * args.steps  # noqa: E731
+    clock = "thread CPU time (one thread), wall (others)" if args.cpu_clock else "wall time"
     print(
         f"\nA = {args.agents} agents, T = {args.steps} steps, float32; medians of interleaved "
-        f"runs, input building included; {platform.processor() or platform.machine()}, "
+        f"runs ({clock}), input building included; {platform.processor() or platform.machine()}, "
         f"{os.cpu_count()} CPUs, torch {torch.__version__}, C kernels {_cpu.available()}\n"
     )
     print(
