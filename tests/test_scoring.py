@@ -16,7 +16,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from pgs_supervision import _cpu, sat
+from pgs_supervision import _cpu, _reference, sat
 
 OPS = torch.ops.pgs_supervision
 needs_kernels = pytest.mark.skipif(not _cpu.available(), reason="no C kernels installed")
@@ -492,3 +492,21 @@ def test_empty_batch() -> None:
     ego, agents = torch.zeros(0, 4, 6, 5), torch.zeros(0, 3, 6, 5)
     out = sat.first_collision(ego, agents, agent_mask=torch.ones(0, 3, dtype=torch.bool))
     assert out.step.shape == (0, 4) and out.agent.shape == (0, 4)
+
+
+def test_reference_with_the_box_overlap_op_and_small_blocks() -> None:
+    """The CUDA kernel's path (the box_overlap op as the pair test, blocks), here on CPU.
+
+    Blocks of 7 candidates give the one-block answers.
+    """
+    g = torch.Generator().manual_seed(8)
+    ego, agents = random_boxes((2, 30, 5), g, 25.0), random_boxes((2, 6, 5), g, 25.0)
+    mask = torch.rand(2, 6, 5, generator=g) < 0.8
+    whole = _reference.first_collision(ego, agents, None, mask)
+    blocked = _reference.first_collision(
+        ego, agents, None, mask, overlap=OPS.box_overlap, block=7 * 6 * 5
+    )
+    expected = oracle(ego, agents, agent_mask=mask)
+    assert 0.1 < (expected[0] >= 0).float().mean().item() < 0.9
+    for out in (whole, blocked):
+        assert torch.equal(out[0], expected[0]) and torch.equal(out[1], expected[1])

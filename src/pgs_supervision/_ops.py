@@ -407,30 +407,9 @@ def _(
     ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
 ) -> tuple[Tensor, Tensor]:
     """Blocks of candidates through the ``box_overlap`` op (Triton), reduced on the device."""
-    batch, num, steps, _ = ego.shape
-    num_agents = agents.shape[1]
-    step = torch.full((batch, num), -1, dtype=torch.long, device=ego.device)
-    agent = torch.full((batch, num), -1, dtype=torch.long, device=ego.device)
-    if steps == 0 or num_agents == 0 or num == 0:
-        return step, agent
-    t_index = torch.arange(steps, device=ego.device)
-    a_index = torch.arange(num_agents, device=ego.device)
-    rows = max(1, _CUDA_BLOCK // (num_agents * steps))
-    for b in range(batch):
-        for n0 in range(0, num, rows):
-            s = slice(n0, min(n0 + rows, num))
-            hit = box_overlap(ego[b, s, None], agents[b, None])  # (n, A, T)
-            if ego_mask is not None:
-                hit &= ego_mask[b, s, None]
-            if agent_mask is not None:
-                hit &= agent_mask[b, None]
-            first = torch.where(hit.any(1), t_index, steps).amin(-1)
-            found = first < steps
-            index = first.clamp(max=steps - 1)[:, None, None].expand(-1, num_agents, 1)
-            who = torch.where(hit.gather(2, index)[..., 0], a_index, num_agents).amin(-1)
-            step[b, s] = torch.where(found, first, -1)
-            agent[b, s] = torch.where(found, who, -1)
-    return step, agent
+    return _reference.first_collision(
+        ego, agents, ego_mask, agent_mask, overlap=box_overlap, block=_CUDA_BLOCK
+    )
 
 
 @_fake("first_collision")

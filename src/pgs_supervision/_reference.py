@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 from torch import Tensor
@@ -315,15 +315,23 @@ def top1_modes(agents: Tensor, scores: Tensor) -> Tensor:
 
 
 def first_collision(
-    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
+    ego: Tensor,
+    agents: Tensor,
+    ego_mask: Tensor | None,
+    agent_mask: Tensor | None,
+    *,
+    overlap: Callable[[Tensor, Tensor], Tensor] | None = None,
+    block: int = _BLOCK,
 ) -> tuple[Tensor, Tensor]:
     """First colliding step of each candidate trajectory and the agent it hits (no gradient).
 
     The definition: ``box_overlap(ego[:, :, None], agents[:, None])`` (box a = ego, box b
     = agent, touching overlaps, NaN does not), masked by both masks, then reduced: the
     smallest step with any colliding agent, and at that step the smallest agent index;
-    ``-1`` for both where a candidate never collides. Computed in blocks of candidates, so
-    the (N, A, T) mask is never formed for more than one block.
+    ``-1`` for both where a candidate never collides. Computed in blocks of candidates
+    (about ``block`` box pairs each), so the (N, A, T) mask is never formed for more than
+    one block. ``overlap`` (default: the reference's ``box_sep_fields(a, b) <= 0``) is the
+    pair test; the CUDA kernel passes the ``box_overlap`` op.
 
     Shape:
         ego: (B, N, T, 5), agents: (B, A, T, 5), ego_mask: (B, N, T) bool or ``None``,
@@ -337,12 +345,13 @@ def first_collision(
         return step, agent
     t_index = torch.arange(steps, device=ego.device)
     a_index = torch.arange(num_agents, device=ego.device)
-    rows = max(1, _BLOCK // (num_agents * steps))
+    rows = max(1, block // (num_agents * steps))
     with torch.no_grad():
         for b in range(batch):
             for n0 in range(0, num, rows):
                 s = slice(n0, min(n0 + rows, num))
-                hit = box_sep_fields(ego[b, s, None], agents[b, None]) <= 0  # (n, A, T)
+                e, a = ego[b, s, None], agents[b, None]
+                hit = box_sep_fields(e, a) <= 0 if overlap is None else overlap(e, a)  # (n, A, T)
                 if ego_mask is not None:
                     hit &= ego_mask[b, s, None]
                 if agent_mask is not None:
