@@ -64,6 +64,7 @@ CASES: dict[str, Callable[[], Any]] = {
     ),
     "box_separation": lambda: sat.box_separation(S["boxes"][:, :1], S["boxes"]),
     "box_overlap": lambda: sat.box_overlap(S["boxes"][:, :1], S["boxes"]),
+    "first_collision": lambda: sat.first_collision(S["boxes"], S["boxes"][:2]),
     "sat_separation": lambda: sat.sat_separation(
         sat.box_corners(S["boxes"][:, :1]), sat.box_corners(S["boxes"])
     ),

@@ -25,9 +25,11 @@ from .losses import (
     stps_loss,
 )
 from .sat import (
+    FirstCollision,
     box_corners,
     box_overlap,
     box_separation,
+    first_collision,
     sat_overlap,
     sat_separation,
     trajectory_boxes,
@@ -54,6 +56,7 @@ __all__ = [
     "IGNORE_INDEX",
     "AgentForecast",
     "EgoStart",
+    "FirstCollision",
     "LaneClassCounter",
     "LaneSlot",
     "MTPSLoss",
@@ -69,6 +72,7 @@ __all__ = [
     "box_overlap",
     "box_separation",
     "filter_relevant_lanes",
+    "first_collision",
     "gather_lane_features",
     "inverse_frequency_weights",
     "label_target_lane",

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import ctypes
 import importlib.machinery
+import math
 import warnings
 from pathlib import Path
 
@@ -22,11 +23,14 @@ import torch
 from torch import Tensor
 
 #: The calling convention this module speaks (``PGS_ABI_VERSION`` of the C source).
-_ABI_VERSION = 5
+_ABI_VERSION = 6
 #: Outputs per thread below which a call stays on one thread (a thread start costs
 #: ~20-50 us; 2**15 box pairs take ~80 us).
 _PAIRS_PER_THREAD = 1 << 15
 _MAX_DIMS = 8  # MAX_DIMS of the C source
+#: Candidate-agent-step pairs of ``first_collision`` that cost about one box pair of
+#: ``box_pairs`` (most are rejected by a bounding-circle test), for the thread count.
+_SCORE_PAIRS_PER_PAIR = 4
 
 _Grid = tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...], tuple[int, ...]]
 _P = ctypes.c_void_p
@@ -44,6 +48,8 @@ _SIGNATURES = {
     "pgs_lane_nearest": (ctypes.c_int, [_P] * 8 + [_I64] * 3 + [_I32]),
     "pgs_ntps_hinge": (ctypes.c_int, [_P] * 8 + [_I64] * 4 + [_I32]),
     "pgs_ntps_hinge_grad": (ctypes.c_int, [_P] * 13 + [_I64] * 4 + [_I32]),
+    "pgs_first_collision": (ctypes.c_int, [_P] * 6 + [_I64] * 8 + [_I32]),
+    "pgs_box_outer": (ctypes.c_int, [_P] * 3 + [_I64] * 10 + [_I32]),
 }
 
 
@@ -165,6 +171,10 @@ def box_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
     lib = library()
     if lib is None:
         return None
+    if mask:  # trajectory sets: a[:, None] against b[None] (see box_outer)
+        outer = _outer_grid(grid)
+        if outer is not None:
+            return box_outer(a, b, batch, outer)
     out = torch.empty(batch, dtype=torch.bool if mask else torch.float32)
     n = out.numel()
     if n:
@@ -332,3 +342,106 @@ def ntps_hinge_grad(*args: Tensor) -> list[Tensor] | None:
         agents, _threads(dense[0].numel()),
     )  # fmt: skip
     return grads
+
+
+def _batched(x: Tensor, inner: int) -> tuple[Tensor, int]:
+    """``x`` with its last ``inner`` dims contiguous, and its dim-0 stride (0: one block)."""
+    if x.shape[0] > 1 and x.stride(0) == 0 and x[0].is_contiguous():
+        return x, 0
+    if x.shape[0] == 1 and x[0].is_contiguous():
+        return x, 0
+    x = x.contiguous()
+    return x, math.prod(x.shape[1:])
+
+
+def first_collision(
+    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
+) -> tuple[Tensor, Tensor] | None:
+    """``_reference.first_collision`` (float32 boxes on CPU) in one C pass, or ``None``.
+
+    Per-box quantities (axes, bounding radii) are computed once per box; a bounding-circle
+    test (with a relative safety margin) skips the steps where no agent can touch the
+    candidate, and the separating-axis test of the other steps is that of
+    :func:`box_pairs`, operand for operand, so the answers are those of ``box_overlap``.
+
+    Shape:
+        ego: (B, N, T, 5), agents: (B, A, T, 5), ego_mask: (B, N, T) bool or ``None``,
+        agent_mask: (B, A, T) bool or ``None`` -> step, agent: (B, N) long.
+    """
+    tensors = [t for t in (ego, agents, ego_mask, agent_mask) if t is not None]
+    if any(t.device.type != "cpu" for t in tensors):
+        return None
+    if ego.dtype != torch.float32 or agents.dtype != torch.float32:
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    batch, num, steps, _ = ego.shape
+    num_agents = agents.shape[1]
+    step = torch.empty((batch, num), dtype=torch.long)
+    agent = torch.empty((batch, num), dtype=torch.long)
+    ego, ego_bs = _batched(ego, 3)
+    agents, agents_bs = _batched(agents, 3)
+    em, em_bs = _batched(ego_mask, 2) if ego_mask is not None else (None, 0)
+    am, am_bs = _batched(agent_mask, 2) if agent_mask is not None else (None, 0)
+    pairs = batch * num * num_agents * steps
+    rc = lib.pgs_first_collision(
+        ego.data_ptr(), agents.data_ptr(), None if em is None else em.data_ptr(),
+        None if am is None else am.data_ptr(), step.data_ptr(), agent.data_ptr(),
+        batch, num, num_agents, steps, ego_bs, agents_bs, em_bs, am_bs,
+        _threads(pairs // _SCORE_PAIRS_PER_PAIR),
+    )  # fmt: skip
+    if rc == -2:
+        raise MemoryError("pgs_first_collision could not allocate its per-agent tables")
+    if rc != 0:
+        raise RuntimeError(f"pgs_first_collision failed ({rc})")
+    return step, agent
+
+
+#: Rows of a below which box_outer's table of b (32 bytes per box) is not worth building.
+_OUTER_MIN_ROWS = 32
+
+
+def _outer_grid(grid: tuple[tuple[int, ...], ...]) -> tuple[int, ...] | None:
+    """Where the pair grid is an outer product, ``(B, P, Q, R, *a strides, *b strides)``.
+
+    The merged grid has dims ``[B,] P, Q [, R]`` with ``a`` constant along Q and ``b``
+    along P (``box_overlap(a[:, None], b[None])``); the strides are those of B, P or Q,
+    and R. ``None`` for any other grid, or fewer than ``_OUTER_MIN_ROWS`` rows.
+    """
+    shape, sa, sb = grid
+    for p in range(len(shape) - 1):
+        q = p + 1
+        if not (sb[p] == 0 and sa[q] == 0 and sa[p] != 0 and sb[q] != 0):
+            continue
+        if p > 1 or len(shape) - q - 1 > 1 or shape[p] < _OUTER_MIN_ROWS:
+            return None
+        n, a_b, b_b = (shape[0], sa[0], sb[0]) if p == 1 else (1, 0, 0)
+        r, a_r, b_r = (shape[q + 1], sa[q + 1], sb[q + 1]) if q + 1 < len(shape) else (1, 0, 0)
+        return (n, shape[p], shape[q], r, a_b, sa[p], a_r, b_b, sb[q], b_r)
+    return None
+
+
+def box_outer(a: Tensor, b: Tensor, batch: tuple[int, ...], outer: tuple[int, ...]) -> Tensor:
+    """Overlap masks of an outer product of boxes (:func:`_outer_grid`) in one C pass.
+
+    The answers are :func:`box_pairs`' (the same pair test, operand for operand); the boxes
+    of ``b`` get their axes and bounding radii once, each box of ``a`` its axes once, and a
+    bounding-circle test (with a safety margin) skips the rows of ``b`` far from a box.
+
+    Shape:
+        a, b: broadcast views of (..., 5) boxes -> batch bool.
+    """
+    lib = library()
+    assert lib is not None
+    out = torch.empty(batch, dtype=torch.bool)
+    rows, cols, steps = outer[1:4]
+    rc = lib.pgs_box_outer(
+        a.data_ptr(), b.data_ptr(), out.data_ptr(), outer[0], rows, cols, steps, *outer[4:],
+        _threads(out.numel() // _SCORE_PAIRS_PER_PAIR),
+    )  # fmt: skip
+    if rc == -2:
+        raise MemoryError("pgs_box_outer could not allocate its table of boxes")
+    if rc != 0:
+        raise RuntimeError(f"pgs_box_outer failed ({rc})")
+    return out

@@ -30,7 +30,7 @@
 #include <string.h>
 
 /* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
-#define PGS_ABI_VERSION 5
+#define PGS_ABI_VERSION 6
 
 #define TILE 64
 #define MAX_DIMS 8
@@ -92,6 +92,18 @@ static inline void axis_any(float h, float *c, float *s) {
     } else {
         axis_poly(h, c, s);
     }
+}
+
+/* Axes of a tile's headings: one vectorised polynomial pass, then libm for the (rare)
+ * headings beyond the polynomial's range. */
+static inline void tile_axes(const float *h, float *c, float *s) {
+#pragma omp simd
+    for (int t = 0; t < TILE; t++) axis_poly(h[t], &c[t], &s[t]);
+    for (int t = 0; t < TILE; t++)
+        if (__builtin_expect(__builtin_fabsf(h[t]) > PGS_POLY_MAX_HEADING, 0)) {
+            c[t] = cosf(h[t]);
+            s[t] = sinf(h[t]);
+        }
 }
 
 /* Signed separation of box a (unit axis ca, sa) and box b (cb, sb), centre offset
@@ -720,5 +732,328 @@ int pgs_ntps_hinge_grad(const float *ax, const float *ay, const float *ex, const
     hinge_t p = {ax,   ay,   ex,   ey,   beta, weight, grad,  overlap, NULL,
                  g_ax, g_ay, g_ex, g_ey, g_w,  steps,  batch, modes,   agents};
     parallel_for(hinge_grad_range, &p, batch, threads);
+    return 0;
+}
+
+/* --------------------------------------------------------------------------- trajectory sets */
+
+/*
+ * First collision of N candidate ego trajectories against A agent forecasts (the
+ * reduction of box_overlap(ego[:, :, None], agents[:, None]) over agents and steps).
+ *
+ * Per-box work is done once per box: the agents' axes, half-diagonals and validity go into
+ * a table (B, T, SCORE_FIELDS, A padded to SCORE_LANES), time-major, before the threads
+ * start; each candidate's axes are computed in tiles of TILE boxes. A step is skipped when
+ * the bounding circles of the candidate's box and of every valid agent are apart. The
+ * circle radii are enlarged by SCORE_MARGIN (relative) and SCORE_ABS, far beyond the
+ * rounding of the radii, of the centre distance and of the separation (a few ulp): two
+ * rectangles whose centres are d apart have a gap of at least (d - r_a - r_b) / sqrt(2)
+ * on one of their four axes, so a skipped step is one where box_sep_dirs certainly finds
+ * every gap > 0. Comparisons with NaN never skip. The steps that are not skipped run
+ * box_sep_dirs on every agent with the operands of box_pairs_range (box a = ego, b =
+ * agent, offset = agent - ego, the same tile_axes), so the answers are those of
+ * pgs_box_pairs bit for bit, in every target_clones variant. The steps of a candidate run
+ * in order and stop at the first collision.
+ */
+#include <stdlib.h>
+
+#define SCORE_MARGIN (1.0f + 0x1p-10f)
+#define SCORE_ABS 1e-15f
+#define SCORE_LANES 16
+
+/* Table fields; SC_NX is x for the circle test, +inf where the agent is invalid (or
+ * padding), so that test needs no mask. */
+enum { SC_X, SC_Y, SC_L, SC_W, SC_C, SC_S, SC_R, SC_OK, SC_NX, SCORE_FIELDS };
+
+typedef struct {
+    const float *ego, *agents;
+    const uint8_t *ego_mask, *agent_mask;
+    float *table; /* (B, T, SCORE_FIELDS, a_pad) */
+    int64_t *step, *agent;
+    uint8_t *out; /* pgs_box_outer's mask */
+    int64_t batch, num, agents_n, a_pad, steps;
+    /* strides in floats (boxes) or bytes (masks): batch, candidate / agent, step */
+    int64_t ego_bs, ego_ns, ego_ts, agents_bs, agents_ns, agents_ts, ego_mask_bs, agent_mask_bs;
+} score_t;
+
+/* Half-diagonal of a box, enlarged by the rejection's relative margin. */
+static inline float score_radius(float l, float w) {
+    return 0.5f * sqrtf(l * l + w * w) * SCORE_MARGIN;
+}
+
+/* Table rows r = b * T + t: the agents' fields at step t of batch b. */
+CLONES static void score_table(const score_t *p, int64_t r0, int64_t r1) {
+    int64_t steps = p->steps, a_pad = p->a_pad;
+    for (int64_t r = r0; r < r1; r++) {
+        int64_t b = r / steps, t = r % steps;
+        float *row = p->table + r * SCORE_FIELDS * a_pad;
+        const float *base = p->agents + b * p->agents_bs;
+        const uint8_t *mask = p->agent_mask ? p->agent_mask + b * p->agent_mask_bs : NULL;
+        for (int64_t a0 = 0; a0 < a_pad; a0 += TILE) {
+            float h[TILE], c[TILE], s[TILE];
+            for (int k = 0; k < TILE; k++) {
+                int64_t a = a0 + k;
+                h[k] = 0.0f;
+                if (a >= a_pad) continue;
+                if (a < p->agents_n) {
+                    const float *box = base + a * p->agents_ns + t * p->agents_ts;
+                    h[k] = box[4];
+                    row[SC_X * a_pad + a] = box[0];
+                    row[SC_Y * a_pad + a] = box[1];
+                    row[SC_L * a_pad + a] = box[2];
+                    row[SC_W * a_pad + a] = box[3];
+                    row[SC_R * a_pad + a] = score_radius(box[2], box[3]);
+                    int ok = !mask || mask[a * steps + t];
+                    row[SC_OK * a_pad + a] = ok ? 1.0f : 0.0f;
+                    row[SC_NX * a_pad + a] = ok ? box[0] : __builtin_inff();
+                } else { /* padding: never valid */
+                    for (int f = 0; f < SCORE_FIELDS; f++) row[f * a_pad + a] = 0.0f;
+                    row[SC_NX * a_pad + a] = __builtin_inff();
+                }
+            }
+            tile_axes(h, c, s);
+            for (int k = 0; k < TILE && a0 + k < a_pad; k++) {
+                row[SC_C * a_pad + a0 + k] = c[k];
+                row[SC_S * a_pad + a0 + k] = s[k];
+            }
+        }
+    }
+}
+
+/* First colliding step in [t0, t0 + nt) of the candidate with boxes e (T x 5 floats) and
+ * step mask em (or NULL) in batch b; ca, sa: the axes of those nt steps. -1 if none. */
+static inline int64_t score_steps(const score_t *p, int64_t b, const float *e,
+                                  const uint8_t *em, int64_t t0, int64_t nt, const float *ca,
+                                  const float *sa, const float *radius, int64_t *who) {
+    int64_t a_pad = p->a_pad;
+    for (int64_t j = 0; j < nt; j++) {
+        int64_t t = t0 + j;
+        if (em && !em[t]) continue;
+        const float *box = e + t * p->ego_ts;
+        float ex = box[0], ey = box[1], el = box[2], ew = box[3], ec = ca[j], es = sa[j];
+        float er = radius[j];
+        const float *row = p->table + (b * p->steps + t) * SCORE_FIELDS * a_pad;
+        const float *ax = row + SC_X * a_pad, *ay = row + SC_Y * a_pad;
+        const float *al = row + SC_L * a_pad, *aw = row + SC_W * a_pad;
+        const float *ac = row + SC_C * a_pad, *as = row + SC_S * a_pad;
+        const float *ar = row + SC_R * a_pad, *ok = row + SC_OK * a_pad;
+        const float *nx = row + SC_NX * a_pad;
+        int any = 0;
+#pragma omp simd reduction(| : any)
+        for (int64_t k = 0; k < a_pad; k++) {
+            float dx = nx[k] - ex, dy = ay[k] - ey, r = ar[k] + er;
+            any |= !(dx * dx + dy * dy > r * r);
+        }
+        if (!any) continue; /* most steps: no agent near */
+        for (int64_t k0 = 0; k0 < a_pad; k0 += TILE) {
+            int count = a_pad - k0 < TILE ? (int)(a_pad - k0) : TILE;
+            uint8_t near[TILE] = {0};
+#pragma omp simd
+            for (int k = 0; k < count; k++) {
+                float dx = nx[k0 + k] - ex, dy = ay[k0 + k] - ey, r = ar[k0 + k] + er;
+                near[k] = !(dx * dx + dy * dy > r * r);
+            }
+            /* The near agents in index order (count is a multiple of 8): the separating-axis
+             * test of each, the first overlap is the lowest colliding agent. */
+            for (int w = 0; w < count; w += 8) {
+                uint64_t word;
+                memcpy(&word, near + w, sizeof word);
+                while (word) {
+                    int k = w + __builtin_ctzll(word) / 8;
+                    word &= word - 1; /* each flag is one bit, the lowest of its byte */
+                    int64_t a = k0 + k;
+                    float sep = box_sep_dirs(ax[a] - ex, ay[a] - ey, el, ew, ec, es, al[a], aw[a],
+                                             ac[a], as[a]);
+                    if (ok[a] != 0.0f && sep <= 0.0f) {
+                        *who = a;
+                        return t;
+                    }
+                }
+            }
+        }
+    }
+    return -1;
+}
+
+CLONES static void score_range(const void *ctx, int64_t i0, int64_t i1) {
+    const score_t *p = (const score_t *)ctx;
+    int64_t steps = p->steps, num = p->num;
+    float h[TILE], c[TILE], s[TILE], len[TILE], wid[TILE], rad[TILE];
+    for (int64_t i = i0; i < i1;) {
+        /* Candidates per tile of axes (1 when a candidate has more steps than a tile). */
+        int64_t m = steps <= TILE ? TILE / steps : 1;
+        if (m > i1 - i) m = i1 - i;
+        for (int64_t t0 = 0; t0 < steps; t0 += TILE) {
+            int64_t nt = steps - t0 < TILE ? steps - t0 : TILE;
+            int64_t todo = 0; /* candidates of this tile still without a collision */
+            int k = 0;
+            for (int64_t j = 0; j < m; j++) {
+                int64_t n = i + j;
+                if (t0 > 0 && p->step[n] >= 0) continue;
+                todo++;
+                const float *e = p->ego + (n / num) * p->ego_bs + (n % num) * p->ego_ns;
+                for (int64_t u = 0; u < nt; u++, k++) {
+                    const float *box = e + (t0 + u) * p->ego_ts;
+                    len[k] = box[2];
+                    wid[k] = box[3];
+                    h[k] = box[4];
+                }
+            }
+            if (!todo) break;
+            for (int u = k; u < TILE; u++) h[u] = len[u] = wid[u] = 0.0f;
+            tile_axes(h, c, s);
+#pragma omp simd
+            for (int u = 0; u < TILE; u++) rad[u] = score_radius(len[u], wid[u]) + SCORE_ABS;
+            k = 0;
+            for (int64_t j = 0; j < m; j++) {
+                int64_t n = i + j, b = n / num, who = -1;
+                if (t0 > 0 && p->step[n] >= 0) continue;
+                const float *e = p->ego + b * p->ego_bs + (n % num) * p->ego_ns;
+                const uint8_t *em =
+                    p->ego_mask ? p->ego_mask + b * p->ego_mask_bs + (n % num) * steps : NULL;
+                int64_t st = score_steps(p, b, e, em, t0, nt, c + k, s + k, rad + k, &who);
+                k += (int)nt;
+                p->step[n] = st;
+                p->agent[n] = who;
+            }
+        }
+        i += m;
+    }
+}
+
+/*
+ * First collision of each candidate: ego (B, N, T, 5) and agents (B, A, T, 5) boxes, each
+ * batch's (N, T, 5) / (A, T, 5) block contiguous, ego_bs / agents_bs floats apart (0: the
+ * same block for every batch); ego_mask (B, N, T) and agent_mask (B, A, T) uint8 0/1 (or
+ * NULL: all valid), blocks likewise ego_mask_bs / agent_mask_bs bytes apart. Out: step and
+ * agent (B, N) int64: the first step where any valid agent's box overlaps the valid
+ * candidate box (box_overlap: touching overlaps, NaN does not) and the lowest such agent,
+ * -1 for both if none. Returns 0, or -2 if the agent table could not be allocated.
+ */
+int pgs_first_collision(const float *ego, const float *agents, const uint8_t *ego_mask,
+                        const uint8_t *agent_mask, int64_t *step, int64_t *agent,
+                        int64_t batch, int64_t num, int64_t agents_n, int64_t steps,
+                        int64_t ego_bs, int64_t agents_bs, int64_t ego_mask_bs,
+                        int64_t agent_mask_bs, int32_t threads) {
+    int64_t total = batch * num;
+    if (steps == 0 || agents_n == 0) {
+        for (int64_t i = 0; i < total; i++) step[i] = agent[i] = -1;
+        return 0;
+    }
+    if (total == 0) return 0;
+    int64_t a_pad = (agents_n + SCORE_LANES - 1) / SCORE_LANES * SCORE_LANES;
+    float *table = (float *)malloc((size_t)(batch * steps * SCORE_FIELDS * a_pad) * sizeof(float));
+    if (!table) return -2;
+    score_t p = {ego,       agents,     ego_mask,      agent_mask, table,       step,
+                 agent,     NULL,       batch,         num,        agents_n,    a_pad,
+                 steps,     ego_bs,     steps * 5,     5,          agents_bs,   steps * 5,
+                 5,         ego_mask_bs, agent_mask_bs};
+    score_table(&p, 0, batch * steps);
+    parallel_for(score_range, &p, total, threads);
+    free(table);
+    return 0;
+}
+
+/* Rows r = b * num + n of pgs_box_outer: the overlap of box (b, n, t) of a with every box
+ * (b, q, t) of b, each step t, into out[r][q][t] (zeroed first; the circle test skips the
+ * steps where no box of b is near). */
+CLONES static void outer_range(const void *ctx, int64_t i0, int64_t i1) {
+    const score_t *p = (const score_t *)ctx;
+    int64_t steps = p->steps, num = p->num, cols = p->agents_n, a_pad = p->a_pad;
+    float h[TILE], c[TILE], s[TILE], len[TILE], wid[TILE], rad[TILE];
+    for (int64_t i = i0; i < i1;) {
+        int64_t m = steps <= TILE ? TILE / steps : 1;
+        if (m > i1 - i) m = i1 - i;
+        memset(p->out + i * cols * steps, 0, (size_t)(m * cols * steps));
+        for (int64_t t0 = 0; t0 < steps; t0 += TILE) {
+            int64_t nt = steps - t0 < TILE ? steps - t0 : TILE;
+            int k = 0;
+            for (int64_t j = 0; j < m; j++) {
+                const float *e = p->ego + ((i + j) / num) * p->ego_bs + ((i + j) % num) * p->ego_ns;
+                for (int64_t u = 0; u < nt; u++, k++) {
+                    const float *box = e + (t0 + u) * p->ego_ts;
+                    len[k] = box[2];
+                    wid[k] = box[3];
+                    h[k] = box[4];
+                }
+            }
+            for (int u = k; u < TILE; u++) h[u] = len[u] = wid[u] = 0.0f;
+            tile_axes(h, c, s);
+#pragma omp simd
+            for (int u = 0; u < TILE; u++) rad[u] = score_radius(len[u], wid[u]) + SCORE_ABS;
+            k = 0;
+            for (int64_t j = 0; j < m; j++) {
+                int64_t n = i + j, b = n / num;
+                const float *e = p->ego + b * p->ego_bs + (n % num) * p->ego_ns;
+                uint8_t *o = p->out + n * cols * steps;
+                for (int64_t u = 0; u < nt; u++, k++) {
+                    int64_t t = t0 + u;
+                    const float *box = e + t * p->ego_ts;
+                    float ex = box[0], ey = box[1], el = box[2], ew = box[3], ec = c[k], es = s[k];
+                    float er = rad[k];
+                    const float *row = p->table + (b * steps + t) * SCORE_FIELDS * a_pad;
+                    const float *ax = row + SC_X * a_pad, *ay = row + SC_Y * a_pad;
+                    const float *al = row + SC_L * a_pad, *aw = row + SC_W * a_pad;
+                    const float *ac = row + SC_C * a_pad, *as = row + SC_S * a_pad;
+                    const float *ar = row + SC_R * a_pad, *nx = row + SC_NX * a_pad;
+                    int any = 0;
+#pragma omp simd reduction(| : any)
+                    for (int64_t q = 0; q < a_pad; q++) {
+                        float dx = nx[q] - ex, dy = ay[q] - ey, r = ar[q] + er;
+                        any |= !(dx * dx + dy * dy > r * r);
+                    }
+                    if (!any) continue;
+                    for (int64_t q0 = 0; q0 < a_pad; q0 += TILE) {
+                        int count = a_pad - q0 < TILE ? (int)(a_pad - q0) : TILE;
+                        uint8_t near[TILE] = {0};
+#pragma omp simd
+                        for (int q = 0; q < count; q++) {
+                            float dx = nx[q0 + q] - ex, dy = ay[q0 + q] - ey;
+                            float r = ar[q0 + q] + er;
+                            near[q] = !(dx * dx + dy * dy > r * r);
+                        }
+                        for (int w = 0; w < count; w += 8) { /* the near columns only */
+                            uint64_t word;
+                            memcpy(&word, near + w, sizeof word);
+                            while (word) {
+                                int64_t a = q0 + w + __builtin_ctzll(word) / 8;
+                                word &= word - 1;
+                                if (a >= cols) break; /* padding */
+                                float sep = box_sep_dirs(ax[a] - ex, ay[a] - ey, el, ew, ec, es,
+                                                         al[a], aw[a], ac[a], as[a]);
+                                o[a * steps + t] = sep <= 0.0f;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        i += m;
+    }
+}
+
+/*
+ * Overlap masks of an outer product of boxes, as pgs_box_pairs(mask = 1) on the grid
+ * (B, P, Q, R) where a does not depend on q and b does not depend on p (the broadcast
+ * box_overlap(a[:, None], b[None]) of trajectory sets): a box (b, p, r) at a + b * sa_b +
+ * p * sa_p + r * sa_r, b's box (b, q, r) at b + b * sb_b + q * sb_q + r * sb_r (floats),
+ * out (B, P, Q, R) uint8 0/1, contiguous. The boxes of b get their table once (as the
+ * agents of pgs_first_collision), each box of a its axes once, and the bounding-circle
+ * test skips the steps (p, r) with no near box of b; the pair test is box_pairs_range's.
+ * Returns 0, or -2 if the table could not be allocated.
+ */
+int pgs_box_outer(const float *a, const float *b, uint8_t *out, int64_t batch, int64_t rows,
+                  int64_t cols, int64_t steps, int64_t sa_b, int64_t sa_p, int64_t sa_r,
+                  int64_t sb_b, int64_t sb_q, int64_t sb_r, int32_t threads) {
+    int64_t total = batch * rows;
+    if (total == 0 || cols == 0 || steps == 0) return 0;
+    int64_t a_pad = (cols + SCORE_LANES - 1) / SCORE_LANES * SCORE_LANES;
+    float *table = (float *)malloc((size_t)(batch * steps * SCORE_FIELDS * a_pad) * sizeof(float));
+    if (!table) return -2;
+    score_t p = {a,    b,     NULL,  NULL, table, NULL, NULL, out,  batch, rows, cols, a_pad,
+                 steps, sa_b, sa_p, sa_r, sb_b,  sb_q, sb_r, 0,    0};
+    score_table(&p, 0, batch * steps);
+    parallel_for(outer_range, &p, total, threads);
+    free(table);
     return 0;
 }
