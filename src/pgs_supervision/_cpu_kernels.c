@@ -26,6 +26,9 @@
  */
 #include <math.h>
 #include <pthread.h>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 #include <stdint.h>
 #include <string.h>
 
@@ -202,6 +205,20 @@ static void parallel_for(range_fn fn, const void *ctx, int64_t n, int32_t thread
     fn(ctx, 0, n / threads);
     for (int32_t i = 1; i < threads; i++)
         if (started[i]) pthread_join(tid[i], NULL);
+}
+
+/* Ask the kernel for transparent huge pages over the 2 MiB pages inside [p, p + bytes): a
+ * fresh output buffer of tens of MB otherwise costs one page fault per 4 KiB on its first
+ * write (measured: 15 of 27 ms of a 1e6-pair gradient). Advice only; errors are ignored. */
+static void advise_huge(void *p, size_t bytes) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    const uintptr_t huge = (uintptr_t)1 << 21;
+    uintptr_t lo = ((uintptr_t)p + huge - 1) & ~(huge - 1), hi = ((uintptr_t)p + bytes) & ~(huge - 1);
+    if (hi > lo) (void)madvise((void *)lo, hi - lo, MADV_HUGEPAGE);
+#else
+    (void)p;
+    (void)bytes;
+#endif
 }
 
 /* --------------------------------------------------------------------------- pair grids */
@@ -406,6 +423,8 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
     pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg};
+    advise_huge(out_a, (size_t)n * 5 * sizeof(float));
+    advise_huge(out_b, (size_t)n * 5 * sizeof(float));
     parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
 }
