@@ -482,6 +482,43 @@ def test_ntps_hinge_gradcheck_and_hand_case() -> None:
     assert torch.autograd.gradcheck(lambda *xs: OPS.ntps_hinge_sum(*xs), leaves, atol=1e-6)
 
 
+@given(
+    st.integers(0, 2**31 - 1),
+    st.sampled_from([(4, 4), (3, 2), (4, 1), (1, 1), (2, 2), (16, 4), (17, 4)]),
+    st.sampled_from(["none", "nan", "broadcast", "strided"]),
+)
+def test_polygon_kernel_equals_the_reference(
+    seed: int, verts: tuple[int, int], special: str
+) -> None:
+    """Convex polygons (regular n-gons, segments, points) against ``_poly_sep_core``."""
+    g = torch.Generator().manual_seed(seed)
+
+    def polygons(n: int, count: int) -> torch.Tensor:
+        angle = torch.linspace(0, 2 * math.pi, n + 1)[:n] + torch.rand(count, 1, generator=g)
+        radius = 0.5 + 2 * torch.rand(count, 1, generator=g)
+        centre = torch.rand(count, 1, 2, generator=g) * 8
+        return centre + radius[..., None] * torch.stack([angle.cos(), angle.sin()], -1)
+
+    a, b = polygons(verts[0], 150), polygons(verts[1], 150)
+    if special == "nan":
+        a[7, 0, 1] = math.nan
+        b[90, -1, 0] = math.inf
+    elif special == "broadcast":
+        a, b = a[:10, None], b[None, :15]
+    elif special == "strided":
+        a = torch.stack([a, a], -1).flatten(-2)[..., ::2]  # coordinate stride 2
+    with pytest.MonkeyPatch.context() as mp:
+        fast, mask = sat.sat_separation(a, b), sat.sat_overlap(a, b)
+        mp.setenv("PGS_KERNELS", "reference")
+        ref = sat.sat_separation(a, b)
+    assert fast.shape == ref.shape
+    torch.testing.assert_close(fast, ref, atol=2e-5, rtol=1e-6, equal_nan=True)
+    clear = ref.isnan() | (ref.abs() > 1e-4)
+    assert torch.equal(mask[clear], (ref <= 0)[clear])
+    if verts[0] > 16:
+        assert _cpu.poly_pairs(a, b, mask=False) is None  # beyond the kernel: the reference
+
+
 # --------------------------------------------------------------------------- torch integration
 
 
@@ -498,7 +535,8 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
     ops = ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap")
-    for op in (*ops, "top1_modes", "lane_nearest", "ntps_hinge_sum"):
+    more = ("top1_modes", "lane_nearest", "ntps_hinge_sum", "poly_separation", "poly_overlap")
+    for op in (*ops, *more):
         torch.library.opcheck(
             getattr(OPS, op),
             _opcheck_args(op),
@@ -514,6 +552,8 @@ def _opcheck_args(op: str) -> tuple[Any, ...]:
         return (*trajectory_args(0, a=9), 0.05)
     if op == "top1_modes":
         return (torch.randn(2, 7, 3, 4, 2), torch.randn(2, 7, 3))
+    if op in ("poly_separation", "poly_overlap"):
+        return (sat.box_corners(boxes((3, 1), 0)), sat.box_corners(boxes((1, 4), 1))[..., :3, :])
     if op == "ntps_hinge_sum":
         return tuple(hinge_args(0, 3, 2, 2, 5, torch.float32))
     if op == "lane_nearest":

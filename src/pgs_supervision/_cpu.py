@@ -23,7 +23,7 @@ import torch
 from torch import Tensor
 
 #: The calling convention this module speaks (``PGS_ABI_VERSION`` of the C source).
-_ABI_VERSION = 6
+_ABI_VERSION = 7
 #: Outputs per thread below which a call stays on one thread (a thread start costs
 #: ~20-50 us; 2**15 box pairs take ~80 us).
 _PAIRS_PER_THREAD = 1 << 15
@@ -48,6 +48,7 @@ _SIGNATURES = {
     "pgs_lane_nearest": (ctypes.c_int, [_P] * 8 + [_I64] * 3 + [_I32]),
     "pgs_ntps_hinge": (ctypes.c_int, [_P] * 8 + [_I64] * 4 + [_I32]),
     "pgs_ntps_hinge_grad": (ctypes.c_int, [_P] * 13 + [_I64] * 4 + [_I32]),
+    "pgs_poly_pairs": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I32, _P, _P, _P, _I32, _I32]),
     "pgs_first_collision": (ctypes.c_int, [_P] * 6 + [_I64] * 8 + [_I32]),
     "pgs_box_outer": (ctypes.c_int, [_P] * 3 + [_I64] * 10 + [_I32]),
 }
@@ -445,3 +446,58 @@ def box_outer(a: Tensor, b: Tensor, batch: tuple[int, ...], outer: tuple[int, ..
     if rc != 0:
         raise RuntimeError(f"pgs_box_outer failed ({rc})")
     return out
+
+
+_MAX_VERTS = 16  # MAX_VERTS of the C source
+
+
+def poly_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
+    """Separations (float32) or overlap masks (bool) of float32 convex polygons on CPU.
+
+    ``_reference.poly_separation``'s values; pairs in a tile with a non-finite coordinate
+    are recomputed by the reference (they are rare; the C pass leaves them marked).
+    Returns ``None`` where the kernel does not apply (another dtype or device, more than
+    16 vertices, more than eight strided dims) or is not installed.
+
+    Shape:
+        a: (..., N, 2), b: (..., M, 2) -> broadcast(...).
+    """
+    if a.dtype != torch.float32 or b.dtype != torch.float32:
+        return None
+    if a.device.type != "cpu" or b.device.type != "cpu":
+        return None
+    na, nb = a.shape[-2], b.shape[-2]
+    if not (1 <= na <= _MAX_VERTS and 1 <= nb <= _MAX_VERTS):
+        return None
+    batch = tuple(torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]))
+    # Each polygon's vertices contiguous; copied before broadcasting (never to the batch).
+    a = a if a.stride()[-2:] == (2, 1) else a.contiguous()
+    b = b if b.stride()[-2:] == (2, 1) else b.contiguous()
+    a, b = a.expand(*batch, na, 2), b.expand(*batch, nb, 2)
+    grid = _grid(batch, a.stride()[:-2], b.stride()[:-2])
+    lib = library()
+    if len(grid[0]) > _MAX_DIMS or lib is None:
+        return None
+    out = torch.empty(batch, dtype=torch.uint8 if mask else torch.float32)
+    n = out.numel()
+    if n:
+        shape, sa, sb = _arrays(grid)
+        rc = lib.pgs_poly_pairs(
+            a.data_ptr(), b.data_ptr(), out.data_ptr(), na, nb, len(grid[0]), shape, sa, sb,
+            int(mask), _threads(n * (na + nb)),
+        )  # fmt: skip
+        if rc != 0:
+            raise RuntimeError(f"pgs_poly_pairs failed on the grid {grid}")
+        # Host-side fix-up of the tiles the C pass left (a CPU op: no device sync).
+        redo = (out == 2) if mask else torch.isnan(out)
+        if redo.any():
+            where = redo.nonzero(as_tuple=True)
+            sep = _reference_poly(a[where], b[where])
+            out[where] = (sep <= 0).to(out.dtype) if mask else sep
+    return out.view(torch.bool) if mask else out
+
+
+def _reference_poly(a: Tensor, b: Tensor) -> Tensor:
+    from .sat import _poly_sep_core  # the polygon reference lives with its docs in sat
+
+    return _poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1])

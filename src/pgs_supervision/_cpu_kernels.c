@@ -33,7 +33,7 @@
 #include <string.h>
 
 /* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
-#define PGS_ABI_VERSION 6
+#define PGS_ABI_VERSION 7
 
 #define TILE 64
 #define MAX_DIMS 8
@@ -1074,5 +1074,175 @@ int pgs_box_outer(const float *a, const float *b, uint8_t *out, int64_t batch, i
     score_table(&p, 0, batch * steps);
     parallel_for(outer_range, &p, total, threads);
     free(table);
+    return 0;
+}
+
+/* --------------------------------------------------------------------------- polygons */
+
+#define MAX_VERTS 16
+
+typedef struct {
+    const float *a, *b;
+    float *out;
+    int64_t n, na, nb;
+    int32_t ndim, mask;
+    const int64_t *shape, *sa, *sb;
+} polys_t;
+
+/* Vertices of `count` polygons (nv vertices, 2 nv contiguous floats each) from flat grid
+ * index i on, as x[v][t], y[v][t]; zeros after them. Returns 1 if all are finite. */
+static int gather_polys(const float *p, int64_t i, int64_t count, int32_t ndim,
+                        const int64_t *shape, const int64_t *stride, int64_t nv,
+                        float x[MAX_VERTS][TILE], float y[MAX_VERTS][TILE]) {
+    int64_t index[MAX_DIMS];
+    int64_t offset = 0;
+    int finite = 1;
+    for (int32_t d = ndim - 1; d >= 0; d--) {
+        index[d] = i % shape[d];
+        i /= shape[d];
+        offset += index[d] * stride[d];
+    }
+    for (int64_t t = 0; t < count; t++) {
+        for (int64_t v = 0; v < nv; v++) {
+            x[v][t] = p[offset + 2 * v];
+            y[v][t] = p[offset + 2 * v + 1];
+            finite &= is_finite(x[v][t]) & is_finite(y[v][t]);
+        }
+        for (int32_t d = ndim - 1; d >= 0; d--) {
+            offset += stride[d];
+            if (++index[d] < shape[d]) break;
+            offset -= index[d] * stride[d];
+            index[d] = 0;
+        }
+    }
+    for (int64_t v = 0; v < nv; v++)
+        for (int64_t t = count; t < TILE; t++) x[v][t] = y[v][t] = 0.0f;
+    return finite;
+}
+
+/* Mean, unit edge normals (valid: squared length > tiny) and degeneracy (zero area) of a
+ * tile's polygons, from their own vertices only (as sat._poly_sep_core). */
+static inline void poly_frame(int64_t nv, float x[MAX_VERTS][TILE], float y[MAX_VERTS][TILE],
+                              float mx[TILE], float my[TILE], float nx[MAX_VERTS][TILE],
+                              float ny[MAX_VERTS][TILE], uint8_t ok[MAX_VERTS][TILE],
+                              uint8_t degenerate[TILE]) {
+    const float tiny = 1.17549435e-38f, tol = 64.0f * 1.1920929e-7f;
+    float inv_n = 1.0f / (float)nv;
+#pragma omp simd
+    for (int t = 0; t < TILE; t++) {
+        float sx = 0.0f, sy = 0.0f;
+        for (int64_t v = 0; v < nv; v++) {
+            sx += x[v][t];
+            sy += y[v][t];
+        }
+        mx[t] = sx * inv_n;
+        my[t] = sy * inv_n;
+    }
+    float area[TILE], perim[TILE];
+    for (int t = 0; t < TILE; t++) area[t] = perim[t] = 0.0f;
+    for (int64_t v = 0; v < nv; v++) {
+        int64_t w = v + 1 == nv ? 0 : v + 1;
+#pragma omp simd
+        for (int t = 0; t < TILE; t++) {
+            float ex = x[w][t] - x[v][t], ey = y[w][t] - y[v][t];
+            float len2 = ex * ex + ey * ey;
+            float inv = 1.0f / sqrtf(len2 > tiny ? len2 : tiny);
+            nx[v][t] = ey * inv;
+            ny[v][t] = -ex * inv;
+            ok[v][t] = len2 > tiny;
+            float xv = x[v][t] - mx[t], yv = y[v][t] - my[t];
+            float xw = x[w][t] - mx[t], yw = y[w][t] - my[t];
+            area[t] += xv * yw - xw * yv;
+            float px = xw - xv, py = yw - yv;
+            perim[t] += sqrtf(px * px + py * py);
+        }
+    }
+    for (int t = 0; t < TILE; t++)
+        degenerate[t] = __builtin_fabsf(area[t]) <= tol * perim[t] * perim[t];
+}
+
+/* The largest gap of a tile's pairs over one axis per pair (ux, uy), vertices centred on
+ * a's mean (ox, oy); where `valid` is 0 the axis is skipped. */
+static inline void poly_axis(int64_t na, int64_t nb, float ax[MAX_VERTS][TILE],
+                             float ay[MAX_VERTS][TILE], float bx[MAX_VERTS][TILE],
+                             float by[MAX_VERTS][TILE], const float *ox, const float *oy,
+                             const float *ux, const float *uy, const uint8_t *valid,
+                             float *sep) {
+#pragma omp simd
+    for (int t = 0; t < TILE; t++) {
+        float lo_a = INFINITY, hi_a = -INFINITY, lo_b = INFINITY, hi_b = -INFINITY;
+        for (int64_t v = 0; v < na; v++) {
+            float q = ux[t] * (ax[v][t] - ox[t]) + uy[t] * (ay[v][t] - oy[t]);
+            lo_a = q < lo_a ? q : lo_a;
+            hi_a = q > hi_a ? q : hi_a;
+        }
+        for (int64_t v = 0; v < nb; v++) {
+            float q = ux[t] * (bx[v][t] - ox[t]) + uy[t] * (by[v][t] - oy[t]);
+            lo_b = q < lo_b ? q : lo_b;
+            hi_b = q > hi_b ? q : hi_b;
+        }
+        float g1 = lo_b - hi_a, g2 = lo_a - hi_b, gap = g1 > g2 ? g1 : g2;
+        sep[t] = valid[t] && gap > sep[t] ? gap : sep[t];
+    }
+}
+
+CLONES static void poly_range(const void *ctx, int64_t q0, int64_t q1) {
+    const polys_t *p = (const polys_t *)ctx;
+    const float tiny = 1.17549435e-38f;
+    for (int64_t q = q0; q < q1; q++) {
+        float ax[MAX_VERTS][TILE], ay[MAX_VERTS][TILE], bx[MAX_VERTS][TILE], by[MAX_VERTS][TILE];
+        float anx[MAX_VERTS][TILE], any_[MAX_VERTS][TILE], bnx[MAX_VERTS][TILE],
+            bny[MAX_VERTS][TILE];
+        uint8_t aok[MAX_VERTS][TILE], bok[MAX_VERTS][TILE], adeg[TILE], bdeg[TILE], vd[TILE];
+        float amx[TILE], amy[TILE], bmx[TILE], bmy[TILE], ux[TILE], uy[TILE], sep[TILE];
+        int64_t i = q * TILE;
+        int64_t count = p->n - i < TILE ? p->n - i : TILE;
+        int finite = gather_polys(p->a, i, count, p->ndim, p->shape, p->sa, p->na, ax, ay);
+        finite &= gather_polys(p->b, i, count, p->ndim, p->shape, p->sb, p->nb, bx, by);
+        poly_frame(p->na, ax, ay, amx, amy, anx, any_, aok, adeg);
+        poly_frame(p->nb, bx, by, bmx, bmy, bnx, bny, bok, bdeg);
+        for (int t = 0; t < TILE; t++) {
+            float dx = bmx[t] - amx[t], dy = bmy[t] - amy[t], d2 = dx * dx + dy * dy;
+            float inv = 1.0f / sqrtf(d2 > tiny ? d2 : tiny);
+            ux[t] = dx * inv;
+            uy[t] = dy * inv;
+            vd[t] = (adeg[t] | bdeg[t]) & (d2 > tiny);
+            sep[t] = -INFINITY;
+        }
+        for (int64_t v = 0; v < p->na; v++)
+            poly_axis(p->na, p->nb, ax, ay, bx, by, amx, amy, anx[v], any_[v], aok[v], sep);
+        for (int64_t v = 0; v < p->nb; v++)
+            poly_axis(p->na, p->nb, ax, ay, bx, by, amx, amy, bnx[v], bny[v], bok[v], sep);
+        poly_axis(p->na, p->nb, ax, ay, bx, by, amx, amy, ux, uy, vd, sep);
+        for (int t = 0; t < TILE; t++) { /* no axis at all: coincident points, which touch */
+            sep[t] = sep[t] == -INFINITY ? 0.0f : sep[t];
+            if (!finite) sep[t] = __builtin_nanf(""); /* the caller recomputes these tiles */
+        }
+        if (p->mask) {
+            uint8_t *o = (uint8_t *)p->out + i;
+            for (int64_t t = 0; t < count; t++) o[t] = sep[t] <= 0.0f ? 1 : (sep[t] != sep[t] ? 2 : 0);
+        } else {
+            memcpy((float *)p->out + i, sep, (size_t)count * sizeof(float));
+        }
+    }
+}
+
+/*
+ * Signed SAT separations (mask = 0: float out) or overlap masks (mask = 1: uint8 out, 1
+ * overlapping, 0 apart, 2 not computed) of a grid of convex-polygon pairs, as
+ * sat._poly_sep_core: polygon a has na vertices (2 na contiguous floats) at a + sum_d i_d
+ * sa[d], b likewise. A tile of TILE pairs with any non-finite coordinate is written as NaN
+ * (mask: 2) for the caller to recompute. Returns 0, or -1 for more than MAX_VERTS
+ * vertices or a bad ndim.
+ */
+int pgs_poly_pairs(const float *a, const float *b, void *out, int64_t na, int64_t nb,
+                   int32_t ndim, const int64_t *shape, const int64_t *sa, const int64_t *sb,
+                   int32_t mask, int32_t threads) {
+    if (ndim < 1 || ndim > MAX_DIMS || na < 1 || nb < 1 || na > MAX_VERTS || nb > MAX_VERTS)
+        return -1;
+    int64_t n = 1;
+    for (int32_t d = 0; d < ndim; d++) n *= shape[d];
+    polys_t p = {a, b, out, n, na, nb, ndim, mask, shape, sa, sb};
+    parallel_for(poly_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
 }

@@ -14,6 +14,7 @@ op                                     CPU (float32)         CUDA (float32, floa
 ``top1_modes(agents, scores)``         C                     (reference)
 ``lane_nearest(pts, masks, ego)``      C                     (reference)
 ``ntps_hinge_sum(...)`` + backward      C                     (reference)
+``poly_separation``, ``poly_overlap``   C (<= 16 vertices)    (reference)
 =====================================  ====================  =========================
 
 Every other device and dtype (float64 on CPU, MPS, CUDA without Triton) runs the chunked
@@ -60,6 +61,8 @@ _LIB.define(
     "ntps_hinge_sum_backward(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, "
     "Tensor beta, Tensor weight, Tensor grad) -> Tensor[]"
 )
+_LIB.define("poly_separation(Tensor a, Tensor b) -> Tensor")
+_LIB.define("poly_overlap(Tensor a, Tensor b) -> Tensor")
 _OPS = torch.ops.pgs_supervision
 box_separation = _OPS.box_separation.default
 box_overlap = _OPS.box_overlap.default
@@ -68,6 +71,8 @@ trajectory_overlap = _OPS.trajectory_overlap.default
 top1_modes = _OPS.top1_modes.default
 lane_nearest = _OPS.lane_nearest.default
 ntps_hinge_sum = _OPS.ntps_hinge_sum.default
+poly_separation = _OPS.poly_separation.default
+poly_overlap = _OPS.poly_overlap.default
 ntps_hinge_sum_backward = _OPS.ntps_hinge_sum_backward.default
 _ANY = "CompositeExplicitAutograd"  # every device without its own kernel: the reference
 
@@ -540,3 +545,58 @@ def _first_collision_vmap(
 
 
 torch.library.register_vmap("pgs_supervision::first_collision", _first_collision_vmap, lib=_LIB)
+
+
+# --------------------------------------------------------------------------- polygons
+
+
+def _poly_reference(a: Tensor, b: Tensor, *, mask: bool) -> Tensor:
+    from .sat import poly_pairs_reference  # the polygon formula lives with its docs in sat
+
+    return poly_pairs_reference(a, b, mask=mask)
+
+
+@_kernel("poly_separation", _ANY)
+def _(a: Tensor, b: Tensor) -> Tensor:
+    """Signed SAT separations of convex polygons: (..., N, 2), (..., M, 2) -> broadcast(...)."""
+    return _poly_reference(a, b, mask=False)
+
+
+@_kernel("poly_overlap", _ANY)
+def _(a: Tensor, b: Tensor) -> Tensor:
+    """Overlap masks of convex polygons: (..., N, 2), (..., M, 2) -> broadcast(...) bool."""
+    return _poly_reference(a, b, mask=True)
+
+
+@_kernel("poly_separation", "CPU")
+def _(a: Tensor, b: Tensor) -> Tensor:
+    out = _cpu.poly_pairs(a, b, mask=False) if _use_kernels() else None
+    return _poly_reference(a, b, mask=False) if out is None else out
+
+
+@_kernel("poly_overlap", "CPU")
+def _(a: Tensor, b: Tensor) -> Tensor:
+    out = _cpu.poly_pairs(a, b, mask=True) if _use_kernels() else None
+    return _poly_reference(a, b, mask=True) if out is None else out
+
+
+@_fake("poly_separation")
+def _(a: Tensor, b: Tensor) -> Tensor:
+    return a.new_empty(torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]))
+
+
+@_fake("poly_overlap")
+def _(a: Tensor, b: Tensor) -> Tensor:
+    return a.new_empty(torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=torch.bool)
+
+
+def _poly_vmap(op: Any) -> Any:
+    def rule(info: Any, in_dims: tuple[int | None, ...], a: Tensor, b: Tensor) -> Any:
+        lead = max(a.dim() - 2 - (in_dims[0] is not None), b.dim() - 2 - (in_dims[1] is not None))
+        return op(_front(a, in_dims[0], lead, 2), _front(b, in_dims[1], lead, 2)), 0
+
+    return rule
+
+
+for _op in (poly_separation, poly_overlap):
+    torch.library.register_vmap(_op.name(), _poly_vmap(_op), lib=_LIB)

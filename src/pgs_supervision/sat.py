@@ -171,7 +171,19 @@ def _poly_sep_core(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
 
 
 def _poly_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor:
-    """:func:`_poly_sep_core` (or its ``<= 0`` mask) without gradient, in blocks of pairs."""
+    """:func:`_poly_sep_core` (or its ``<= 0`` mask) without gradient: the polygon ops."""
+    op = _ops.poly_overlap if mask else _ops.poly_separation
+    out: Tensor = op(a.detach(), b.detach())
+    return out
+
+
+def poly_pairs_reference(a: Tensor, b: Tensor, *, mask: bool) -> Tensor:
+    """The polygon ops' reference: :func:`_poly_sep_core` in blocks of pairs, no gradient.
+
+    Shape:
+        a: (..., N, 2), b: (..., M, 2) -> broadcast(...).
+    """
+    batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
     a = a.expand(*batch, *a.shape[-2:])
     b = b.expand(*batch, *b.shape[-2:])
     out = torch.empty(batch, dtype=torch.bool if mask else a.dtype, device=a.device)
