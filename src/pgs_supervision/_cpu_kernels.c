@@ -1168,20 +1168,31 @@ static inline void poly_axis(int64_t na, int64_t nb, float ax[MAX_VERTS][TILE],
                              float by[MAX_VERTS][TILE], const float *ox, const float *oy,
                              const float *ux, const float *uy, const uint8_t *valid,
                              float *sep) {
+    /* Vertex loops outside, pair loops inside: each inner loop vectorises over the tile. */
+    float lo_a[TILE], hi_a[TILE], lo_b[TILE], hi_b[TILE];
+    for (int t = 0; t < TILE; t++) {
+        lo_a[t] = lo_b[t] = INFINITY;
+        hi_a[t] = hi_b[t] = -INFINITY;
+    }
+    for (int64_t v = 0; v < na; v++) {
+#pragma omp simd
+        for (int t = 0; t < TILE; t++) {
+            float q = ux[t] * (ax[v][t] - ox[t]) + uy[t] * (ay[v][t] - oy[t]);
+            lo_a[t] = q < lo_a[t] ? q : lo_a[t];
+            hi_a[t] = q > hi_a[t] ? q : hi_a[t];
+        }
+    }
+    for (int64_t v = 0; v < nb; v++) {
+#pragma omp simd
+        for (int t = 0; t < TILE; t++) {
+            float q = ux[t] * (bx[v][t] - ox[t]) + uy[t] * (by[v][t] - oy[t]);
+            lo_b[t] = q < lo_b[t] ? q : lo_b[t];
+            hi_b[t] = q > hi_b[t] ? q : hi_b[t];
+        }
+    }
 #pragma omp simd
     for (int t = 0; t < TILE; t++) {
-        float lo_a = INFINITY, hi_a = -INFINITY, lo_b = INFINITY, hi_b = -INFINITY;
-        for (int64_t v = 0; v < na; v++) {
-            float q = ux[t] * (ax[v][t] - ox[t]) + uy[t] * (ay[v][t] - oy[t]);
-            lo_a = q < lo_a ? q : lo_a;
-            hi_a = q > hi_a ? q : hi_a;
-        }
-        for (int64_t v = 0; v < nb; v++) {
-            float q = ux[t] * (bx[v][t] - ox[t]) + uy[t] * (by[v][t] - oy[t]);
-            lo_b = q < lo_b ? q : lo_b;
-            hi_b = q > hi_b ? q : hi_b;
-        }
-        float g1 = lo_b - hi_a, g2 = lo_a - hi_b, gap = g1 > g2 ? g1 : g2;
+        float g1 = lo_b[t] - hi_a[t], g2 = lo_a[t] - hi_b[t], gap = g1 > g2 ? g1 : g2;
         sep[t] = valid[t] && gap > sep[t] ? gap : sep[t];
     }
 }
