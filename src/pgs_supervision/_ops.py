@@ -279,72 +279,36 @@ for _op in (box_separation, box_overlap, box_separation_backward):
 # --------------------------------------------------------------------------- NTPS mask
 
 
+# Operands: ax, ay (T, B, M, A); ex, ey (T, B); a_start (3, B, M, A); e_start (3, B);
+# a_size (2, B, A); e_size (2, B) tensors, then min_step (float).
+
+
 @_kernel("trajectory_overlap", _ANY)
-def _(
-    ax: Tensor,
-    ay: Tensor,
-    ex: Tensor,
-    ey: Tensor,
-    a_start: Tensor,
-    e_start: Tensor,
-    a_size: Tensor,
-    e_size: Tensor,
-    min_step: float,
-) -> Tensor:
+def _(*args: Any) -> Tensor:
     """NTPS step-wise box overlap mask, time-major (see ``_reference.trajectory_overlap``)."""
-    return _reference.trajectory_overlap(ax, ay, ex, ey, a_start, e_start, a_size, e_size, min_step)
+    return _reference.trajectory_overlap(*args)
 
 
 @_kernel("trajectory_overlap", "CPU")
-def _(
-    ax: Tensor,
-    ay: Tensor,
-    ex: Tensor,
-    ey: Tensor,
-    a_start: Tensor,
-    e_start: Tensor,
-    a_size: Tensor,
-    e_size: Tensor,
-    min_step: float,
-) -> Tensor:
-    args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
-    out = _cpu.trajectory_overlap(*args, min_step=min_step) if _use_kernels() else None
-    return _reference.trajectory_overlap(*args, min_step) if out is None else out
+def _(*args: Any) -> Tensor:
+    *tensors, min_step = args
+    out = _cpu.trajectory_overlap(*tensors, min_step=min_step) if _use_kernels() else None
+    return _reference.trajectory_overlap(*args) if out is None else out
 
 
 @_kernel("trajectory_overlap", "CUDA")
-def _(
-    ax: Tensor,
-    ay: Tensor,
-    ex: Tensor,
-    ey: Tensor,
-    a_start: Tensor,
-    e_start: Tensor,
-    a_size: Tensor,
-    e_size: Tensor,
-    min_step: float,
-) -> Tensor:
-    args = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)
-    triton = _triton() if ax.dtype == torch.float32 and _use_kernels() else None
+def _(*args: Any) -> Tensor:
+    *tensors, min_step = args
+    triton = _triton() if tensors[0].dtype == torch.float32 and _use_kernels() else None
     if triton is None:
-        return _reference.trajectory_overlap(*args, min_step)
-    out: Tensor = triton.trajectory_overlap(*(t.contiguous() for t in args), min_step)
+        return _reference.trajectory_overlap(*args)
+    out: Tensor = triton.trajectory_overlap(*(t.contiguous() for t in tensors), min_step)
     return out
 
 
 @_fake("trajectory_overlap")
-def _(
-    ax: Tensor,
-    ay: Tensor,
-    ex: Tensor,
-    ey: Tensor,
-    a_start: Tensor,
-    e_start: Tensor,
-    a_size: Tensor,
-    e_size: Tensor,
-    min_step: float,
-) -> Tensor:
-    return ax.new_empty(ax.shape, dtype=torch.bool)
+def _(*args: Any) -> Tensor:
+    return args[0].new_empty(args[0].shape, dtype=torch.bool)
 
 
 def _trajectory_vmap(info: Any, in_dims: tuple[int | None, ...], *args: Any) -> tuple[Tensor, int]:
