@@ -72,8 +72,6 @@ from .scenarios import (
     SCENARIOS,
     ExpertNoise,
     Scenario,
-    apply_expert_noise,
-    noise_phase,
     scenario_index,
 )
 
@@ -101,7 +99,7 @@ MAX_LANES = 16
 POINTS = 20
 MAX_AGENTS = 16
 COMMANDS = ("follow", "left", "right", "straight")
-VERSION = "vad_like-data-1"
+VERSION = "vad_like-data-2"
 """Bump whenever the generator's output changes: it keys the cache."""
 
 KEYS = (
@@ -115,6 +113,7 @@ KEYS = (
     "ego_future",
     "ego_future_clean",
     "ego_future_mask",
+    "decision",
     "ego_state",
     "ego_size",
     "command",
@@ -137,14 +136,16 @@ def generate_episode(
     *,
     noise: ExpertNoise = DEFAULT_NOISE,
     perception: Any = None,
+    perturb: Any = None,
 ) -> dict[str, np.ndarray]:
     """Simulates one episode and returns its samples stacked along a first axis (numpy).
 
     Args:
         scenario: the scenario.
         seed: the episode seed.
-        noise: expert-label noise.
+        noise: expert noise, executed by the expert in the simulator.
         perception: a :class:`~examples.vad_like.sim.Perception` (default: mild errors).
+        perturb: a :class:`~examples.vad_like.sim.StartPerturbation` (recovery data) or None.
 
     Returns:
         dict over :data:`KEYS` of arrays with a leading frame axis N (N may be 0).
@@ -153,7 +154,7 @@ def generate_episode(
 
     if perception is None:
         perception = sim.Perception()
-    env = sim.make_env(scenario, seed)
+    env = sim.make_env(scenario, seed, noise=noise, perturb=perturb)
     u: Any = env.unwrapped
     n_samples = round(scenario.duration / DT)
     n_frames = n_samples + T
@@ -162,11 +163,17 @@ def generate_episode(
     ego_xy = np.zeros((n_frames, 2))
     ego_h = np.zeros(n_frames)
     crashed = np.zeros(n_frames, dtype=bool)
+    offset = np.zeros(n_frames)
+    lane_id = np.zeros(n_frames, dtype=np.int64)
+    changing = np.zeros(n_frames, dtype=bool)
     world: list[dict[int, np.ndarray]] = []
     for k in range(n_frames):
         ego = u.vehicle
         ego_xy[k], ego_h[k], crashed[k] = ego.position, ego.heading, ego.crashed
-        world.append({id(v): v.position.copy() for v in u.road.vehicles if v is not ego})
+        offset[k] = ego.noise_offset() if hasattr(ego, "noise_offset") else 0.0
+        lane_id[k] = hash(ego.lane_index) if ego.lane_index is not None else 0
+        changing[k] = ego.lane_index is not None and ego.target_lane_index != ego.lane_index
+        world.append({id(v): v.position.copy() for v in sim.perceivable(u.road, ego)})
         if k < n_samples:
             rng = np.random.default_rng([int(seed), k, 0x9E7])
             sample, ids, _ = sim._observe(env, perception, rng)
@@ -178,7 +185,6 @@ def generate_episode(
 
     crash_frames = np.flatnonzero(crashed)
     first_crash = int(crash_frames[0]) if len(crash_frames) else n_frames
-    phase = noise_phase(seed)
     out: dict[str, list[np.ndarray]] = {key: [] for key in KEYS}
     sid = scenario_index(scenario)
     for k in range(n_samples):
@@ -188,7 +194,15 @@ def generate_episode(
         fut = np.arange(k + 1, k + 1 + T)
         clean = sim.world_to_ego(ego_xy[fut], ego_xy[k], ego_h[k]).astype(np.float32)
         dheading = sim.heading_to_ego(ego_h[fut], ego_h[k])
-        noisy = apply_expert_noise(clean, dheading, fut * DT, noise, phase).astype(np.float32)
+        # The logged future is what the (noisy) expert drove; the clean reference removes
+        # the commanded offset at every future point (along the left normal there).
+        normal = np.stack([-np.sin(dheading), np.cos(dheading)], axis=-1)
+        noisy = clean
+        clean = (noisy - offset[fut, None] * normal).astype(np.float32)
+        # A decision frame: a lane change under way now or started within the horizon,
+        # or the lane id changing within it (merging, exits).
+        window = np.arange(k, k + T + 1)
+        decision = bool(changing[window].any() or len(set(lane_id[window].tolist())) > 1)
         a_future = np.zeros((MAX_AGENTS, T, 2), dtype=np.float32)
         a_mask = np.zeros((MAX_AGENTS, T), dtype=bool)
         for slot, vid in enumerate(agent_ids[k]):
@@ -204,6 +218,7 @@ def generate_episode(
             "ego_future": noisy,
             "ego_future_clean": clean,
             "ego_future_mask": np.ones((T,), dtype=bool),
+            "decision": np.array(decision),
             "scenario": np.array(sid, dtype=np.int64),
             "seed": np.array(seed, dtype=np.int64),
             "frame": np.array(k, dtype=np.int64),
@@ -224,6 +239,7 @@ _SHAPES: dict[str, tuple[tuple[int, ...], Any]] = {
     "ego_future": ((T, 2), np.float32),
     "ego_future_clean": ((T, 2), np.float32),
     "ego_future_mask": ((T,), bool),
+    "decision": ((), bool),
     "ego_state": ((4,), np.float32),
     "ego_size": ((2,), np.float32),
     "command": ((), np.int64),
@@ -265,7 +281,11 @@ def cache_dir() -> Path:
 
 
 def _config_key(
-    scenarios: Sequence[Scenario], seeds: Sequence[int], noise: ExpertNoise, perception: Any
+    scenarios: Sequence[Scenario],
+    seeds: Sequence[int],
+    noise: ExpertNoise,
+    perception: Any,
+    perturb: Any = None,
 ) -> str:
     payload = {
         "version": VERSION,
@@ -273,6 +293,7 @@ def _config_key(
         "seeds": [int(s) for s in seeds],
         "noise": dataclasses.asdict(noise),
         "perception": dataclasses.asdict(perception),
+        "perturb": dataclasses.asdict(perturb) if perturb is not None else None,
         "constants": [T, DT, MAX_LANES, POINTS, MAX_AGENTS, list(COMMANDS)],
     }
     blob = json.dumps(payload, sort_keys=True, default=str).encode()
@@ -285,19 +306,20 @@ def cache_path(
     *,
     noise: ExpertNoise = DEFAULT_NOISE,
     perception: Any = None,
+    perturb: Any = None,
     directory: str | os.PathLike[str] | None = None,
 ) -> Path:
     """The cache file :func:`generate` reads or writes for this configuration."""
     perception = perception if perception is not None else _perception_default()
-    key = _config_key(scenarios, seeds, noise, perception)
+    key = _config_key(scenarios, seeds, noise, perception, perturb)
     folder = Path(directory) if directory is not None else cache_dir()
     return folder / f"{VERSION}-{key}.pt"
 
 
-def _job(args: tuple[Scenario, int, ExpertNoise, Any]) -> tuple[str, int, dict, float]:
-    scenario, seed, noise, perception = args
+def _job(args: tuple[Scenario, int, ExpertNoise, Any, Any]) -> tuple[str, int, dict, float]:
+    scenario, seed, noise, perception, perturb = args
     t0 = time.perf_counter()
-    data = generate_episode(scenario, seed, noise=noise, perception=perception)
+    data = generate_episode(scenario, seed, noise=noise, perception=perception, perturb=perturb)
     return scenario.name, seed, data, time.perf_counter() - t0
 
 
@@ -311,6 +333,7 @@ def generate(
     *,
     noise: ExpertNoise = DEFAULT_NOISE,
     perception: Any = None,
+    perturb: Any = None,
     workers: int = 2,
     progress: bool = True,
     cache: bool = True,
@@ -322,8 +345,9 @@ def generate(
     Args:
         scenarios: the scenarios (default: all of :data:`scenarios.SCENARIOS`).
         seeds: episode seeds, used for every scenario (see ``scenarios.split_seeds``).
-        noise: expert-label noise (``ExpertNoise()`` for clean labels).
+        noise: expert noise, executed by the expert (``ExpertNoise()`` for a clean expert).
         perception: a :class:`~examples.vad_like.sim.Perception` (default: mild errors).
+        perturb: a :class:`~examples.vad_like.sim.StartPerturbation` for recovery data.
         workers: processes; 0 or 1 generates in this process.
         progress: show a tqdm bar per scenario.
         cache: read/write the ``.pt`` cache.
@@ -340,14 +364,16 @@ def generate(
     scenarios = list(scenarios)
     seeds = [int(s) for s in seeds]
     perception = perception if perception is not None else _perception_default()
-    path = cache_path(scenarios, seeds, noise=noise, perception=perception, directory=directory)
+    path = cache_path(
+        scenarios, seeds, noise=noise, perception=perception, perturb=perturb, directory=directory
+    )
     folder = path.parent
     if cache and path.exists():
         return torch.load(path, weights_only=True)
 
     results: dict[tuple[str, int], dict[str, np.ndarray]] = {}
     timing: dict[str, Any] = {}
-    jobs_by_scenario = [[(sc, s, noise, perception) for s in seeds] for sc in scenarios]
+    jobs_by_scenario = [[(sc, s, noise, perception, perturb) for s in seeds] for sc in scenarios]
     pool = mp.get_context("fork").Pool(workers, _init_worker) if workers > 1 else None
     try:
         for sc, jobs in zip(scenarios, jobs_by_scenario, strict=True):

@@ -163,10 +163,11 @@ def evaluate_model(
     model.eval()
     result = EvalResult()
     n = int(data["centerlines"].shape[0])
-    for start in range(0, n, batch_size):
-        batch = {k: v[start : start + batch_size] for k, v in data.items()}
-        out = model(**model_inputs(batch))
-        result.add(out.ego_traj, batch, out.lanes, predicted_lane(out))
+    with torch.no_grad():
+        for start in range(0, n, batch_size):
+            batch = {k: v[start : start + batch_size] for k, v in data.items()}
+            out = model(**model_inputs(batch))
+            result.add(out.ego_traj, batch, out.lanes, predicted_lane(out))
     model.train(was_training)
     return result
 

@@ -91,6 +91,9 @@ class PlannerConfig:
             ``ego_state[:, 3]`` is not a positive finite number.
         max_heading_diff: opt-in heading check of the lane filter (radians, ``None``:
             the paper's filter without it).
+        mask_ego_dynamics: zero the yaw rate and acceleration of ``ego_state`` before the
+            ego query (the expert's own current controls: the copycat shortcut); speed and
+            lane width stay.
     """
 
     head: str = "single"
@@ -106,6 +109,7 @@ class PlannerConfig:
     step_scale: float = 5.0
     default_lane_width: float = 3.5
     max_heading_diff: float | None = None
+    mask_ego_dynamics: bool = False
 
     def __post_init__(self) -> None:
         if self.head not in HEADS:
@@ -315,6 +319,8 @@ class VADLikePlanner(nn.Module):
 
     def _ego_query(self, ego_state: Tensor, command: Tensor, goal: Tensor) -> Tensor:
         state, _ = _finite(ego_state)
+        if self.config.mask_ego_dynamics:
+            state = state * state.new_tensor([1.0, 0.0, 0.0, 1.0])
         state = (state / state.new_tensor([10.0, 0.5, 2.0, 4.0])).clamp(-20.0, 20.0)
         g, _ = _finite(goal)
         dist = torch.linalg.vector_norm(g, dim=-1, keepdim=True)

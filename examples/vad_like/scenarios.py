@@ -13,8 +13,9 @@ Scenarios (index = position in :data:`SCENARIOS`, stored as ``sample["scenario"]
 id    name          env               what the expert (an IDM/MOBIL ego) does
 ====  ============  ================  ==========================================================
 0     highway       highway-v0        lane following in dense traffic (25 vehicles, 4 lanes)
-1     overtake      highway-v0        a stopped or slow vehicle 40-80 m ahead in the ego lane
+1     overtake      highway-v0        a stopped or slow vehicle 80-150 m ahead in the ego lane
 2     merge         merge-v0          the ego starts on the on-ramp and merges into the highway
+                                      (an obstacle closes the ramp's end)
 3     roundabout    roundabout-v0     enters, leaves by a seeded exit (left/straight/right)
 4     intersection  intersection-v0   the ego turns left or right or goes straight (seeded)
 ====  ============  ================  ==========================================================
@@ -24,16 +25,20 @@ Seed splits (disjoint, the same for every scenario; ``reset(seed=s)`` is determi
 
 Expert noise. The paper's point is that expert trajectories carry variation that
 perception does not explain ("unattributable" noise), which plain imitation learns as
-if it were signal. :class:`ExpertNoise` adds it, deterministically per seed, to the
-*label* (the logged expert future), never to the simulated motion::
+if it were signal. :class:`ExpertNoise` describes it, deterministically per seed; the
+expert ego (:class:`examples.vad_like.sim.ExpertIDM`) *executes* it: its lateral
+controller tracks the lane centre shifted by::
 
     offset(t) = amplitude * sin(2 pi t / period + phase(seed))   # lateral wobble, m
               - turn_drift * dheading(t)                         # swing wide on turns, m
 
-where ``t`` is the absolute episode time of the future point, ``dheading`` the expert's
-heading change (rad, counter-clockwise positive) from the sample time to that point, and
-the offset is applied along the left normal of the expert's heading at that point
-(positive = left). All parameters 0 gives the clean label.
+(:func:`executed_offset`; positive = left of travel), where ``t`` is the episode time and
+``dheading`` the lane's heading change (rad, counter-clockwise positive) over the next
+``drift_lookahead`` seconds of travel. Because it is driven, the noise is in the inputs of
+later frames (the ego's offset and heading relative to the perceived lanes), which is what
+lets an imitator copy it. All parameters 0 gives the clean expert.
+:func:`apply_expert_noise` is the older label-only form (the offset added to a logged
+future), kept for tests and comparisons.
 """
 
 from __future__ import annotations
@@ -53,6 +58,7 @@ __all__ = [
     "Obstacle",
     "Scenario",
     "apply_expert_noise",
+    "executed_offset",
     "noise_phase",
     "scenario_by_name",
     "scenario_index",
@@ -70,7 +76,7 @@ class Obstacle:
         stopped_prob: probability that the obstacle is stopped (speed 0) instead.
     """
 
-    distance: tuple[float, float] = (40.0, 80.0)
+    distance: tuple[float, float] = (80.0, 150.0)
     speed: tuple[float, float] = (3.0, 8.0)
     stopped_prob: float = 0.5
 
@@ -125,7 +131,7 @@ SCENARIOS: tuple[Scenario, ...] = (
         name="overtake",
         env_id="highway-v0",
         config={"lanes_count": 3, "vehicles_count": 12, "vehicles_density": 0.7},
-        duration=15.0,
+        duration=20.0,
         vehicles=12,
         obstacle=Obstacle(),
     ),
@@ -133,7 +139,7 @@ SCENARIOS: tuple[Scenario, ...] = (
         name="merge",
         env_id="merge-v0",
         config={},
-        duration=12.0,
+        duration=20.0,
         vehicles=14,
         ego_lane=("j", "k", 0),
         ego_longitudinal=(60.0, 110.0),
@@ -210,11 +216,14 @@ class ExpertNoise:
         period: oscillation period, seconds.
         turn_drift: lateral drift to the outside of turns per radian of heading change,
             metres/rad (negative cuts corners; 0 = none).
+        drift_lookahead: seconds of travel over which the executed drift reads the lane's
+            heading change.
     """
 
     amplitude: float = 0.0
     period: float = 4.0
     turn_drift: float = 0.0
+    drift_lookahead: float = 1.0
 
     @property
     def clean(self) -> bool:
@@ -224,6 +233,21 @@ class ExpertNoise:
 
 DEFAULT_NOISE = ExpertNoise(amplitude=0.4, period=4.0, turn_drift=1.0)
 """The noise used by default when generating data: 0.4 m wobble, 1 m per rad on turns."""
+
+
+def executed_offset(noise: ExpertNoise, time: float, phase: float, dheading: float) -> float:
+    """The lateral offset (metres, positive = left) the noisy expert steers for at ``time``.
+
+    Args:
+        noise: the noise parameters.
+        time: episode time, seconds.
+        phase: oscillation phase (:func:`noise_phase` of the episode seed).
+        dheading: the lane's counter-clockwise heading change ahead, rad.
+    """
+    if noise.clean:
+        return 0.0
+    wobble = noise.amplitude * math.sin(2.0 * math.pi * time / noise.period + phase)
+    return float(wobble - noise.turn_drift * dheading)
 
 
 def noise_phase(seed: int) -> float:

@@ -46,27 +46,35 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from .dataset import COMMANDS, MAX_AGENTS, MAX_LANES, POINTS
-from .scenarios import Scenario
+from .scenarios import ExpertNoise, Scenario, executed_offset, noise_phase
 
 __all__ = [
     "COMMANDS",
+    "EXPERT_RANGE",
     "GOAL_DISTANCE",
     "MAX_AGENTS",
     "MAX_LANES",
     "POINTS",
+    "ExpertIDM",
     "PerceivedLanes",
     "Perception",
+    "StartPerturbation",
     "ego_vehicle",
     "heading_to_ego",
     "lane_chains",
     "make_env",
     "observe",
+    "perceivable",
     "perceive_lanes",
     "restore_idm_defaults",
     "route_goal",
     "vector_to_ego",
     "world_to_ego",
 ]
+
+EXPERT_RANGE = 80.0
+"""How far the expert ego sees other vehicles and objects, metres (= the agent range of
+:class:`Perception`, so every decision of the expert has its cause among the inputs)."""
 
 GOAL_DISTANCE = 40.0
 """Goal point distance along the route ahead of the ego, metres."""
@@ -154,6 +162,9 @@ def make_env(
     *,
     for_control: bool = False,
     config: Mapping[str, Any] | None = None,
+    noise: ExpertNoise | None = None,
+    perturb: StartPerturbation | None = None,
+    sensing_range: float | None = EXPERT_RANGE,
 ) -> gym.Env:
     """Builds and resets the environment of ``scenario`` for episode ``seed``.
 
@@ -172,6 +183,12 @@ def make_env(
             drawn from it too).
         for_control: leave the ego to an external ``ContinuousAction`` controller.
         config: further highway-env configuration overrides.
+        noise: expert noise the expert *executes* (:class:`ExpertIDM`; default clean).
+        perturb: a random start offset of the ego (lateral, heading, speed) drawn from
+            the seed, for recovery data (None: none). Applies to either kind of ego.
+        sensing_range: the expert sees other vehicles and objects only within this
+            distance (metres, default :data:`EXPERT_RANGE` = the perception's agent range);
+            None: unlimited (highway-env's own IDM/MOBIL).
     """
     restore_idm_defaults()
     cfg = _base_config(scenario, for_control)
@@ -212,14 +229,15 @@ def make_env(
     if scenario.extra_vehicles and scenario.extra_lanes:
         _add_traffic(road, scenario, rng, position)
 
+    if perturb is not None and lane_index is not None:
+        position, heading, speed = perturb.apply(road, lane_index, position, heading, speed, seed)
     if for_control:
-        ego = (
-            old
-            if scenario.ego_lane is None
-            else u.action_type.vehicle_class(road, np.array(position, dtype=float), heading, speed)
-        )
+        if scenario.ego_lane is None and perturb is None:
+            ego = old
+        else:
+            ego = u.action_type.vehicle_class(road, np.array(position, dtype=float), heading, speed)
     else:
-        ego = IDMVehicle(
+        ego = ExpertIDM(
             road,
             np.array(position, dtype=float),
             heading,
@@ -227,6 +245,9 @@ def make_env(
             target_lane_index=lane_index,
             target_speed=speed,
         )
+        ego.sensing_range = sensing_range
+        ego.noise = noise if noise is not None else ExpertNoise()
+        ego.noise_phase = noise_phase(seed)
     if ego is not old:
         if old in road.vehicles:
             road.vehicles[road.vehicles.index(old)] = ego
@@ -249,6 +270,127 @@ def make_env(
     u.pgs_command = _route_command(road.network, start_lane, route)
     u.pgs_scenario = scenario
     return env
+
+
+class _SensingRoad:
+    """A view of a road whose ``neighbour_vehicles`` drops what is beyond ``reach``."""
+
+    def __init__(self, road: Any, reach: float) -> None:
+        self._road = road
+        self._reach = float(reach)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._road, name)
+
+    def neighbour_vehicles(self, vehicle: Any, lane_index: Any = None) -> tuple[Any, Any]:
+        front, rear = self._road.neighbour_vehicles(vehicle, lane_index)
+        far = self._reach
+
+        def seen(v: Any) -> Any:
+            if v is None or np.linalg.norm(v.position - vehicle.position) > far:
+                return None
+            return v
+
+        return seen(front), seen(rear)
+
+
+class ExpertIDM(IDMVehicle):
+    """The expert ego: IDM + MOBIL with a limited sensing range and executed noise.
+
+    * ``sensing_range`` (metres, None = unlimited): IDM and MOBIL see the preceding and
+      following vehicles / objects only within this distance, the range within which
+      :func:`observe` perceives agents, so the expert never reacts to what the model
+      cannot see.
+    * ``noise`` (:class:`~examples.vad_like.scenarios.ExpertNoise`): the lateral
+      controller tracks the lane centre shifted by the noise offset
+      (:func:`~examples.vad_like.scenarios.executed_offset`): a lateral oscillation and a
+      drift to the outside of curves. The offset is *driven*, so it shows up in the
+      inputs of later frames (lateral position relative to the lanes, heading), not only
+      in the logged future.
+    """
+
+    sensing_range: float | None = None
+    noise: ExpertNoise = ExpertNoise()
+    noise_phase: float = 0.0
+    clock: float = 0.0
+
+    def act(self, action: Any = None) -> None:
+        """IDM/MOBIL on a road view limited to ``sensing_range``."""
+        if self.sensing_range is None:
+            super().act(action)
+            return
+        road = self.road
+        self.road = _SensingRoad(road, self.sensing_range)
+        try:
+            super().act(action)
+        finally:
+            self.road = road
+
+    def step(self, dt: float) -> None:
+        """Advance the noise clock, then the vehicle."""
+        self.clock += dt
+        super().step(dt)
+
+    def noise_offset(self) -> float:
+        """The commanded lateral offset now, metres, positive = left of travel."""
+        if self.noise.clean:
+            return 0.0
+        lane = self.road.network.get_lane(self.target_lane_index)
+        s = float(lane.local_coordinates(self.position)[0])
+        ahead = s + max(float(self.speed), 1.0) * self.noise.drift_lookahead
+        # counter-clockwise heading change of the lane over the look-ahead
+        dheading = float(heading_to_ego(lane.heading_at(ahead), lane.heading_at(s)))
+        return executed_offset(self.noise, self.clock, self.noise_phase, dheading)
+
+    def steering_control(self, target_lane_index: Any) -> float:
+        """highway-env's lane-centre controller, around the centre shifted by the noise."""
+        if self.noise.clean:
+            return float(super().steering_control(target_lane_index))
+        target_lane = self.road.network.get_lane(target_lane_index)
+        s, lat = target_lane.local_coordinates(self.position)
+        # highway-env's lateral coordinate is positive to the right of travel (y down).
+        lat = float(lat) + self.noise_offset()
+        heading_next = target_lane.heading_at(s + self.speed * self.TAU_PURSUIT)
+        speed = max(abs(float(self.speed)), 1e-2)
+        heading_command = math.asin(float(np.clip(-self.KP_LATERAL * lat / speed, -1, 1)))
+        heading_ref = heading_next + float(np.clip(heading_command, -math.pi / 4, math.pi / 4))
+        error = (heading_ref - self.heading + math.pi) % (2 * math.pi) - math.pi
+        rate = self.KP_HEADING * error
+        slip = math.asin(float(np.clip(self.LENGTH / 2 / speed * rate, -1, 1)))
+        steering = math.atan(2 * math.tan(slip))
+        return float(np.clip(steering, -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE))
+
+
+@dataclass(frozen=True)
+class StartPerturbation:
+    """A seeded start offset of the ego, so the data holds recovery manoeuvres (DART-style).
+
+    The expert starts off the lane centre, turned and at another speed, and drives back;
+    its future labels are those corrections, the states a learner drifts into in closed
+    loop (an alternative to DAgger that needs no model in the loop).
+
+    Attributes:
+        lateral: (max abs) lateral offset from the lane centre, metres.
+        heading: (max abs) heading offset, rad.
+        speed: (min, max) speed factor.
+    """
+
+    lateral: float = 1.0
+    heading: float = 0.08
+    speed: tuple[float, float] = (0.85, 1.1)
+
+    def apply(
+        self, road: Any, lane_index: Any, position: Any, heading: float, speed: float, seed: int
+    ) -> tuple[np.ndarray, float, float]:
+        """The perturbed (position, heading, speed), drawn from ``seed``."""
+        rng = np.random.default_rng([int(seed), 0xDA27])
+        lane = road.network.get_lane(lane_index)
+        s, lat = lane.local_coordinates(np.asarray(position, dtype=float))
+        lat = float(lat) + float(rng.uniform(-self.lateral, self.lateral))
+        new_pos = lane.position(float(s), lat)
+        new_heading = float(heading) + float(rng.uniform(-self.heading, self.heading))
+        new_speed = float(speed) * float(rng.uniform(*self.speed))
+        return np.asarray(new_pos, dtype=float), new_heading, new_speed
 
 
 _CONTROL_CLASSES: dict[str, type] = {}
@@ -395,7 +537,7 @@ class Perception:
     lane_back: float = 10.0
     lane_ahead: float = 60.0
     lane_range: float = 70.0
-    agent_range: float = 60.0
+    agent_range: float = 80.0
 
     @classmethod
     def exact(cls) -> Perception:
@@ -546,6 +688,23 @@ def perceive_lanes(
     return PerceivedLanes(points, point_mask, [it[3] for it in items])
 
 
+def perceivable(road: Any, ego: Any) -> list[Any]:
+    """What perception can see: the other vehicles, then the static ``road.objects``.
+
+    highway-env keeps obstacles (the closed end of the merge ramp) in ``road.objects``,
+    apart from ``road.vehicles``; both are agents to the planner (an object moves at 0 m/s).
+    """
+    objects = [o for o in getattr(road, "objects", []) if getattr(o, "collidable", True)]
+    return [v for v in road.vehicles if v is not ego] + objects
+
+
+def _velocity(v: Any) -> np.ndarray:
+    vel = getattr(v, "velocity", None)
+    if vel is None:
+        vel = float(v.speed) * np.array([math.cos(v.heading), math.sin(v.heading)])
+    return np.asarray(vel, dtype=float)
+
+
 def _ego_kinematics(vehicle: Vehicle) -> tuple[float, float, float]:
     """(speed, yaw rate counter-clockwise, acceleration) from the bicycle model's action."""
     action = getattr(vehicle, "action", None) or {}
@@ -568,7 +727,7 @@ def _observe(
     point_mask[:n] = lanes.point_mask
     centerlines[~point_mask] = 0.0
 
-    others = [v for v in u.road.vehicles if v is not ego]
+    others = perceivable(u.road, ego)
     dist = np.array([np.linalg.norm(v.position - ego.position) for v in others])
     order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= perception.agent_range]
     order = order[:MAX_AGENTS]
@@ -578,7 +737,7 @@ def _observe(
     for slot, i in enumerate(order):
         v = others[i]
         xy = world_to_ego(v.position, ego.position, ego.heading)
-        vel = vector_to_ego(v.velocity, ego.heading)
+        vel = vector_to_ego(_velocity(v), ego.heading)
         h = heading_to_ego(v.heading, ego.heading)
         agent_states[slot] = (xy[0], xy[1], h, v.LENGTH, v.WIDTH, vel[0], vel[1])
         agent_mask[slot] = True

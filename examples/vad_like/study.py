@@ -1,33 +1,33 @@
-r"""The PGS ablation study (paper Table 3) in closed loop, end to end, in one command.
+r"""The PGS ablation study (paper Table 3) in closed loop, with controls, in one command.
 
 ::
 
-    python -m examples.vad_like.study --quick     # smoke run, a few minutes on 2 cores
-    python -m examples.vad_like.study             # the full study (hours on 2 cores)
-    python -m examples.vad_like.study --report-only   # tables/plots from what is finished
+    python -m examples.vad_like.study --quick         # smoke run, a few minutes on 2 cores
+    python -m examples.vad_like.study                 # the full study (resumable)
+    python -m examples.vad_like.study --report-only   # tables + RESULTS.md from what is done
 
-Steps (every result is a file under ``--out``; a rerun skips what is there, so an
-interrupted study resumes where it stopped):
+Stages (every result is a file under ``--out``; a rerun skips what is there, so an
+interrupted study resumes where it stopped; ``timings.json`` sums each stage's wall time):
 
-1. data: highway-env episodes of every scenario on the ``train`` and ``val`` seed splits,
-   once per expert-noise level (``clean``, ``moderate`` = the data default, ``strong``);
-   cached by :func:`examples.vad_like.dataset.generate`;
-2. training: every variant of Table 3 (base, stps, stps_mtps, all, ntps, self) on the
-   ``moderate`` data, every training seed, the same epochs / batch / model size; for the
-   noise sweep ``base`` and ``all`` also on the ``clean`` and ``strong`` data
-   (``runs/<noise>/<variant>_seed<k>/checkpoint.pt``); open-loop L2 on ``val`` per run;
-3. closed loop: the clean IDM expert (reference row and reference distance), the
-   lane-keeping baseline and every checkpoint on the same held-out ``test`` episodes
-   (:mod:`examples.vad_like.closed_loop`; ``eval/...json``, one file per policy);
-4. report: mean and 95 % CI (hierarchical bootstrap: training seeds, then episodes) per
-   variant and scenario, paired differences to ``base``, ``results.json``,
-   ``tables.md``, PNG plots, and ``examples/vad_like/RESULTS.md`` (full study only, or
-   with ``--results-md``). The discussion section of an existing RESULTS.md (between the
-   ``discussion`` markers) is kept when the file is regenerated.
+1. data: highway-env episodes per scenario on the ``train`` and ``val`` seed splits, once
+   per expert-noise level the runs need (the noise is *executed* by the expert, see
+   :mod:`examples.vad_like.scenarios`), with seeded start perturbations (recovery data,
+   :class:`~examples.vad_like.sim.StartPerturbation`); cached under ``<out>/data``;
+2. references: the clean expert and the lane-keeping baseline on every test episode;
+3. runs, in the priority order of :data:`RUNS` (the primary contrast's models first, then
+   the controls, then the rest), two at a time: train (early stopping on the validation
+   loss, the same rule for all), open-loop metrics on ``val``, then the closed loop on the
+   held-out ``test`` episodes (``runs/<noise>/<name>_seed<k>/``, ``eval/<noise>/...``);
+4. report: per-seed values, t-intervals over seed means, crossed bootstrap intervals (the
+   same episodes across seeds and variants), contrasts to Base, the controls, the noise
+   sweep; ``results.json``, ``tables.md`` and, for the full study,
+   ``examples/vad_like/results/study.json`` (compact per-episode / per-seed results,
+   committed) and ``examples/vad_like/RESULTS.md``. ``--report-only`` re-derives both from
+   ``--out`` when it holds the runs, else from the committed ``study.json``.
 
-Processes: ``--workers`` (default 2) trainings run side by side with one torch thread
-each (one thread per process is several times faster than two threads on two busy
-cores), and closed-loop episodes run in a pool of as many processes.
+Primary contrast (declared before the study runs, :data:`PRIMARY`): PGS_All minus
+PGS_Base in closed-loop success on the mean of Merging and Overtaking, on the ``moderate``
+noise, with its crossed-bootstrap and Welch intervals.
 """
 
 from __future__ import annotations
@@ -37,22 +37,25 @@ import dataclasses
 import json
 import multiprocessing as mp
 import os
-import shutil
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .scenarios import DEFAULT_NOISE, SCENARIO_NAMES, ExpertNoise, split_seeds
+from .scenarios import DEFAULT_NOISE, ExpertNoise, split_seeds
 
 __all__ = [
     "FULL",
     "NOISE_LEVELS",
+    "PRIMARY",
     "QUICK",
+    "RUNS",
+    "RunSpec",
     "StudyConfig",
+    "jobs",
     "main",
     "report",
     "run_study",
@@ -63,9 +66,63 @@ NOISE_LEVELS: dict[str, ExpertNoise] = {
     "moderate": DEFAULT_NOISE,
     "strong": ExpertNoise(amplitude=1.0, period=4.0, turn_drift=2.5),
 }
-"""Expert-label noise of the sweep; ``moderate`` is the data default (0.4 m, 1 m/rad)."""
+"""Executed expert noise of the sweep; ``moderate`` is the main ablation's level."""
 
-VARIANT_ORDER = ("base", "stps", "stps_mtps", "all", "ntps", "self")
+PRIMARY = ("all", "base", ("merge", "overtake"), "moderate")
+"""The primary contrast: (variant, reference, scenarios averaged, noise)."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One model of the study.
+
+    Attributes:
+        name: name in results (``base``, ``all``, ``base_ego``, ...).
+        variant: the :data:`examples.vad_like.train.VARIANTS` key it trains.
+        model: model overrides (e.g. ``{"mask_ego_dynamics": False}``).
+        noise: the :data:`NOISE_LEVELS` key of its training data.
+        tier: priority (lower runs first).
+        seeds: how many training seeds (0 .. seeds-1).
+        sweep: also evaluated on the noise sweep's extra scenarios.
+    """
+
+    name: str
+    variant: str
+    model: dict[str, Any] = field(default_factory=dict)
+    noise: str = "moderate"
+    tier: int = 1
+    seeds: int = 5
+    sweep: bool = False
+
+    @property
+    def key(self) -> str:
+        """``name@noise``."""
+        return f"{self.name}@{self.noise}"
+
+
+RUNS: tuple[RunSpec, ...] = (
+    # tier 1: the primary contrast
+    RunSpec("base", "base", tier=1, seeds=5, sweep=True),
+    RunSpec("all", "all", tier=1, seeds=5, sweep=True),
+    # tier 2: the competence check (Base on clean data), the topology variant and the
+    # three controls of the mechanism
+    RunSpec("base", "base", noise="clean", tier=2, seeds=3, sweep=True),
+    RunSpec("stps_mtps", "stps_mtps", tier=2, seeds=5),
+    RunSpec("stps_mtps_unw", "stps_mtps_unw", tier=2, seeds=5),
+    RunSpec("topo_imit", "topo_imit", tier=2, seeds=5),
+    RunSpec("base_w", "base_w", tier=2, seeds=5),
+    # tier 3: the other Table 3 rows and the ego-state shortcut ablation
+    RunSpec("stps", "stps", tier=3, seeds=3),
+    RunSpec("ntps", "ntps", tier=3, seeds=3),
+    RunSpec("self", "self", tier=3, seeds=3),
+    RunSpec("base_ego", "base", {"mask_ego_dynamics": False}, tier=3, seeds=3),
+    # tier 4: the noise sweep (moderate is shared with tier 1)
+    RunSpec("all", "all", noise="clean", tier=4, seeds=3, sweep=True),
+    RunSpec("base", "base", noise="strong", tier=4, seeds=3, sweep=True),
+    RunSpec("all", "all", noise="strong", tier=4, seeds=3, sweep=True),
+)
+"""Every model of the full study, in priority order."""
+
 PAPER_NAMES = {
     "base": "PGS_Base",
     "stps": "PGS_Base+STPS",
@@ -73,6 +130,10 @@ PAPER_NAMES = {
     "all": "PGS_All",
     "ntps": "PGS_NTPS",
     "self": "PGS_self",
+    "stps_mtps_unw": "control: +STPS+MTPS, unweighted CE",
+    "topo_imit": "control: topology head, imitation only",
+    "base_w": "control: Base, inverse-frequency sample weights",
+    "base_ego": "ablation: Base with yaw rate + acceleration inputs",
 }
 PAPER_TABLE3 = {  # Avg. L2, Merging, Overtaking, Mean (Bench2Drive, the paper's Table 3)
     "base": (0.87, 16.46, 13.33, 14.89),
@@ -82,9 +143,19 @@ PAPER_TABLE3 = {  # Avg. L2, Merging, Overtaking, Mean (Bench2Drive, the paper's
     "ntps": (0.90, 25.00, 6.67, 15.84),
     "self": (2.89, 31.25, 35.56, 33.40),
 }
-ABILITY_SCENARIOS = ("merge", "overtake")  # the paper's ablation abilities
 DISCUSSION_START = "<!-- discussion:start -->"
 DISCUSSION_END = "<!-- discussion:end -->"
+METRICS = (
+    "b2d_success",
+    "success",
+    "driving_score",
+    "route_completion",
+    "collision",
+    "off_road",
+    "lane_departure_time",
+    "mean_speed",
+)
+"""Per-episode metrics kept in the compact results."""
 
 
 @dataclass(frozen=True)
@@ -92,67 +163,74 @@ class StudyConfig:
     """Everything the study depends on (written to ``config.json``).
 
     Attributes:
-        train_episodes: training episodes per scenario (``train`` split seeds 0..n-1).
-        val_episodes: validation episodes per scenario (open-loop L2).
-        test_episodes: held-out closed-loop episodes per scenario (``test`` split).
+        train_episodes: ``(scenario, episodes)`` of the training data (``train`` seeds).
+        val_episodes: validation episodes per training scenario (early stopping, L2).
+        test_episodes: ``(scenario, episodes)`` of the main closed-loop evaluation.
+        sweep_episodes: ``(scenario, episodes)`` of the noise sweep (runs with ``sweep``).
         duration: closed-loop episode length, s.
-        epochs, batch_size, lr, max_steps, d_model: the training budget, equal for all.
-        train_seeds: training seeds of every variant.
-        variants: the Table 3 variants.
-        scenarios: closed-loop scenarios of the main ablation.
-        main_noise: the expert noise of the main ablation.
-        sweep_noises: noise levels of the sweep.
-        sweep_variants: variants of the sweep.
-        sweep_scenarios: closed-loop scenarios of the sweep.
-        controller: trajectory follower (``pid`` or ``pure_pursuit``).
-        rollout_scenarios: scenarios drawn in the qualitative figure.
+        controller: trajectory follower (``pure_pursuit`` or ``pid``).
+        epochs: the most epochs; patience: early-stopping patience (validation loss);
+        oversample: repeats of the decision frames per epoch.
+        batch_size, lr, d_model, num_modes, max_steps: training budget, equal for all.
+        mask_ego_dynamics: drop the yaw rate and acceleration inputs (the shortcut); the
+            ``base_ego`` run overrides it.
+        perturb: start perturbations of the training and validation episodes.
+        runs: the models (:data:`RUNS`); seeds: cap on each run's seeds (None: its own).
         bootstrap: bootstrap replicates.
     """
 
-    train_episodes: int = 24
-    val_episodes: int = 6
-    test_episodes: int = 20
-    duration: float = 30.0
+    train_episodes: tuple[tuple[str, int], ...] = (
+        ("highway", 20),
+        ("overtake", 60),
+        ("merge", 60),
+        ("roundabout", 30),
+    )
+    val_episodes: int = 10
+    test_episodes: tuple[tuple[str, int], ...] = (("highway", 20), ("merge", 40), ("overtake", 40))
+    sweep_episodes: tuple[tuple[str, int], ...] = (("roundabout", 40),)
+    duration: float = 25.0
+    controller: str = "pure_pursuit"
     epochs: int = 8
-    batch_size: int = 64
+    patience: int = 2
+    oversample: int = 3
+    batch_size: int = 128
     lr: float = 1e-3
-    max_steps: int | None = None
     d_model: int = 64
-    train_seeds: tuple[int, ...] = (0, 1, 2)
-    variants: tuple[str, ...] = VARIANT_ORDER
-    scenarios: tuple[str, ...] = SCENARIO_NAMES
-    main_noise: str = "moderate"
-    sweep_noises: tuple[str, ...] = ("clean", "moderate", "strong")
-    sweep_variants: tuple[str, ...] = ("base", "all")
-    sweep_scenarios: tuple[str, ...] = ABILITY_SCENARIOS
-    controller: str = "pid"
-    rollout_scenarios: tuple[str, ...] = ("overtake", "merge")
-    bootstrap: int = 2000
+    num_modes: int = 3
+    max_steps: int | None = None
+    mask_ego_dynamics: bool = True
+    perturb: bool = True
+    runs: tuple[RunSpec, ...] = RUNS
+    seeds: int | None = None
+    bootstrap: int = 4000
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly copy."""
-        return dataclasses.asdict(self)
+        return json.loads(json.dumps(dataclasses.asdict(self)))
 
 
 FULL = StudyConfig()
 QUICK = StudyConfig(
-    train_episodes=3,
+    train_episodes=(("highway", 2), ("overtake", 3), ("merge", 3), ("roundabout", 2)),
     val_episodes=1,
-    test_episodes=2,
+    test_episodes=(("highway", 2), ("merge", 2), ("overtake", 2)),
+    sweep_episodes=(("roundabout", 2),),
     duration=15.0,
-    epochs=1,
-    max_steps=12,
+    epochs=2,
+    patience=1,
+    max_steps=8,
     d_model=32,
-    train_seeds=(0, 1),
+    runs=tuple(r for r in RUNS if r.tier in (1, 2) or r.name == "base_ego"),
+    seeds=2,
     bootstrap=500,
 )
 
 
 # ----------------------------------------------------------------------------- helpers
-def _write_json(path: Path, data: Any) -> None:
+def _write_json(path: Path, data: Any, indent: int | None = 1) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(data, indent=1, default=_json_default))
+    tmp.write_text(json.dumps(data, indent=indent, default=_json_default))
     os.replace(tmp, path)
 
 
@@ -180,777 +258,704 @@ class _Timer:
         _write_json(self.path, self.data)
 
 
-def _run_dir(out: Path, noise: str, variant: str, seed: int) -> Path:
-    return out / "runs" / noise / f"{variant}_seed{seed}"
+def _run_dir(out: Path, spec: RunSpec, seed: int) -> Path:
+    return out / "runs" / spec.noise / f"{spec.name}_seed{seed}"
 
 
-def _eval_path(out: Path, noise: str, variant: str, seed: int) -> Path:
-    return out / "eval" / noise / f"{variant}_seed{seed}.json"
+def _eval_path(out: Path, spec: RunSpec, seed: int) -> Path:
+    return out / "eval" / spec.noise / f"{spec.name}_seed{seed}.json"
 
 
-# ----------------------------------------------------------------------------- stages
-def _data(cfg: StudyConfig, noise: str, split: str, workers: int) -> Any:
-    from .dataset import generate
-    from .scenarios import SCENARIOS
-
-    n = cfg.train_episodes if split == "train" else cfg.val_episodes
-    return generate(
-        SCENARIOS,
-        split_seeds(split, n),
-        noise=NOISE_LEVELS[noise],
-        workers=workers,
-        progress=False,
-    )
+def jobs(cfg: StudyConfig) -> list[tuple[RunSpec, int]]:
+    """Every (run, training seed) of the study in execution order: tier, seed, run."""
+    out = []
+    for tier in sorted({r.tier for r in cfg.runs}):
+        runs = [r for r in cfg.runs if r.tier == tier]
+        n = max(min(r.seeds, cfg.seeds or r.seeds) for r in runs)
+        for seed in range(n):
+            out += [(r, seed) for r in runs if seed < min(r.seeds, cfg.seeds or r.seeds)]
+    return out
 
 
-_TRAIN_DATA: dict[str, Any] = {}
+def _episodes(table: Sequence[tuple[str, int]]) -> list[tuple[str, int]]:
+    return [(sc, s) for sc, n in table for s in split_seeds("test", n)]
 
 
-def _train_job(args: tuple[StudyConfig, str, str, int, str]) -> dict[str, Any]:
+def _eval_episodes(cfg: StudyConfig, spec: RunSpec) -> list[tuple[str, int]]:
+    table = list(cfg.test_episodes) + (list(cfg.sweep_episodes) if spec.sweep else [])
+    return _episodes(table)
+
+
+# ----------------------------------------------------------------------------- data
+def _data(cfg: StudyConfig, out: Path, noise: str, split: str, workers: int) -> dict[str, Any]:
+    """Training or validation data of ``noise``: every scenario, concatenated."""
     import torch
 
-    from .evaluate import evaluate_model
-    from .train import TrainConfig, train
+    from .dataset import generate
+    from .scenarios import scenario_by_name
+    from .sim import StartPerturbation
 
-    cfg, noise, variant, seed, out = args
+    parts = []
+    for name, n_train in cfg.train_episodes:
+        n = n_train if split == "train" else cfg.val_episodes
+        parts.append(
+            generate(
+                [scenario_by_name(name)],
+                split_seeds(split, n),
+                noise=NOISE_LEVELS[noise],
+                perturb=StartPerturbation() if cfg.perturb else None,
+                workers=workers,
+                progress=False,
+                directory=out / "data",
+            )
+        )
+    return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
+
+
+_DATA: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {}
+
+
+def _ensure_data(cfg: StudyConfig, out: Path, noises: Sequence[str], workers: int, timer: _Timer):
+    for noise in noises:
+        if noise in _DATA:
+            continue
+        t0 = time.perf_counter()
+        _DATA[noise] = (
+            _data(cfg, out, noise, "train", workers),
+            _data(cfg, out, noise, "val", workers),
+        )
+        dt = time.perf_counter() - t0
+        timer.add("data_s", dt)
+        tr = _DATA[noise][0]
+        _log(
+            f"data {noise}: {len(tr['frame'])} training samples "
+            f"({int(tr['decision'].sum())} decision frames), {dt:.0f} s"
+        )
+
+
+# ----------------------------------------------------------------------------- runs
+def _episode_cfg(cfg: StudyConfig, controller: str | None = None) -> Any:
+    from .closed_loop import EpisodeConfig
+
+    return EpisodeConfig(duration=cfg.duration, controller=controller or cfg.controller)
+
+
+def _compact(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    keep = ("scenario", "seed", "train_seed", "progress", *METRICS)
+    return [{k: r.get(k) for k in keep} for r in rows]
+
+
+def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[str, Any]:
+    """Train one (run, seed) if needed, then its closed loop; returns its summary."""
+    import torch
+
+    from .closed_loop import PolicySpec, evaluate
+    from .evaluate import evaluate_model
+    from .train import TrainConfig, load_checkpoint, oversampled_indices, train
+
+    cfg, out_s, spec, seed, refs_flat = args
+    out = Path(out_s)
     torch.set_num_threads(1)
-    train_data, val_data = _TRAIN_DATA[noise]
-    run_dir = _run_dir(Path(out), noise, variant, seed)
-    tcfg = TrainConfig(
-        variant=variant,
-        epochs=cfg.epochs,
-        batch_size=cfg.batch_size,
-        lr=cfg.lr,
-        seed=seed,
-        max_steps=cfg.max_steps,
-        out=str(run_dir.parent),
-        run_name=run_dir.name,
-        progress=False,
-        model={"d_model": cfg.d_model},
-    )
-    t0 = time.perf_counter()
-    summary = train(tcfg, train_data, None)
-    wall = time.perf_counter() - t0
-    openloop = evaluate_model(summary["model"], val_data).summary()
-    info = {
-        "noise": noise,
-        "variant": variant,
-        "seed": seed,
-        "wall_s": round(wall, 1),
-        "class_counts": summary["class_counts"],
-        "final_train": summary["history"][-1]["train"] if summary["history"] else {},
-        "val": openloop,
-    }
-    _write_json(run_dir / "summary.json", info)
+    run_dir = _run_dir(out, spec, seed)
+    summary_path = run_dir / "summary.json"
+    info: dict[str, Any]
+    if summary_path.exists() and (run_dir / "checkpoint.pt").exists():
+        info = json.loads(summary_path.read_text())
+    else:
+        train_data, val_data = _DATA[spec.noise]
+        model_cfg = {
+            "d_model": cfg.d_model,
+            "num_modes": cfg.num_modes,
+            "mask_ego_dynamics": cfg.mask_ego_dynamics,
+            **spec.model,
+        }
+        tcfg = TrainConfig(
+            variant=spec.variant,
+            epochs=cfg.epochs,
+            patience=cfg.patience,
+            oversample=cfg.oversample,
+            batch_size=cfg.batch_size,
+            lr=cfg.lr,
+            seed=seed,
+            max_steps=cfg.max_steps,
+            out=str(run_dir.parent),
+            run_name=run_dir.name,
+            progress=False,
+            model=model_cfg,
+        )
+        t0 = time.perf_counter()
+        summary = train(tcfg, train_data, val_data)
+        wall = time.perf_counter() - t0
+        model, _ = load_checkpoint(run_dir / "checkpoint.pt")
+        val = evaluate_model(model, val_data).summary()
+        dec = val_data["decision"].bool()
+        val_dec = (
+            evaluate_model(model, {k: v[dec] for k, v in val_data.items()}).summary()
+            if bool(dec.any())
+            else {}
+        )
+        info = {
+            "name": spec.name,
+            "variant": spec.variant,
+            "noise": spec.noise,
+            "seed": seed,
+            "model": model_cfg,
+            "train_s": round(wall, 1),
+            "epochs_run": len(summary["history"]),
+            "best_epoch": summary["best_epoch"],
+            "best_val_loss": summary["best_val_loss"],
+            "val_loss_curve": [h.get("val_loss") for h in summary["history"]],
+            "train_samples_per_epoch": len(oversampled_indices(train_data, cfg.oversample)),
+            "samples_per_s": round(_throughput(summary, train_data, cfg), 1),
+            "class_counts": summary["class_counts"],
+            "val": val,
+            "val_decision": val_dec,
+        }
+        _write_json(summary_path, info)
+        info = {**info, "trained_now": True}
+    eval_path = _eval_path(out, spec, seed)
+    if not eval_path.exists():
+        refs = {tuple(k.split("|", 1)): v for k, v in refs_flat.items()}
+        refs = {(k[0], int(k[1])): v for k, v in refs.items()}
+        t0 = time.perf_counter()
+        ckpt = str(run_dir / "checkpoint.pt")
+        episodes = _eval_episodes(cfg, spec)
+        results = evaluate(
+            PolicySpec("model", ckpt, name=spec.name, train_seed=seed),
+            episodes,
+            _episode_cfg(cfg),
+            references=refs,
+            workers=1,
+        )
+        rows = _compact([r.as_dict() for r in results])
+        _write_json(eval_path, {"eval_s": round(time.perf_counter() - t0, 1), "rows": rows})
+        info["eval_s"] = round(time.perf_counter() - t0, 1)
+        info["evaluated_now"] = True
+    rows = json.loads(eval_path.read_text())["rows"]
+    info["success"] = float(np.mean([r["b2d_success"] for r in rows]))
     return info
 
 
-def _train_all(
-    cfg: StudyConfig, out: Path, jobs: list[tuple[str, str, int]], workers: int, timer: _Timer
-) -> None:
-    todo = [j for j in jobs if not (_run_dir(out, *j) / "summary.json").exists()]
-    if not todo:
-        return
-    for noise in sorted({j[0] for j in todo}):
-        if noise not in _TRAIN_DATA:
-            t0 = time.perf_counter()
-            _TRAIN_DATA[noise] = (
-                _data(cfg, noise, "train", workers),
-                _data(cfg, noise, "val", workers),
-            )
-            timer.add("data_s", time.perf_counter() - t0)
-            n = int(_TRAIN_DATA[noise][0]["centerlines"].shape[0])
-            _log(f"data {noise}: {n} training samples")
-    t0 = time.perf_counter()
-    args = [(cfg, noise, variant, seed, str(out)) for noise, variant, seed in todo]
-    _log(f"training {len(args)} runs: {[f'{a[1]}/{a[2]}/s{a[3]}' for a in args]}")
-    if workers > 1 and len(args) > 1:
-        with mp.get_context("fork").Pool(min(workers, len(args))) as pool:
-            for info in pool.imap_unordered(_train_job, args):
-                _log(
-                    f"trained {info['noise']}/{info['variant']}/s{info['seed']} "
-                    f"in {info['wall_s']} s, val avg L2 {info['val']['l2_avg_2s']:.3f}"
-                )
-    else:
-        for a in args:
-            info = _train_job(a)
-            _log(f"trained {info['noise']}/{info['variant']}/s{info['seed']} in {info['wall_s']} s")
-    timer.add("train_s", time.perf_counter() - t0)
+def _throughput(summary: dict[str, Any], train_data: dict[str, Any], cfg: StudyConfig) -> float:
+    hist = summary["history"]
+    if not hist:
+        return 0.0
+    n = len(train_data["frame"]) + (cfg.oversample - 1) * int(train_data["decision"].sum())
+    if cfg.max_steps is not None:
+        n = min(n, cfg.max_steps * cfg.batch_size)
+    return n * len(hist) / max(float(hist[-1]["time_s"]), 1e-9)
 
 
-def _episodes(cfg: StudyConfig, scenarios: Sequence[str]) -> list[tuple[str, int]]:
-    seeds = split_seeds("test", cfg.test_episodes)
-    return [(sc, s) for sc in scenarios for s in seeds]
+def _references(
+    cfg: StudyConfig, out: Path, workers: int, timer: _Timer
+) -> dict[tuple[str, int], float]:
+    from .closed_loop import PolicySpec, evaluate
 
-
-def _episode_cfg(cfg: StudyConfig) -> Any:
-    from .closed_loop import EpisodeConfig
-
-    return EpisodeConfig(duration=cfg.duration, controller=cfg.controller)
-
-
-def _evaluate_policy(
-    cfg: StudyConfig,
-    path: Path,
-    spec: Any,
-    episodes: list[tuple[str, int]],
-    refs: dict[tuple[str, int], float] | None,
-    workers: int,
-    timer: _Timer,
-    *,
-    controller: str | None = None,
-) -> list[dict[str, Any]]:
-    from .closed_loop import evaluate
-
-    if path.exists():
-        return json.loads(path.read_text())
-    t0 = time.perf_counter()
-    ep_cfg = _episode_cfg(cfg)
-    if controller is not None:
-        ep_cfg = dataclasses.replace(ep_cfg, controller=controller)
-    results = evaluate(spec, episodes, ep_cfg, references=refs, workers=workers)
-    rows = [r.as_dict() for r in results]
-    _write_json(path, rows)
-    timer.add("closed_loop_s", time.perf_counter() - t0)
-    ok = np.mean([r["b2d_success"] for r in rows])
-    ds = np.mean([r["driving_score"] for r in rows])
-    _log(f"evaluated {spec.name}: {len(rows)} episodes, success {100 * ok:.1f} %, DS {ds:.1f}")
-    return rows
+    all_eps = _episodes(list(dict.fromkeys([*cfg.test_episodes, *cfg.sweep_episodes])))
+    refs: dict[tuple[str, int], float] = {}
+    path = out / "eval" / "expert.json"
+    if not path.exists():
+        t0 = time.perf_counter()
+        res = evaluate(
+            PolicySpec("expert", name="expert"), all_eps, _episode_cfg(cfg), workers=workers
+        )
+        rows = _compact([r.as_dict() for r in res])
+        _write_json(path, {"eval_s": round(time.perf_counter() - t0, 1), "rows": rows})
+        timer.add("references_s", time.perf_counter() - t0)
+        _log(
+            f"expert: {len(rows)} episodes, success {np.mean([r['b2d_success'] for r in rows]):.3f}"
+        )
+    for r in json.loads(path.read_text())["rows"]:
+        refs[(r["scenario"], int(r["seed"]))] = max(float(r["progress"]), 1.0)
+    for controller in ("pure_pursuit", "pid"):
+        p = out / "eval" / f"lane_keep_{controller}.json"
+        if p.exists():
+            continue
+        t0 = time.perf_counter()
+        res = evaluate(
+            PolicySpec("lane_keep", name=f"lane_keep_{controller}"),
+            all_eps,
+            _episode_cfg(cfg, controller),
+            references=refs,
+            workers=workers,
+        )
+        rows = _compact([r.as_dict() for r in res])
+        _write_json(p, {"eval_s": round(time.perf_counter() - t0, 1), "rows": rows})
+        timer.add("references_s", time.perf_counter() - t0)
+    return refs
 
 
 def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
     """Run (or resume) every stage of the study (see the module docstring)."""
-    from .closed_loop import PolicySpec
-
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != json.loads(
-        json.dumps(cfg.to_dict())
-    ):
+    if cfg_path.exists() and json.loads(cfg_path.read_text()) != cfg.to_dict():
         raise SystemExit(f"{out} holds a study with another configuration; use another --out")
     _write_json(cfg_path, cfg.to_dict())
     timer = _Timer(out / "timings.json")
-    all_scenarios = list(dict.fromkeys([*cfg.scenarios, *cfg.sweep_scenarios]))
-    episodes = _episodes(cfg, all_scenarios)
-
-    # Reference rows first: they are cheap and every policy needs the expert's distance.
-    expert = _evaluate_policy(
-        cfg,
-        out / "eval" / "expert.json",
-        PolicySpec("expert", name="expert"),
-        episodes,
-        None,
-        workers,
-        timer,
-    )
-    refs = {(r["scenario"], r["seed"]): max(r["progress"], 1.0) for r in expert}
-    main_eps = _episodes(cfg, cfg.scenarios)
-    _evaluate_policy(
-        cfg,
-        out / "eval" / "lane_keep.json",
-        PolicySpec("lane_keep", name="lane_keep"),
-        main_eps,
-        refs,
-        workers,
-        timer,
-    )
-    # The same baseline with the other follower: how much of a failure is the controller's.
-    other = "pure_pursuit" if cfg.controller == "pid" else "pid"
-    _evaluate_policy(
-        cfg,
-        out / "eval" / f"lane_keep_{other}.json",
-        PolicySpec("lane_keep", name=f"lane_keep ({other})"),
-        main_eps,
-        refs,
-        workers,
-        timer,
-        controller=other,
-    )
-
-    # One training seed at a time, the ablation then the noise sweep (the main noise level
-    # is shared with the ablation), so that partial results are complete rows.
-    sweep_only = [n for n in cfg.sweep_noises if n != cfg.main_noise]
-    sweep_eps = _episodes(cfg, cfg.sweep_scenarios)
-    for seed in cfg.train_seeds:
-        jobs = [(cfg.main_noise, v, seed) for v in cfg.variants]
-        _train_all(cfg, out, jobs, workers, timer)
-        for v in cfg.variants:
-            ckpt = _run_dir(out, cfg.main_noise, v, seed) / "checkpoint.pt"
-            spec = PolicySpec("model", str(ckpt), name=v, train_seed=seed)
-            _evaluate_policy(
-                cfg,
-                _eval_path(out, cfg.main_noise, v, seed),
-                spec,
-                main_eps,
-                refs,
-                workers,
-                timer,
-            )
-        jobs = [(n, v, seed) for n in sweep_only for v in cfg.sweep_variants]
-        _train_all(cfg, out, jobs, workers, timer)
-        for noise, v, _ in jobs:
-            ckpt = _run_dir(out, noise, v, seed) / "checkpoint.pt"
-            spec = PolicySpec("model", str(ckpt), name=f"{v}@{noise}", train_seed=seed)
-            _evaluate_policy(
-                cfg, _eval_path(out, noise, v, seed), spec, sweep_eps, refs, workers, timer
-            )
-
-
-# ----------------------------------------------------------------------------- report
-@dataclass
-class _Cell:
-    mean: float
-    low: float
-    high: float
-    n: int
-
-    def fmt(self, scale: float = 1.0, digits: int = 1) -> str:
-        if self.n == 0:
-            return "-"
-        return (
-            f"{scale * self.mean:.{digits}f} "
-            f"[{scale * self.low:.{digits}f}, {scale * self.high:.{digits}f}]"
+    refs = _references(cfg, out, workers, timer)
+    refs_flat = {f"{k[0]}|{k[1]}": v for k, v in refs.items()}
+    todo = jobs(cfg)
+    # Data per noise level, generated when the first run that needs it comes up.
+    for tier in sorted({s.tier for s, _ in todo}):
+        batch = [(s, k) for s, k in todo if s.tier == tier]
+        pending = [(s, k) for s, k in batch if not (_eval_path(out, s, k).exists())]
+        if not pending:
+            continue
+        need = sorted(
+            {s.noise for s, k in pending if not (_run_dir(out, s, k) / "checkpoint.pt").exists()}
         )
-
-    def as_dict(self) -> dict[str, float]:
-        return {"mean": self.mean, "low": self.low, "high": self.high, "n": self.n}
-
-
-def _ci(rows: list[dict[str, Any]], key: str, n_boot: int) -> _Cell:
-    """Hierarchical bootstrap (training seeds, then episodes) of ``key`` over ``rows``."""
-    from .metrics import hierarchical_bootstrap_ci
-
-    groups: dict[Any, list[float]] = {}
-    for r in rows:
-        groups.setdefault(r.get("train_seed"), []).append(float(r[key]))
-    ci = hierarchical_bootstrap_ci(list(groups.values()), n=n_boot, seed=0)
-    return _Cell(ci.mean, ci.low, ci.high, ci.n_values)
+        _ensure_data(cfg, out, need, workers, timer)
+        t0 = time.perf_counter()
+        args = [(cfg, str(out), s, k, refs_flat) for s, k in pending]
+        _log(f"tier {tier}: {len(args)} runs: {[f'{s.key}/s{k}' for s, k in pending]}")
+        if workers > 1 and len(args) > 1:
+            with mp.get_context("fork").Pool(min(workers, len(args)), maxtasksperchild=1) as pool:
+                for info in pool.imap(_job, args):
+                    _done(info, timer)
+        else:
+            for a in args:
+                _done(_job(a), timer)
+        timer.add(f"tier{tier}_wall_s", time.perf_counter() - t0)
 
 
-def _paired_diff(
-    rows: list[dict[str, Any]], base: list[dict[str, Any]], key: str, n_boot: int
-) -> _Cell:
-    """CI of ``variant - base`` on the same episodes, paired by training-seed index."""
-    from .metrics import hierarchical_bootstrap_ci
-
-    base_seeds = sorted({r.get("train_seed") for r in base}, key=lambda s: (s is None, s))
-    seeds = sorted({r.get("train_seed") for r in rows}, key=lambda s: (s is None, s))
-    groups = []
-    for s, bs in zip(seeds, base_seeds, strict=False):
-        b = {(r["scenario"], r["seed"]): float(r[key]) for r in base if r.get("train_seed") == bs}
-        groups.append(
-            [
-                float(r[key]) - b[(r["scenario"], r["seed"])]
-                for r in rows
-                if r.get("train_seed") == s and (r["scenario"], r["seed"]) in b
-            ]
-        )
-    ci = hierarchical_bootstrap_ci(groups, n=n_boot, seed=0)
-    return _Cell(ci.mean, ci.low, ci.high, ci.n_values)
+def _done(info: dict[str, Any], timer: _Timer) -> None:
+    if info.get("trained_now"):
+        timer.add("train_cpu_s", float(info["train_s"]))
+    if info.get("evaluated_now"):
+        timer.add("closed_loop_cpu_s", float(info["eval_s"]))
+    _log(
+        f"{info['name']}@{info['noise']}/s{info['seed']}: train {info.get('train_s')} s "
+        f"({info.get('epochs_run')} epochs, best {info.get('best_epoch')}), "
+        f"val L2 {info['val']['l2_avg_2s']:.3f}, closed loop {info.get('eval_s', '-')} s, "
+        f"success {100 * info['success']:.1f} %"
+    )
 
 
-def _load_rows(out: Path, noise: str, variant: str, seeds: Sequence[int]) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
-    for s in seeds:
-        p = _eval_path(out, noise, variant, s)
-        if p.exists():
-            rows += json.loads(p.read_text())
-    return rows
+# ----------------------------------------------------------------------------- bundle
+BUNDLE = Path(__file__).with_name("results") / "study.json"
+"""The committed compact results of the full study (``--report-only`` reads it)."""
+
+_ROW_KEYS = ("scenario", "seed", "train_seed", "progress", *METRICS)
 
 
-def _openloop(out: Path, noise: str, variant: str, seeds: Sequence[int]) -> dict[str, Any]:
-    vals = []
-    for s in seeds:
-        p = _run_dir(out, noise, variant, s) / "summary.json"
-        if p.exists():
-            vals.append(json.loads(p.read_text()))
-    if not vals:
-        return {}
-    l2 = [v["val"]["l2_avg_2s"] for v in vals]
-    l2c = [v["val"]["l2_clean_avg_2s"] for v in vals]
-    acc = [v["val"]["lane_acc"] for v in vals]
-    return {
-        "seeds": len(vals),
-        "l2_avg_2s": float(np.mean(l2)),
-        "l2_avg_2s_std": float(np.std(l2)),
-        "l2_clean_avg_2s": float(np.mean(l2c)),
-        "lane_acc": float(np.mean(acc)),
-        "train_wall_s": float(np.mean([v["wall_s"] for v in vals])),
+def collect(cfg: StudyConfig, out: Path) -> dict[str, Any]:
+    """Everything finished under ``out`` as one compact, JSON-friendly bundle.
+
+    ``episodes[policy]`` is a column table (``columns`` + ``rows`` of values) of every
+    closed-loop episode; ``runs[key][seed]`` the training summary of each model.
+    """
+    bundle: dict[str, Any] = {
+        "config": cfg.to_dict(),
+        "timings": json.loads((out / "timings.json").read_text())
+        if (out / "timings.json").exists()
+        else {},
+        "columns": list(_ROW_KEYS),
+        "episodes": {},
+        "runs": {},
     }
-
-
-def _summarise(rows: list[dict[str, Any]], scenarios: Sequence[str], n_boot: int) -> dict:
-    per: dict[str, Any] = {}
-    for sc in [*scenarios, "all"]:
-        sub = [r for r in rows if sc == "all" or r["scenario"] == sc]
-        if sc == "all":
-            sub = [r for r in sub if r["scenario"] in scenarios]
-        per[sc] = {
-            k: _ci(sub, k, n_boot).as_dict()
-            for k in (
-                "b2d_success",
-                "success",
-                "driving_score",
-                "route_completion",
-                "collision",
-                "off_road",
-                "lane_departure_time",
-                "mean_speed",
-            )
-        }
-    abil = [r for r in rows if r["scenario"] in ABILITY_SCENARIOS]
-    per["ability_mean"] = {
-        "b2d_success": _ci(abil, "b2d_success", n_boot).as_dict(),
-        "driving_score": _ci(abil, "driving_score", n_boot).as_dict(),
-    }
-    per["train_seeds"] = sorted(
-        {r.get("train_seed") for r in rows if r.get("train_seed") is not None}
-    )
-    per["episodes"] = len(rows)
-    return per
-
-
-def _c(d: dict[str, float] | None) -> _Cell:
-    if not d:
-        return _Cell(0.0, 0.0, 0.0, 0)
-    return _Cell(d["mean"], d["low"], d["high"], int(d["n"]))
-
-
-def report(cfg: StudyConfig, out: Path, *, results_md: Path | None = None) -> dict[str, Any]:
-    """Aggregate whatever is finished under ``out``: JSON, Markdown tables, PNG plots."""
-    n_boot = cfg.bootstrap
-    res: dict[str, Any] = {"config": cfg.to_dict(), "policies": {}, "sweep": {}, "diff": {}}
-    expert_p = out / "eval" / "expert.json"
-    expert = json.loads(expert_p.read_text()) if expert_p.exists() else []
-    lk_p = out / "eval" / "lane_keep.json"
-    lane_keep = json.loads(lk_p.read_text()) if lk_p.exists() else []
-    sc = list(cfg.scenarios)
-    if expert:
-        res["policies"]["expert"] = _summarise(
-            [r for r in expert if r["scenario"] in sc], sc, n_boot
-        )
-    if lane_keep:
-        res["policies"]["lane_keep"] = _summarise(lane_keep, sc, n_boot)
-    for other in ("pure_pursuit", "pid"):
-        p_other = out / "eval" / f"lane_keep_{other}.json"
-        if other != cfg.controller and p_other.exists():
-            res["policies"][f"lane_keep ({other})"] = _summarise(
-                json.loads(p_other.read_text()), sc, n_boot
-            )
-    rows_by_variant: dict[str, list[dict[str, Any]]] = {}
-    for v in cfg.variants:
-        rows = _load_rows(out, cfg.main_noise, v, cfg.train_seeds)
-        if rows:
-            rows_by_variant[v] = rows
-            res["policies"][v] = _summarise(rows, sc, n_boot)
-            res["policies"][v]["openloop"] = _openloop(out, cfg.main_noise, v, cfg.train_seeds)
-    if "base" in rows_by_variant:
-        for v, rows in rows_by_variant.items():
-            if v == "base":
-                continue
-            res["diff"][v] = {
-                group: {
-                    k: _paired_diff(
-                        [r for r in rows if r["scenario"] in members],
-                        [r for r in rows_by_variant["base"] if r["scenario"] in members],
-                        k,
-                        n_boot,
-                    ).as_dict()
-                    for k in ("b2d_success", "driving_score", "collision")
+    for name in ("expert", "lane_keep_pure_pursuit", "lane_keep_pid"):
+        p = out / "eval" / f"{name}.json"
+        if p.exists():
+            rows = json.loads(p.read_text())["rows"]
+            bundle["episodes"][name] = [[r.get(k) for k in _ROW_KEYS] for r in rows]
+    for spec in cfg.runs:
+        for seed in range(min(spec.seeds, cfg.seeds or spec.seeds)):
+            p = _eval_path(out, spec, seed)
+            s = _run_dir(out, spec, seed) / "summary.json"
+            if s.exists():
+                info = json.loads(s.read_text())
+                keep = {
+                    k: info.get(k)
+                    for k in (
+                        "train_s",
+                        "epochs_run",
+                        "best_epoch",
+                        "best_val_loss",
+                        "samples_per_s",
+                        "train_samples_per_epoch",
+                        "class_counts",
+                    )
                 }
-                for group, members in (("all", sc), ("ability", ABILITY_SCENARIOS))
-            }
-    for noise in cfg.sweep_noises:
-        for v in cfg.sweep_variants:
-            rows = [
-                r
-                for r in _load_rows(out, noise, v, cfg.train_seeds)
-                if r["scenario"] in cfg.sweep_scenarios
-            ]
-            if rows:
-                summary = _summarise(rows, list(cfg.sweep_scenarios), n_boot)
-                summary["openloop"] = _openloop(out, noise, v, cfg.train_seeds)
-                res["sweep"][f"{v}@{noise}"] = summary
-    timings_p = out / "timings.json"
-    res["timings"] = json.loads(timings_p.read_text()) if timings_p.exists() else {}
-    res["trained_runs"] = (
-        sorted(
-            str(p.parent.relative_to(out / "runs")) for p in (out / "runs").glob("*/*/summary.json")
-        )
-        if (out / "runs").exists()
-        else []
-    )
-    _write_json(out / "results.json", res)
-    tables = _tables(cfg, res)
-    (out / "tables.md").write_text(tables)
-    figures = _figures(cfg, out, res)
-    if results_md is not None:
-        _results_md(cfg, out, res, tables, figures, results_md)
+                keep["val"] = {
+                    k: info["val"].get(k) for k in ("l2_avg_2s", "l2_clean_avg_2s", "lane_acc")
+                }
+                keep["val_decision"] = {
+                    k: info.get("val_decision", {}).get(k) for k in ("l2_avg_2s", "l2_clean_avg_2s")
+                }
+                bundle["runs"].setdefault(spec.key, {})[str(seed)] = keep
+            if p.exists():
+                data = json.loads(p.read_text())
+                rows = [[r.get(k) for k in _ROW_KEYS] for r in data["rows"]]
+                bundle["episodes"].setdefault(spec.key, []).extend(rows)
+                bundle["runs"].setdefault(spec.key, {}).setdefault(str(seed), {})["eval_s"] = data[
+                    "eval_s"
+                ]
+    return bundle
+
+
+def _matrix(
+    bundle: dict[str, Any], key: str, scenarios: Sequence[str], metric: str = "b2d_success"
+) -> tuple[np.ndarray, list[int], list[tuple[str, int]]]:
+    """(seeds, episodes) matrix of ``metric`` of a policy on ``scenarios``; complete seeds only."""
+    cols = bundle["columns"]
+    i_sc, i_seed, i_ts, i_m = (cols.index(c) for c in ("scenario", "seed", "train_seed", metric))
+    rows = [r for r in bundle["episodes"].get(key, []) if r[i_sc] in scenarios]
+    episodes = sorted({(r[i_sc], int(r[i_seed])) for r in rows})
+    seeds = sorted({r[i_ts] for r in rows}, key=lambda s: (s is None, s))
+    table: dict[Any, dict[tuple[str, int], float]] = {}
+    for r in rows:
+        table.setdefault(r[i_ts], {})[(r[i_sc], int(r[i_seed]))] = float(r[i_m])
+    seeds = [s for s in seeds if len(table[s]) == len(episodes)]
+    if not seeds or not episodes:
+        return np.zeros((0, 0)), [], []
+    m = np.array([[table[s][e] for e in episodes] for s in seeds])
+    return m, seeds, episodes
+
+
+def _cell(
+    bundle: dict[str, Any],
+    key: str,
+    scenarios: Sequence[str],
+    n_boot: int,
+    metric: str = "b2d_success",
+) -> dict[str, Any] | None:
+    from .stats import crossed_bootstrap, t_interval
+
+    m, seeds, episodes = _matrix(bundle, key, scenarios, metric)
+    if m.size == 0:
+        return None
+    seed_means = m.mean(axis=1)
+    return {
+        "mean": float(m.mean()),
+        "per_seed": [float(v) for v in seed_means],
+        "seeds": [s for s in seeds],
+        "episodes": len(episodes),
+        "t": t_interval(seed_means).as_dict(),
+        "boot": crossed_bootstrap(m, n=n_boot, seed=0).as_dict(),
+    }
+
+
+def _contrast(
+    bundle: dict[str, Any], a: str, b: str, scenarios: Sequence[str], n_boot: int
+) -> dict[str, Any] | None:
+    from .stats import crossed_bootstrap_diff, sign_test, welch_interval
+
+    ma, sa, ea = _matrix(bundle, a, scenarios)
+    mb, sb, eb = _matrix(bundle, b, scenarios)
+    if ma.size == 0 or mb.size == 0 or ea != eb:
+        return None
+    pa, pb = ma.mean(1), mb.mean(1)
+    common = sorted(set(sa) & set(sb), key=lambda s: (s is None, s))
+    wins = sum(1 for s in common if pa[sa.index(s)] > pb[sb.index(s)])
+    losses = sum(1 for s in common if pa[sa.index(s)] < pb[sb.index(s)])
+    return {
+        "diff": float(ma.mean() - mb.mean()),
+        "welch": welch_interval(pa, pb).as_dict(),
+        "boot": crossed_bootstrap_diff(ma, mb, n=n_boot, seed=0).as_dict(),
+        "seed_wins": wins,
+        "seed_losses": losses,
+        "sign_p": sign_test(wins, losses),
+        "seeds": [len(sa), len(sb)],
+        "episodes": len(ea),
+    }
+
+
+def _verdict(c: dict[str, Any] | None) -> str:
+    """Plain words for a contrast: both intervals must agree for a directional claim."""
+    if c is None:
+        return "not measured"
+    lo = max(c["welch"]["low"], c["boot"]["low"])
+    hi = min(c["welch"]["high"], c["boot"]["high"])
+    if lo > 0:
+        return "positive (both intervals above 0)"
+    if hi < 0:
+        return "negative (both intervals below 0)"
+    if c["boot"]["low"] > 0 or c["welch"]["low"] > 0:
+        return "inconclusive (one interval above 0, the other includes 0)"
+    if c["boot"]["high"] < 0 or c["welch"]["high"] < 0:
+        return "inconclusive (one interval below 0, the other includes 0)"
+    return "no detectable difference (both intervals include 0)"
+
+
+def analyse(bundle: dict[str, Any]) -> dict[str, Any]:
+    """Cells, contrasts and verdicts of a bundle (pure function of the bundle)."""
+    cfg = bundle["config"]
+    n_boot = int(cfg["bootstrap"])
+    main_sc = [s for s, _ in cfg["test_episodes"]]
+    ability = [s for s in ("merge", "overtake") if s in main_sc]
+    sweep_sc = ability + [s for s, _ in cfg["sweep_episodes"]]
+    res: dict[str, Any] = {"cells": {}, "contrasts": {}, "sweep": {}}
+    policies = list(bundle["episodes"])
+    for key in policies:
+        cells: dict[str, Any] = {}
+        for sc in [*main_sc, *[s for s, _ in cfg["sweep_episodes"]]]:
+            c = _cell(bundle, key, [sc], n_boot)
+            if c is not None:
+                cells[sc] = c
+                cells[sc + ":lane_departure_time"] = _cell(
+                    bundle, key, [sc], n_boot, "lane_departure_time"
+                )
+                cells[sc + ":collision"] = _cell(bundle, key, [sc], n_boot, "collision")
+        c = _cell(bundle, key, ability, n_boot)
+        if c is not None:
+            cells["ability"] = c
+        res["cells"][key] = cells
+    pairs = [
+        ("all@moderate", "base@moderate", "primary: PGS_All - PGS_Base"),
+        ("stps@moderate", "base@moderate", "STPS over Base"),
+        ("stps_mtps@moderate", "stps@moderate", "MTPS over Base+STPS"),
+        ("stps_mtps@moderate", "base@moderate", "Base+STPS+MTPS - Base"),
+        ("all@moderate", "stps_mtps@moderate", "NTPS over Base+STPS+MTPS"),
+        ("ntps@moderate", "base@moderate", "NTPS alone over Base"),
+        ("self@moderate", "all@moderate", "PGS_self - PGS_All"),
+        ("stps_mtps@moderate", "stps_mtps_unw@moderate", "control: class weights in MTPS"),
+        ("stps_mtps_unw@moderate", "base@moderate", "control: MTPS (unweighted) - Base"),
+        ("stps_mtps@moderate", "topo_imit@moderate", "control: MTPS label vs WTA topology head"),
+        ("topo_imit@moderate", "base@moderate", "control: topology head alone - Base"),
+        ("base_w@moderate", "base@moderate", "control: sample weights in Base"),
+        ("stps_mtps@moderate", "base_w@moderate", "control: MTPS vs reweighted Base"),
+        ("base_ego@moderate", "base@moderate", "ablation: ego dynamics inputs"),
+    ]
+    for a, b, label in pairs:
+        c = _contrast(bundle, a, b, ability, n_boot)
+        if c is not None:
+            c["label"] = label
+            c["verdict"] = _verdict(c)
+            res["contrasts"][f"{a} - {b}"] = c
+    for a, b in (("all", "base"),):
+        for noise in ("clean", "moderate", "strong"):
+            for sc in sweep_sc:
+                c = _contrast(bundle, f"{a}@{noise}", f"{b}@{noise}", [sc], n_boot)
+                if c is not None:
+                    c["verdict"] = _verdict(c)
+                    res["sweep"][f"{noise}:{sc}"] = c
     return res
 
 
-def _other_lk(pol: dict[str, Any]) -> list[str]:
-    return [n for n in pol if n.startswith("lane_keep (")]
+def status(cfg: StudyConfig, bundle: dict[str, Any]) -> dict[str, Any]:
+    """Which (run, seed) are evaluated, per tier."""
+    done = {k: {int(s) for s in v if "eval_s" in v[s]} for k, v in bundle["runs"].items()}
+    tiers: dict[int, list[int]] = {}
+    missing = []
+    for spec, seed in jobs(cfg):
+        ok = seed in done.get(spec.key, set())
+        t = tiers.setdefault(spec.tier, [0, 0])
+        t[0] += int(ok)
+        t[1] += 1
+        if not ok:
+            missing.append(f"{spec.key}/s{seed}")
+    complete = not missing
+    return {"complete": complete, "tiers": tiers, "missing": missing}
 
 
-def _tables(cfg: StudyConfig, res: dict[str, Any]) -> str:
-    pol = res["policies"]
-    names = [n for n in ("expert", "lane_keep", *_other_lk(pol), *cfg.variants) if n in pol]
-    ab = [s for s in ABILITY_SCENARIOS if s in cfg.scenarios]
-    lines = [
-        "### Table 3 in closed loop: success rate % (Bench2Drive-style), mean [95 % CI]",
-        "",
-        "| policy | seeds | Avg. L2 2 s (val) | Merging | Overtaking | **Mean** | Give Way "
-        "(intersection) | all 5 scenarios | Driving Score (all) |",
-        "|---|---|---|---|---|---|---|---|---|",
+# ----------------------------------------------------------------------------- tables
+def _pct(d: dict[str, Any] | None, key: str = "t") -> str:
+    if not d:
+        return "-"
+    iv = d[key]
+    lo = "-inf" if not np.isfinite(iv["low"]) else f"{100 * iv['low']:.1f}"
+    hi = "inf" if not np.isfinite(iv["high"]) else f"{100 * iv['high']:.1f}"
+    return f"{100 * iv['mean']:.1f} [{lo}, {hi}]"
+
+
+def _per_seed(d: dict[str, Any] | None) -> str:
+    if not d:
+        return "-"
+    return " / ".join(f"{100 * v:.0f}" for v in d["per_seed"])
+
+
+def _label(key: str) -> str:
+    name, _, noise = key.partition("@")
+    return PAPER_NAMES.get(name, name) + ("" if noise in ("", "moderate") else f" @{noise}")
+
+
+def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
+    """The Markdown tables of an analysed bundle."""
+    cfg = bundle["config"]
+    cells = res["cells"]
+    main_sc = [s for s, _ in cfg["test_episodes"]]
+    order = ["expert", "lane_keep_pure_pursuit", "lane_keep_pid"] + [
+        f"{r['name']}@moderate" for r in cfg["runs"] if r["noise"] == "moderate"
     ]
-    for n in names:
-        p = pol[n]
-        ol = p.get("openloop") or {}
-        l2 = f"{ol['l2_avg_2s']:.3f}" if ol else "-"
-        seeds = str(len(p.get("train_seeds", []))) if n in cfg.variants else "-"
-        cells = [
-            _c(p.get(s, {}).get("b2d_success")).fmt(100) if s in p else "-"
-            for s in ("merge", "overtake")
-        ]
-        mean = _c(p["ability_mean"]["b2d_success"]).fmt(100) if ab else "-"
-        gw = _c(p["intersection"]["b2d_success"]).fmt(100) if "intersection" in p else "-"
-        label = PAPER_NAMES.get(n, n)
+    lines = [
+        "### Table 3 in closed loop (moderate executed noise): success % (Bench2Drive-style)",
+        "",
+        "Mean over seeds with the 95 % t-interval over the per-seed means, then the crossed "
+        "bootstrap interval (seeds x the same episodes); per-seed values in the last column. "
+        "Avg. L2 2 s = open-loop on `val` against the logged (noisy) expert, mean over seeds.",
+        "",
+        "| policy | seeds | Avg. L2 2 s | L2 to clean | Merging | Overtaking "
+        "| **Mean (M+O)** t-interval | Mean bootstrap | highway | Mean per seed |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for key in order:
+        if key not in cells or not cells[key]:
+            continue
+        c = cells[key]
+        runs = bundle["runs"].get(key, {})
+        l2 = [v["val"]["l2_avg_2s"] for v in runs.values() if v.get("val")]
+        l2c = [v["val"]["l2_clean_avg_2s"] for v in runs.values() if v.get("val")]
+        n_seeds = len(c.get("ability", {}).get("per_seed", [])) if "@" in key else "-"
         lines.append(
-            f"| {label} | {seeds} | {l2} | {cells[0]} | {cells[1]} | **{mean}** | {gw} "
-            f"| {_c(p['all']['b2d_success']).fmt(100)} | {_c(p['all']['driving_score']).fmt()} |"
+            f"| {_label(key)} | {n_seeds} | {f'{np.mean(l2):.3f}' if l2 else '-'} "
+            f"| {f'{np.mean(l2c):.3f}' if l2c else '-'} "
+            f"| {_pct(c.get('merge'))} | {_pct(c.get('overtake'))} | **{_pct(c.get('ability'))}** "
+            f"| {_pct(c.get('ability'), 'boot')} | {_pct(c.get('highway'))} "
+            f"| {_per_seed(c.get('ability')) if '@' in key else '-'} |"
         )
     lines += [
         "",
-        "### Per scenario: success % / Driving Score / route completion % / collision %",
+        "### Contrasts on the Merging+Overtaking mean (success points), same episodes",
         "",
-        "| policy | " + " | ".join(cfg.scenarios) + " |",
-        "|---|" + "---|" * len(cfg.scenarios),
+        "Welch interval over seed means; crossed bootstrap (seeds of each variant resampled "
+        "independently, one episode resample shared); seed wins/losses compare per-seed "
+        "means by seed index (sign test, two-sided). Verdict: a direction is claimed only "
+        "when both intervals exclude 0.",
+        "",
+        "| contrast | seeds | diff | Welch 95 % | bootstrap 95 % | wins/losses (p) | verdict |",
+        "|---|---|---|---|---|---|---|",
     ]
-    for n in names:
-        p = pol[n]
-        cells = []
-        for s in cfg.scenarios:
-            if s not in p or p[s]["b2d_success"]["n"] == 0:
-                cells.append("-")
+    for key, c in res["contrasts"].items():
+        a, b = key.split(" - ")
+        lines.append(
+            f"| {c['label']} ({_label(a)} - {_label(b)}) | {c['seeds'][0]} vs {c['seeds'][1]} "
+            f"| {100 * c['diff']:+.1f} | {_pct({'t': c['welch']})} | {_pct({'t': c['boot']})} "
+            f"| {c['seed_wins']}/{c['seed_losses']} ({c['sign_p']:.3f}) | {c['verdict']} |"
+        )
+    sweep_sc = [s for s in ("merge", "overtake") if s in main_sc] + [
+        s for s, _ in cfg["sweep_episodes"]
+    ]
+    lines += [
+        "",
+        "### Executed-noise sweep: success % (t-interval) / lane-departure s per episode / "
+        "open-loop L2 to the clean expert path",
+        "",
+        "| noise | policy | seeds | " + " | ".join(sweep_sc) + " | L2 to clean (val) |",
+        "|---|---|---|" + "---|" * len(sweep_sc) + "---|",
+    ]
+    for noise in ("clean", "moderate", "strong"):
+        for name in ("base", "all"):
+            key = f"{name}@{noise}"
+            if key not in cells or not cells[key]:
                 continue
-            cells.append(
-                f"{100 * p[s]['b2d_success']['mean']:.0f} / {p[s]['driving_score']['mean']:.1f}"
-                f" / {p[s]['route_completion']['mean']:.0f} / {100 * p[s]['collision']['mean']:.0f}"
-            )
-        lines.append(f"| {PAPER_NAMES.get(n, n)} | " + " | ".join(cells) + " |")
-    if res["diff"]:
-        lines += [
-            "",
-            "### Paired difference to PGS_Base on the same episodes, mean [95 % CI]",
-            "",
-            "| variant | Δ success % (Merging+Overtaking) | Δ success % (all) | Δ DS (all) "
-            "| Δ collision % (all) |",
-            "|---|---|---|---|---|",
-        ]
-        for v, d in res["diff"].items():
+            c = cells[key]
+            runs = bundle["runs"].get(key, {})
+            l2c = [v["val"]["l2_clean_avg_2s"] for v in runs.values() if v.get("val")]
+            parts = []
+            for sc in sweep_sc:
+                ldt = c.get(sc + ":lane_departure_time")
+                parts.append(f"{_pct(c.get(sc))} / {ldt['mean']:.2f}" if c.get(sc) and ldt else "-")
+            n_seeds = max((len(c[sc]["per_seed"]) for sc in sweep_sc if sc in c), default=0)
             lines.append(
-                f"| {PAPER_NAMES.get(v, v)} | {_c(d['ability']['b2d_success']).fmt(100)} "
-                f"| {_c(d['all']['b2d_success']).fmt(100)} | {_c(d['all']['driving_score']).fmt()} "
-                f"| {_c(d['all']['collision']).fmt(100)} |"
+                f"| {noise} | {PAPER_NAMES[name]} | {n_seeds} | "
+                + " | ".join(parts)
+                + f" | {f'{np.mean(l2c):.3f}' if l2c else '-'} |"
             )
     if res["sweep"]:
         lines += [
             "",
-            "### Expert-noise sweep (" + " + ".join(cfg.sweep_scenarios) + "), mean [95 % CI]",
+            "PGS_All - PGS_Base per noise level and scenario (success points):",
             "",
-            "| noise | variant | seeds | Avg. L2 2 s (val, noisy label) | L2 to clean expert "
-            "| success % | Driving Score | collision % |",
-            "|---|---|---|---|---|---|---|---|",
+            "| noise | scenario | diff | Welch 95 % | bootstrap 95 % | verdict |",
+            "|---|---|---|---|---|---|",
         ]
-        for noise in cfg.sweep_noises:
-            for v in cfg.sweep_variants:
-                key = f"{v}@{noise}"
-                if key not in res["sweep"]:
-                    continue
-                p = res["sweep"][key]
-                ol = p.get("openloop") or {}
-                lines.append(
-                    f"| {noise} | {PAPER_NAMES.get(v, v)} | {len(p['train_seeds'])} "
-                    f"| {ol.get('l2_avg_2s', float('nan')):.3f} "
-                    f"| {ol.get('l2_clean_avg_2s', float('nan')):.3f} "
-                    f"| {_c(p['all']['b2d_success']).fmt(100)} "
-                    f"| {_c(p['all']['driving_score']).fmt()} "
-                    f"| {_c(p['all']['collision']).fmt(100)} |"
-                )
+        for key, c in res["sweep"].items():
+            noise, sc = key.split(":")
+            lines.append(
+                f"| {noise} | {sc} | {100 * c['diff']:+.1f} | {_pct({'t': c['welch']})} "
+                f"| {_pct({'t': c['boot']})} | {c['verdict']} |"
+            )
     lines += [
         "",
-        "Paper (Bench2Drive, Table 3) for comparison: "
-        + "; ".join(
-            f"{PAPER_NAMES[v]} L2 {a} / Merging {m} / Overtaking {o} / Mean {mean}"
-            for v, (a, m, o, mean) in PAPER_TABLE3.items()
-        )
-        + ".",
+        "### Training runs (mean over seeds)",
+        "",
+        "| model | seeds | epochs run | best epoch | train s | samples/s | val L2 2 s "
+        "| val L2 decision frames | closed-loop s |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
+    for key, runs in bundle["runs"].items():
+        vals = [v for v in runs.values() if v.get("train_s") is not None]
+        if not vals:
+            continue
+
+        def m(f: Any, vals: list[dict[str, Any]] = vals) -> str:
+            xs = [f(v) for v in vals]
+            xs = [x for x in xs if x is not None]
+            return f"{np.mean(xs):.3g}" if xs else "-"
+
+        lines.append(
+            f"| {_label(key)} | {len(vals)} | {m(lambda v: v['epochs_run'])} "
+            f"| {m(lambda v: v['best_epoch'])} | {m(lambda v: v['train_s'])} "
+            f"| {m(lambda v: v['samples_per_s'])} | {m(lambda v: v['val']['l2_avg_2s'])} "
+            f"| {m(lambda v: v['val_decision'].get('l2_avg_2s'))} "
+            f"| {m(lambda v: v.get('eval_s'))} |"
+        )
     return "\n".join(lines) + "\n"
 
 
-# ----------------------------------------------------------------------------- figures
-def _figures(cfg: StudyConfig, out: Path, res: dict[str, Any]) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
-    fig_dir = out / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    paths: list[Path] = []
-    pol = res["policies"]
-    names = [n for n in ("expert", "lane_keep", *cfg.variants) if n in pol]
-    if names:
-        fig = Figure(figsize=(9, 3.4))
-        for i, (metric, scale, title) in enumerate(
-            (
-                ("b2d_success", 100, "success rate % (all scenarios)"),
-                ("driving_score", 1, "Driving Score (all scenarios)"),
-            )
-        ):
-            ax = fig.add_subplot(1, 2, i + 1)
-            cells = [_c(pol[n]["all"][metric]) for n in names]
-            x = np.arange(len(names))
-            mean = np.array([scale * c.mean for c in cells])
-            err = np.array(
-                [
-                    [scale * (c.mean - c.low) for c in cells],
-                    [scale * (c.high - c.mean) for c in cells],
-                ]
-            )
-            colors = ["0.6" if n in ("expert", "lane_keep") else "tab:blue" for n in names]
-            colors = [
-                ("tab:orange" if n in ("all",) else c) for n, c in zip(names, colors, strict=True)
-            ]
-            ax.bar(x, mean, yerr=err, color=colors, capsize=3)
-            ax.set_xticks(
-                x,
-                [PAPER_NAMES.get(n, n).replace("PGS_", "") for n in names],
-                rotation=35,
-                ha="right",
-                fontsize=8,
-            )
-            ax.set_title(title, fontsize=9)
-            ax.grid(axis="y", alpha=0.3)
-        fig.tight_layout()
-        p = fig_dir / "ablation_bars.png"
-        fig.savefig(p, dpi=90)
-        paths.append(p)
-    if res["sweep"]:
-        fig = Figure(figsize=(5, 3.2))
-        ax = fig.add_subplot(1, 1, 1)
-        for j, v in enumerate(cfg.sweep_variants):
-            xs, ms, lo, hi = [], [], [], []
-            for i, noise in enumerate(cfg.sweep_noises):
-                key = f"{v}@{noise}"
-                if key in res["sweep"]:
-                    c = _c(res["sweep"][key]["all"]["b2d_success"])
-                    xs.append(i + 0.08 * (j - 0.5))
-                    ms.append(100 * c.mean)
-                    lo.append(100 * (c.mean - c.low))
-                    hi.append(100 * (c.high - c.mean))
-            if xs:
-                ax.errorbar(
-                    xs, ms, yerr=[lo, hi], marker="o", capsize=3, label=PAPER_NAMES.get(v, v)
-                )
-        ax.set_xticks(range(len(cfg.sweep_noises)), list(cfg.sweep_noises))
-        ax.set_ylabel("success rate %")
-        ax.set_title("expert-noise sweep (" + " + ".join(cfg.sweep_scenarios) + ")", fontsize=9)
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
-        fig.tight_layout()
-        p = fig_dir / "noise_sweep.png"
-        fig.savefig(p, dpi=90)
-        paths.append(p)
-    rollout = _rollout_figure(cfg, out, fig_dir)
-    if rollout is not None:
-        paths.append(rollout)
-    return paths
-
-
-def _rollout_figure(cfg: StudyConfig, out: Path, fig_dir: Path) -> Path | None:
-    """Closed-loop rollouts of expert / base / all on the first test episode (recorded)."""
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Polygon
-
-    from .closed_loop import EpisodeConfig, ModelPolicy, run_episode, run_expert
-    from .train import load_checkpoint
-
-    seed0 = cfg.train_seeds[0]
-    ckpts = {v: _run_dir(out, cfg.main_noise, v, seed0) / "checkpoint.pt" for v in ("base", "all")}
-    if not all(p.exists() for p in ckpts.values()):
-        return None
-    rows = [s for s in cfg.rollout_scenarios if s in cfg.scenarios]
-    if not rows:
-        return None
-    ep_cfg = EpisodeConfig(duration=cfg.duration, controller=cfg.controller, record=True)
-    seed = split_seeds("test", 1)[0]
-    fig = Figure(figsize=(10, 2.6 * len(rows)))
-    for i, sc in enumerate(rows):
-        expert = run_expert(sc, seed, ep_cfg)
-        runs = [("expert (IDM)", expert)]
-        for v, path in ckpts.items():
-            model, _ = load_checkpoint(path)
-            r = run_episode(
-                ModelPolicy(model, v), sc, seed, ep_cfg, reference_distance=expert.progress
-            )
-            runs.append((PAPER_NAMES[v], r))
-        for j, (label, r) in enumerate(runs):
-            ax = fig.add_subplot(len(rows), 3, 3 * i + j + 1)
-            ego = np.array([s["ego"] for s in r.snapshots])
-            xmin, xmax = ego[:, 0].min() - 15, ego[:, 0].max() + 25
-            ymin, ymax = ego[:, 1].min() - 12, ego[:, 1].max() + 12
-            for lane in r.lanes:
-                inside = (lane[:, 0] > xmin) & (lane[:, 0] < xmax)
-                if inside.any():
-                    ax.plot(lane[:, 0], -lane[:, 1], color="0.85", lw=0.8, zorder=0)
-            for k, s in enumerate(r.snapshots):
-                if k % 4:
-                    continue
-                alpha = 0.25 + 0.75 * k / max(1, len(r.snapshots) - 1)
-                for o in s["others"]:
-                    if xmin < o[0] < xmax and ymin < o[1] < ymax:
-                        ax.add_patch(
-                            Polygon(_box(o), closed=True, color="0.4", alpha=alpha * 0.5, lw=0)
-                        )
-                ax.add_patch(
-                    Polygon(_box(s["ego"]), closed=True, color="tab:purple", alpha=alpha, lw=0)
-                )
-                if len(s["plan"]):
-                    ax.plot(s["plan"][:, 0], -s["plan"][:, 1], color="tab:orange", lw=0.8)
-            ax.plot(ego[:, 0], -ego[:, 1], color="tab:purple", lw=1.0)
-            m = r.metrics
-            status = (
-                "ok"
-                if r.b2d_success
-                else ("collision" if m.collision else ("off-road" if m.off_road else "not arrived"))
-            )
-            ax.set_title(f"{sc}: {label} - {status}, DS {m.driving_score:.0f}", fontsize=8)
-            ax.set_xlim(xmin, xmax)
-            ax.set_ylim(-ymax, -ymin)
-            if xmax - xmin < 3 * (ymax - ymin):
-                ax.set_aspect("equal", adjustable="datalim")
-            else:
-                ax.set_ylabel("lateral (stretched), m", fontsize=6)
-            ax.tick_params(labelsize=6)
-    fig.tight_layout()
-    p = fig_dir / "rollouts.png"
-    fig.savefig(p, dpi=80)
-    return p
-
-
-def _box(state: np.ndarray) -> np.ndarray:
-    """Corners of a (x, y, heading, length, width) box in plot coordinates (y flipped)."""
-    x, y, h, length, width = (float(v) for v in state[:5])
-    c, s = np.cos(h), np.sin(h)
-    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [length / 2, width / 2]
-    pts = np.stack(
-        [x + c * local[:, 0] - s * local[:, 1], y + s * local[:, 0] + c * local[:, 1]], 1
-    )
-    pts[:, 1] *= -1
-    return pts
-
-
-# ----------------------------------------------------------------------------- RESULTS.md
-def _results_md(
-    cfg: StudyConfig,
-    out: Path,
-    res: dict[str, Any],
-    tables: str,
-    figures: list[Path],
-    path: Path,
-) -> None:
+def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Path) -> None:
+    cfg_d = bundle["config"]
+    cfg = _config_from_dict(cfg_d)
+    st = status(cfg, bundle)
     discussion = "_(No discussion yet: write it between the markers; regeneration keeps it.)_"
     if path.exists():
         old = path.read_text()
         if DISCUSSION_START in old and DISCUSSION_END in old:
             discussion = old.split(DISCUSSION_START, 1)[1].split(DISCUSSION_END, 1)[0].strip()
-    fig_dir = path.parent / "figures"
-    fig_dir.mkdir(parents=True, exist_ok=True)
-    shown = []
-    for f in figures:
-        if f.stat().st_size < 300_000:
-            shutil.copyfile(f, fig_dir / f.name)
-            shown.append(f.name)
-    main_total = len(cfg.variants) * len(cfg.train_seeds)
-    main_done = sum(
-        1
-        for v in cfg.variants
-        for s in cfg.train_seeds
-        if _eval_path(out, cfg.main_noise, v, s).exists()
-    )
-    sweep_total = (
-        len([n for n in cfg.sweep_noises if n != cfg.main_noise])
-        * len(cfg.sweep_variants)
-        * len(cfg.train_seeds)
-    )
-    sweep_done = sum(
-        1
-        for n in cfg.sweep_noises
-        if n != cfg.main_noise
-        for v in cfg.sweep_variants
-        for s in cfg.train_seeds
-        if _eval_path(out, n, v, s).exists()
-    )
-    complete = main_done == main_total and sweep_done == sweep_total
-    t = res["timings"]
-    status = (
-        "complete"
-        if complete
-        else f"PARTIAL: {main_done}/{main_total} ablation models and {sweep_done}/{sweep_total} "
-        "noise-sweep models evaluated; the tables show only what is finished"
-    )
+    tiers = ", ".join(f"tier {t}: {d}/{n}" for t, (d, n) in sorted(st["tiers"].items()))
+    state = "complete" if st["complete"] else f"PARTIAL ({tiers} (run, seed) pairs evaluated)"
+    t = bundle["timings"]
     lines = [
         "# Closed-loop PGS ablation on highway-env (reference VAD-like planner)",
         "",
-        "Generated by `python -m examples.vad_like.study` from `" + str(out) + "` "
-        "(regenerate with `--report-only`). Status: **" + status + "**.",
+        "Generated by `python -m examples.vad_like.study --report-only` from "
+        "[`results/study.json`](results/study.json) (the compact per-episode / per-seed "
+        f"results of the study). Status: **{state}**.",
         "",
+    ]
+    if st["missing"]:
+        lines += [
+            "Not evaluated (yet): " + ", ".join(st["missing"]) + ". Rows and contrasts below use "
+            "only the finished (run, seed) pairs; a missing row was not measured.",
+            "",
+        ]
+    lines += [
         "## Setup",
         "",
-        "Commands: `python -m examples.vad_like.study` (full study, resumable; this file), "
-        "`python -m examples.vad_like.study --report-only` (tables, plots and this file from "
-        "what is finished), `python -m examples.vad_like.study --quick` (smoke run, "
-        "`outputs/study_quick`, does not touch this file). Run from the repository root with "
-        "`PYTHONPATH=src` (or the package installed) and `OMP_NUM_THREADS=1`.",
-        "",
-        f"- Data: `train` seeds 0..{cfg.train_episodes - 1} and `val` seeds "
-        f"100000..{100000 + cfg.val_episodes - 1}, each for all {len(SCENARIO_NAMES)} scenarios "
-        "(highway, overtake, merge, roundabout, intersection), IDM/MOBIL expert, perceived "
-        "(noisy) lanes and agents; expert-label noise of the ablation: "
-        f"`{cfg.main_noise}` = {NOISE_LEVELS[cfg.main_noise]}.",
-        f"- Training: every variant {', '.join(cfg.variants)} with seeds {list(cfg.train_seeds)}, "
-        f"{cfg.epochs} epochs, batch {cfg.batch_size}, lr {cfg.lr}, d_model {cfg.d_model}, "
-        f"max_steps {cfg.max_steps} (same data and budget for all).",
-        f"- Closed loop: `test` seeds 101000..{101000 + cfg.test_episodes - 1} per scenario, "
-        f"{cfg.duration:.0f} s episodes (routes may end earlier), replanning at 2 Hz, "
-        f"`{cfg.controller}` follower at 10 Hz through `ContinuousAction`; success = no "
-        "collision, never off-road, not terminated early and route completion >= 80 % of the "
-        "clean IDM expert's distance on the same seed (Bench2Drive-style); Driving Score = "
-        "route completion x infraction penalties (`examples/vad_like/metrics.py`).",
-        "- CIs: 95 % hierarchical bootstrap (training seeds, then episodes), "
-        f"{cfg.bootstrap} replicates; differences to base are paired on episodes.",
-        "- Ability columns: Merging = merge, Overtaking = overtake (a stopped or slow vehicle "
-        "in the ego lane), Give Way = intersection; **Mean** = Merging and Overtaking, as in "
-        "the paper's Table 3. There is no braking-lead-vehicle scenario, so no Emergency "
-        "Brake column; highway (lane following) and roundabout have no Bench2Drive column.",
+        "- Data: `train` episodes "
+        + ", ".join(f"{s} {n}" for s, n in cfg_d["train_episodes"])
+        + f"; `val` {cfg_d['val_episodes']} per scenario. The IDM/MOBIL expert sees vehicles "
+        "and static objects only within 80 m, the range in which the model perceives them "
+        "(static `road.objects`, e.g. the merge ramp's closed end, are agents); the overtake "
+        "obstacle starts 80-150 m ahead, so the decision falls mid-episode. The expert "
+        "*executes* its noise (lateral oscillation + drift to the outside of curves), and "
+        "starts from a seeded perturbation (lateral +-1 m, heading +-0.08 rad, speed "
+        "x0.85-1.1) so the data holds recovery manoeuvres (a DART-style alternative to "
+        "DAgger: no model in the loop, the expert's own corrections are the labels).",
+        f"- Training: the same rule for every model: at most {cfg_d['epochs']} epochs, early "
+        f"stopping on the validation loss with patience {cfg_d['patience']} (best epoch "
+        f"kept), decision frames x{cfg_d['oversample']}, batch {cfg_d['batch_size']}, lr "
+        f"{cfg_d['lr']}, d_model {cfg_d['d_model']}, {cfg_d['num_modes']} agent modes; yaw "
+        "rate and acceleration masked from the ego state "
+        f"({cfg_d['mask_ego_dynamics']}) except in `base_ego`.",
+        "- Closed loop: `test` seeds from 101000, "
+        + ", ".join(f"{s} {n}" for s, n in cfg_d["test_episodes"])
+        + " (+ "
+        + ", ".join(f"{s} {n}" for s, n in cfg_d["sweep_episodes"])
+        + f" for the sweep models), {cfg_d['duration']:.0f} s, replanning at 2 Hz, "
+        f"`{cfg_d['controller']}` follower at 10 Hz; success = no collision, never off-road, "
+        "not terminated early, route completion >= 80 % of the clean expert's distance.",
+        "- Statistics: every model drives the same episodes. t-intervals over per-seed means; "
+        "crossed bootstrap (seeds and episodes resampled independently, the same episode "
+        f"resample for all seeds and both sides of a contrast), {cfg_d['bootstrap']} "
+        "replicates. **Primary contrast, declared before running:** PGS_All - PGS_Base on "
+        "the Merging+Overtaking mean success, moderate noise.",
         "",
         "## Results",
         "",
-        tables,
-        "## Plots",
-        "",
-    ]
-    for name in shown:
-        lines.append(f"![{name}](figures/{name})")
-        lines.append("")
-    lines += [
-        "`rollouts.png`: the first test episode of each drawn scenario; purple = ego (boxes "
-        "every 2 s, darker = later), orange = the 3 s plans at those times, grey = traffic.",
-        "",
-        "## Wall time",
+        text,
+        "## Wall time (this machine: 2 shared CPU cores)",
         "",
         "| stage | seconds |",
         "|---|---|",
@@ -959,7 +964,8 @@ def _results_md(
         lines.append(f"| {k} | {v} |")
     lines += [
         "",
-        "Machine: 2 shared CPU cores, no GPU.",
+        "`*_cpu_s` sum the per-process times of the runs (two processes side by side); "
+        "`tier*_wall_s`, `data_s` and `references_s` are wall times.",
         "",
         "## Discussion",
         "",
@@ -971,13 +977,52 @@ def _results_md(
     path.write_text("\n".join(lines))
 
 
+def _config_from_dict(d: dict[str, Any]) -> StudyConfig:
+    fields_ = {f.name for f in dataclasses.fields(StudyConfig)}
+    kw = {k: v for k, v in d.items() if k in fields_}
+    for k in ("train_episodes", "test_episodes", "sweep_episodes"):
+        kw[k] = tuple(tuple(x) for x in kw[k])
+    kw["runs"] = tuple(RunSpec(**r) for r in kw["runs"])
+    return StudyConfig(**kw)
+
+
+def report(
+    cfg: StudyConfig,
+    out: Path,
+    *,
+    results_md: Path | None = None,
+    bundle_path: Path | None = None,
+) -> dict[str, Any]:
+    """Aggregate what is finished: from ``out`` if it holds runs, else from ``bundle_path``.
+
+    Writes ``out/results.json`` and ``out/tables.md``; with ``bundle_path`` also the
+    compact bundle there (when collected from ``out``) and with ``results_md`` RESULTS.md.
+    """
+    if (out / "eval").exists():
+        bundle = collect(cfg, out)
+        if bundle_path is not None:
+            _write_json(bundle_path, bundle, indent=None)
+    elif bundle_path is not None and bundle_path.exists():
+        bundle = json.loads(bundle_path.read_text())
+    else:
+        raise SystemExit(f"nothing to report: no {out / 'eval'} and no bundle")
+    res = analyse(bundle)
+    text = tables(bundle, res)
+    out.mkdir(parents=True, exist_ok=True)
+    _write_json(out / "results.json", {"analysis": res, "timings": bundle["timings"]})
+    (out / "tables.md").write_text(text)
+    if results_md is not None:
+        _results_md(bundle, res, text, results_md)
+    return {"bundle": bundle, "analysis": res, "tables": text}
+
+
 # ----------------------------------------------------------------------------- CLI
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Command-line entry point (see the module docstring)."""
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     p.add_argument("--quick", action="store_true", help="smoke-sized study (a few minutes)")
     p.add_argument("--out", default=None, help="output dir (outputs/study[_quick])")
-    p.add_argument("--workers", type=int, default=2, help="processes for training and episodes")
+    p.add_argument("--workers", type=int, default=2, help="processes for runs and episodes")
     p.add_argument("--report-only", action="store_true", help="aggregate what is finished")
     p.add_argument(
         "--results-md",
@@ -999,9 +1044,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     t0 = time.perf_counter()
     if not args.report_only:
         run_study(cfg, out, workers=args.workers)
-    res = report(cfg, out, results_md=results_md)
+    res = report(cfg, out, results_md=results_md, bundle_path=None if args.quick else BUNDLE)
     _log(f"report written to {out} ({time.perf_counter() - t0:.0f} s this call)")
-    print((out / "tables.md").read_text())
+    print(res["tables"])
     return res
 
 

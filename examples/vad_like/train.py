@@ -9,16 +9,35 @@ Examples::
 
 Variants (all also train the agent motion head, winner-takes-all L1 + mode CE):
 
-=========  =========  ======  ======  ======  =========
-variant    ego head   w_MTPS  w_STPS  w_NTPS  w_imitation
-=========  =========  ======  ======  ======  =========
-base       single     0       0       0       1
-stps       single     0       0.3     0       1
-stps_mtps  topology   1       0.3     0       1
-all        topology   1       0.3     1       1
-ntps       single     0       0       1       1
-self       topology   1       0.3     1       0
-=========  =========  ======  ======  ======  =========
+=============  =========  ======  ======  ======  =========  ==========================
+variant        ego head   w_MTPS  w_STPS  w_NTPS  w_imitation  note
+=============  =========  ======  ======  ======  =========  ==========================
+base           single     0       0       0       1
+stps           single     0       0.3     0       1
+stps_mtps      topology   1       0.3     0       1
+all            topology   1       0.3     1       1
+ntps           single     0       0       1       1
+self           topology   1       0.3     1       0
+stps_mtps_unw  topology   1       0.3     0       1          control: MTPS unweighted CE
+topo_imit      topology   0       0       0       1          control: slot by WTA
+base_w         single     0       0       0       1          control: sample weights
+=============  =========  ======  ======  ======  =========  ==========================
+
+Controls (they tell perception-guided supervision from class rebalancing):
+
+* ``stps_mtps_unw``: ``stps_mtps`` with plain (unweighted) cross-entropy for MTPS;
+* ``topo_imit``: the topology head trained by imitation alone, no perception-guided
+  label: winner-takes-all over the slots (the slot whose trajectory is nearest the expert
+  future, L1, is imitated and is the class of an unweighted cross-entropy on the slot
+  scores, MultiPath-style);
+* ``base_w``: ``base`` with every sample's imitation loss weighted by the inverse
+  frequency of its target-lane class (the MTPS class weights, used as sample weights).
+
+Training runs for at most ``epochs`` epochs and stops early when the validation loss
+(the variant's own training loss on the validation set) has not improved for
+``patience`` epochs; the best epoch's weights are kept (one rule for every variant).
+``oversample`` repeats the decision frames (``sample["decision"]``: a lane change or a
+lane-id change within the horizon) that many times per epoch.
 
 STPS and MTPS use the model's perceived centerlines (the relevant lanes of its forward
 pass); NTPS the model's own agent predictions, detached by the loss. Class weights of
@@ -32,6 +51,7 @@ Under ``torchrun`` the script runs DDP with the gloo backend (CPU) and a
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import os
@@ -88,6 +108,9 @@ class Variant:
     w_ntps: float
     w_imitation: float
     description: str
+    class_weights: bool = True
+    sample_weights: bool = False
+    slot_rule: str = "target"
 
 
 VARIANTS: dict[str, Variant] = {
@@ -97,6 +120,21 @@ VARIANTS: dict[str, Variant] = {
     "all": Variant("topology", 1.0, 0.3, 1.0, 1.0, "PGS_All: + NTPS"),
     "ntps": Variant("single", 0.0, 0.0, 1.0, 1.0, "PGS_NTPS: imitation + NTPS"),
     "self": Variant("topology", 1.0, 0.3, 1.0, 0.0, "PGS_self: PGS without imitation"),
+    "stps_mtps_unw": Variant(
+        "topology", 1.0, 0.3, 0.0, 1.0, "control: +STPS+MTPS, unweighted CE", class_weights=False
+    ),
+    "topo_imit": Variant(
+        "topology", 0.0, 0.0, 0.0, 1.0, "control: topology head, imitation only", slot_rule="wta"
+    ),
+    "base_w": Variant(
+        "single",
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+        "control: Base, inverse-frequency weights",
+        sample_weights=True,
+    ),
 }
 
 
@@ -115,6 +153,8 @@ class TrainConfig:
     stps_radius: float = 1.75
     ntps_margin: float | None = None
     max_steps: int | None = None
+    patience: int | None = None
+    oversample: int = 1
     out: str = "outputs/runs"
     run_name: str | None = None
     progress: bool = True
@@ -135,27 +175,59 @@ class TrainConfig:
 
 
 class _IndexDataset(Dataset[int]):
-    """Indices into a dict of stacked tensors; batches are gathered in one go."""
+    """Indices into a dict of stacked tensors; batches are gathered in one go.
 
-    def __init__(self, size: int) -> None:
-        self.size = size
+    ``size`` is the number of samples, or a sequence of sample indices (repeats allowed:
+    oversampling).
+    """
+
+    def __init__(self, size: int | Sequence[int]) -> None:
+        self.indices = list(range(size)) if isinstance(size, int) else [int(i) for i in size]
+        self.size = len(self.indices)
 
     def __len__(self) -> int:
         return self.size
 
     def __getitem__(self, index: int) -> int:
-        return index
+        return self.indices[index]
+
+
+_AGENT_KEYS = ("agent_states", "agent_mask", "agent_future", "agent_future_mask")
+_LANE_KEYS = ("centerlines", "lane_mask", "point_mask")
+
+
+def trim_padding(batch: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Drops agent and lane slots that are padding in every sample of the batch.
+
+    Slots are filled nearest first, but the cut is at the last slot valid in any sample,
+    so no valid slot is lost whatever the order; the planner masks padding, so its
+    outputs on the valid slots do not change (``tests/examples`` checks this).
+    """
+    out = dict(batch)
+    for keys, mask_key in ((_AGENT_KEYS, "agent_mask"), (_LANE_KEYS, "lane_mask")):
+        mask = batch.get(mask_key)
+        if mask is None or mask.dim() != 2:
+            continue
+        used = torch.nonzero(mask.any(0))
+        keep = int(used[-1]) + 1 if len(used) else 1
+        if keep < mask.shape[1]:
+            for k in keys:
+                if k in out:
+                    out[k] = out[k][:, :keep]
+    return out
 
 
 class _Gather:
     """Collate a list of indices into a batch dict (picklable for worker processes)."""
 
-    def __init__(self, data: Mapping[str, Tensor]) -> None:
+    def __init__(self, data: Mapping[str, Tensor], trim: bool = False) -> None:
         self.data = data
+        self.trim = trim
 
     def __call__(self, indices: Sequence[int]) -> dict[str, Tensor]:
         idx = torch.as_tensor(list(indices), dtype=torch.long)
-        return {k: v[idx] for k, v in self.data.items()}
+        batch = {k: v[idx] for k, v in self.data.items()}
+        return trim_padding(batch) if self.trim else batch
 
 
 def dataset_size(data: Mapping[str, Tensor]) -> int:
@@ -171,9 +243,15 @@ def make_loader(
     seed: int = 0,
     distributed: bool = False,
     drop_last: bool = False,
+    indices: Sequence[int] | None = None,
+    trim: bool = True,
 ) -> DataLoader[int]:
-    """A DataLoader over a dict of stacked tensors (a DistributedSampler under DDP)."""
-    ds = _IndexDataset(dataset_size(data))
+    """A DataLoader over a dict of stacked tensors (a DistributedSampler under DDP).
+
+    ``indices``: the samples of an epoch (repeats oversample; default: each once);
+    ``trim``: drop all-padding agent/lane slots per batch (:func:`trim_padding`).
+    """
+    ds = _IndexDataset(dataset_size(data) if indices is None else indices)
     sampler: DistributedSampler[int] | None = None
     if distributed:
         sampler = DistributedSampler(ds, shuffle=shuffle, seed=seed, drop_last=drop_last)
@@ -183,10 +261,19 @@ def make_loader(
         batch_size=batch_size,
         shuffle=shuffle and sampler is None,
         sampler=sampler,
-        collate_fn=_Gather(data),
+        collate_fn=_Gather(data, trim=trim),
         drop_last=drop_last,
         generator=generator,
     )
+
+
+def oversampled_indices(data: Mapping[str, Tensor], factor: int) -> list[int]:
+    """Every sample once, the decision frames (``data["decision"]``) ``factor`` times."""
+    n = dataset_size(data)
+    if factor <= 1 or "decision" not in data:
+        return list(range(n))
+    decision = torch.nonzero(data["decision"].bool()).flatten().tolist()
+    return list(range(n)) + decision * (factor - 1)
 
 
 def load_data(path: str | os.PathLike[str]) -> dict[str, Tensor]:
@@ -241,24 +328,81 @@ def build_loss(
     )
 
 
+def wta_slot(ego_modes: Tensor, valid: Tensor, gt: Tensor, gt_mask: Tensor) -> Tensor:
+    """Winner-takes-all slot: the valid slot whose trajectory is nearest the expert (L1).
+
+    Args:
+        ego_modes: (B, 3, T, 2) per-slot trajectories.
+        valid: (B, 3) bool valid slots (CURRENT where none is valid).
+        gt: (B, T, 2) expert future.
+        gt_mask: (B, T) bool valid steps.
+
+    Returns:
+        (B,) long slot index.
+    """
+    err = ((ego_modes - gt[:, None]).abs().sum(-1) * gt_mask[:, None].to(ego_modes.dtype)).sum(-1)
+    err = err.detach().masked_fill(~valid, float("inf"))
+    best = err.argmin(dim=1)
+    return torch.where(valid.any(1), best, torch.zeros_like(best))
+
+
+def weighted_imitation(
+    plan: Tensor, gt: Tensor, gt_mask: Tensor, target_lane: Tensor, class_weights: Tensor
+) -> Tensor:
+    """Imitation L1 with per-sample weights ``class_weights[target_lane]`` (1 if ignored).
+
+    ``sum_b w_b sum_t ||plan_bt - gt_bt||_1 / sum_b w_b n_b`` with ``n_b`` the valid steps:
+    the :func:`pgs_supervision.stps_loss` mean with every sample counted ``w_b`` times.
+    """
+    from pgs_supervision import stps_loss
+
+    per_step = stps_loss(plan, gt, gt_mask, reduction="none")
+    ok = (target_lane >= 0) & (target_lane < class_weights.numel())
+    w = torch.where(
+        ok,
+        class_weights.to(plan.dtype)[target_lane.clamp(0, class_weights.numel() - 1)],
+        torch.ones_like(target_lane, dtype=plan.dtype),
+    )
+    steps = gt_mask.to(plan.dtype)
+    return (per_step * w[:, None]).sum() / (steps * w[:, None]).sum().clamp(min=1e-9)
+
+
 def compute_losses(
     out: PlannerOutput,
     batch: Mapping[str, Tensor],
     loss_fn: PGSLoss,
     *,
     w_agent: float = 1.0,
+    variant: Variant | None = None,
+    sample_weights: Tensor | None = None,
 ) -> tuple[Tensor, dict[str, Tensor]]:
     """Total training loss of one batch and its named parts (detached).
 
     The ego part is :class:`pgs_supervision.PGSLoss` on the model's outputs (per-slot
     trajectories for the topology head, the single trajectory otherwise), the agent part
-    the winner-takes-all motion loss.
+    the winner-takes-all motion loss. ``variant`` switches on the controls' rules: a
+    winner-takes-all slot (``slot_rule == "wta"``: the nearest slot's trajectory goes to
+    the loss as a single plan, plus an unweighted cross-entropy of the slot scores to it)
+    and per-sample weights of the imitation term (``sample_weights``: the (3,) class
+    weights, used when ``variant.sample_weights``).
     """
     multi = out.ego_modes.shape[1] > 1
     agent_states = batch["agent_states"]
+    wta = variant is not None and variant.slot_rule == "wta" and multi
+    slot_ce = out.ego_traj.new_zeros(())
+    ego_in = out.ego_modes if multi else out.ego_traj
+    if wta:
+        slot = wta_slot(
+            out.ego_modes, out.lanes.valid, batch["ego_future"], batch["ego_future_mask"]
+        )
+        t = out.ego_modes.shape[2]
+        ego_in = out.ego_modes.gather(1, slot[:, None, None, None].expand(-1, 1, t, 2))[:, 0]
+        has = out.lanes.valid.any(1)
+        if bool(has.any()):
+            slot_ce = nn.functional.cross_entropy(out.lane_logits[has], slot[has])
     pgs = loss_fn(
         out.lane_logits,
-        out.ego_modes if multi else out.ego_traj,
+        ego_in,
         out.lanes,
         batch["ego_future"],
         gt_mask=batch["ego_future_mask"],
@@ -276,14 +420,24 @@ def compute_losses(
         batch["agent_future_mask"],
         batch["agent_mask"],
     )
-    total = pgs.total + w_agent * (motion.regression + motion.classification)
+    ego_total = pgs.total
+    imitation = pgs.imitation
+    if variant is not None and variant.sample_weights and sample_weights is not None:
+        imitation = weighted_imitation(
+            pgs.plan, batch["ego_future"], batch["ego_future_mask"], pgs.target_lane, sample_weights
+        )
+        ego_total = ego_total + variant.w_imitation * (imitation - pgs.imitation)
+    if wta:
+        ego_total = ego_total + slot_ce
+    total = ego_total + w_agent * (motion.regression + motion.classification)
     parts = {
         "total": total,
-        "pgs": pgs.total,
+        "pgs": ego_total,
+        "slot_ce": slot_ce,
         "mtps": pgs.mtps,
         "stps": pgs.stps,
         "ntps": pgs.ntps,
-        "imitation": pgs.imitation,
+        "imitation": imitation,
         "agent_reg": motion.regression,
         "agent_cls": motion.classification,
     }
@@ -389,7 +543,12 @@ def train(
         net = nn.parallel.DistributedDataParallel(model)
 
     loader = make_loader(
-        train_data, cfg.batch_size, shuffle=True, seed=cfg.seed, distributed=distributed
+        train_data,
+        cfg.batch_size,
+        shuffle=True,
+        seed=cfg.seed,
+        distributed=distributed,
+        indices=oversampled_indices(train_data, cfg.oversample),
     )
     # Counting pass: each rank counts a disjoint stride of the samples (no padding
     # duplicates as a DistributedSampler would add), then the counts are all-reduced.
@@ -402,7 +561,10 @@ def train(
     )
     counter = count_lane_classes(count_loader, default_lane_width=planner_cfg.default_lane_width)
     size = train_data["ego_size"].float().mean(0).tolist()
-    loss_fn = build_loss(variant, cfg, counter.weights(), ego_size=(size[0], size[1]))
+    weights = counter.weights()
+    loss_fn = build_loss(
+        variant, cfg, weights if variant.class_weights else None, ego_size=(size[0], size[1])
+    )
     optimizer = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = len(loader) if cfg.max_steps is None else min(len(loader), cfg.max_steps)
     total_steps = max(1, steps_per_epoch * cfg.epochs)
@@ -423,6 +585,7 @@ def train(
         log_path.write_text("")
     start = time.perf_counter()
     history: list[dict[str, Any]] = []
+    best: tuple[float, int, dict[str, Tensor]] | None = None
     for epoch in range(cfg.epochs):
         net.train()
         if isinstance(loader.sampler, DistributedSampler):
@@ -438,7 +601,9 @@ def train(
         )
         for batch in bar:
             out = net(**model_inputs(batch))
-            loss, parts = compute_losses(out, batch, loss_fn, w_agent=cfg.w_agent)
+            loss, parts = compute_losses(
+                out, batch, loss_fn, w_agent=cfg.w_agent, variant=variant, sample_weights=weights
+            )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             if cfg.grad_clip > 0:
@@ -459,10 +624,29 @@ def train(
         }
         if val_data is not None and rank == 0:
             record["val"] = evaluate_model(model, val_data, batch_size=256).summary()
+            record["val_loss"] = validation_loss(
+                model,
+                val_data,
+                loss_fn,
+                variant=variant,
+                sample_weights=weights,
+                w_agent=cfg.w_agent,
+            )
+            if best is None or record["val_loss"] < best[0] - 1e-6:
+                best = (record["val_loss"], epoch + 1, copy.deepcopy(model.state_dict()))
         history.append(record)
         if rank == 0:
             with log_path.open("a") as fh:
                 fh.write(json.dumps(record) + "\n")
+        if (
+            cfg.patience is not None
+            and best is not None
+            and epoch + 1 - best[1] >= cfg.patience
+            and not distributed
+        ):
+            break
+    if best is not None and cfg.patience is not None and not distributed:
+        model.load_state_dict(best[2])
     checkpoint = run_dir / "checkpoint.pt"
     if rank == 0:
         torch.save(
@@ -481,11 +665,42 @@ def train(
     return {
         "checkpoint": str(checkpoint),
         "history": history,
+        "best_epoch": best[1] if best is not None else None,
+        "best_val_loss": best[0] if best is not None else None,
         "class_counts": counter.counts.tolist(),
         "wall_s": time.perf_counter() - start,
         "world_size": world,
         "model": model,
     }
+
+
+@torch.no_grad()
+def validation_loss(
+    model: VADLikePlanner,
+    data: Mapping[str, Tensor],
+    loss_fn: PGSLoss,
+    *,
+    variant: Variant | None = None,
+    sample_weights: Tensor | None = None,
+    w_agent: float = 1.0,
+    batch_size: int = 256,
+) -> float:
+    """The training loss of ``model`` on ``data`` (sample-weighted mean over batches)."""
+    was_training = model.training
+    model.eval()
+    total, count = 0.0, 0
+    n = dataset_size(data)
+    for start in range(0, n, batch_size):
+        batch = trim_padding({k: v[start : start + batch_size] for k, v in data.items()})
+        out = model(**model_inputs(batch))
+        loss, _ = compute_losses(
+            out, batch, loss_fn, w_agent=w_agent, variant=variant, sample_weights=sample_weights
+        )
+        b = int(batch["centerlines"].shape[0])
+        total += float(loss) * b
+        count += b
+    model.train(was_training)
+    return total / max(count, 1)
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> tuple[VADLikePlanner, dict[str, Any]]:
