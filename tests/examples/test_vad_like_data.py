@@ -156,8 +156,33 @@ def test_noise_function() -> None:
     )
 
 
+def _lane_offsets(noise: ExpertNoise, frames: int = 12) -> np.ndarray:
+    """Per 0.5 s frame: the ego's lateral offset from the nearest perceived centerline."""
+    env = sim.make_env(scenario_by_name("highway"), 3, noise=noise, config={"vehicles_count": 1})
+    out = []
+    for _ in range(frames):
+        obs = sim.observe(env, sim.Perception.exact())
+        pts, mask = obs["centerlines"][0], obs["point_mask"][0]
+        i = int(np.argmin(np.where(mask, np.abs(pts[:, 0]), np.inf)))
+        out.append(float(pts[i, 1]))
+        env.unwrapped.step(None)
+    env.close()
+    return np.array(out)
+
+
 @pytest.mark.slow
-def test_noise_on_labels_deterministic() -> None:
+def test_executed_noise_shows_up_in_later_inputs() -> None:
+    """The noisy expert drives its offset: later frames' inputs differ, not only labels."""
+    clean = _lane_offsets(ExpertNoise())
+    noisy = _lane_offsets(ExpertNoise(amplitude=0.8, period=3.0))
+    assert abs(noisy[0] - clean[0]) < 1e-6  # the same start state
+    assert np.abs(clean).max() < 0.15  # alone on the road the clean expert keeps the centre
+    assert np.abs(noisy[2:]).max() > 0.4  # the wobble is in the inputs
+    assert np.sign(noisy[2:]).min() < 0 < np.sign(noisy[2:]).max()  # both sides: it oscillates
+
+
+@pytest.mark.slow
+def test_noisy_labels_deterministic_and_clean_reference() -> None:
     scenario = short("merge")
     clean = dataset.generate_episode(scenario, 2, noise=ExpertNoise())
     np.testing.assert_array_equal(clean["ego_future"], clean["ego_future_clean"])
@@ -165,13 +190,11 @@ def test_noise_on_labels_deterministic() -> None:
     a = dataset.generate_episode(scenario, 2, noise=noise)
     b = dataset.generate_episode(scenario, 2, noise=noise)
     np.testing.assert_array_equal(a["ego_future"], b["ego_future"])
-    np.testing.assert_array_equal(a["ego_future_clean"], clean["ego_future_clean"])
     offset = np.linalg.norm(a["ego_future"] - a["ego_future_clean"], axis=-1)
     assert offset.max() > 0.05
     assert offset.max() <= 0.3 + 1.0 * np.pi + 1e-4
-    other = dataset.generate_episode(scenario, 3, noise=noise)
-    off_other = other["ego_future"] - other["ego_future_clean"]
-    assert not np.allclose(off_other, a["ego_future"] - a["ego_future_clean"])
+    # the noise is executed: the driven future itself differs from the clean expert's
+    assert np.abs(a["ego_future"][:, :, 1] - clean["ego_future"][:, :, 1]).max() > 0.05
 
 
 # ------------------------------------------------------------------------------ cache
