@@ -13,7 +13,8 @@ interrupted study resumes where it stopped; ``timings.json`` sums each stage's w
    per expert-noise level the runs need (the noise is *executed* by the expert, see
    :mod:`examples.vad_like.scenarios`), with seeded start perturbations (recovery data,
    :class:`~examples.vad_like.sim.StartPerturbation`); cached under ``<out>/data``;
-2. references: the clean expert and the lane-keeping baseline on every test episode;
+2. references: the clean expert and the lane-keeping baseline (pure pursuit) on every
+   test episode;
 3. runs, in the priority order of :data:`RUNS` (the primary contrast's models first, then
    the controls, then the rest), two at a time: train (early stopping on the validation
    loss, the same rule for all), open-loop metrics on ``val``, then the closed loop on the
@@ -190,7 +191,7 @@ class StudyConfig:
     sweep_episodes: tuple[tuple[str, int], ...] = (("roundabout", 40),)
     duration: float = 25.0
     controller: str = "pure_pursuit"
-    epochs: int = 8
+    epochs: int = 6
     patience: int = 2
     oversample: int = 3
     batch_size: int = 128
@@ -467,7 +468,7 @@ def _references(
         )
     for r in json.loads(path.read_text())["rows"]:
         refs[(r["scenario"], int(r["seed"]))] = max(float(r["progress"]), 1.0)
-    for controller in ("pure_pursuit", "pid"):
+    for controller in ("pure_pursuit",):
         p = out / "eval" / f"lane_keep_{controller}.json"
         if p.exists():
             continue

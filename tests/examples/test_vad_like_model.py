@@ -142,8 +142,11 @@ def test_every_variant_forward_backward(variant: str) -> None:
     batch = synthetic_batch(8, seed=5)
     model = _model(spec.head)
     out = model(**model_inputs(batch))
-    loss_fn = build_loss(spec, TrainConfig(variant=variant), torch.tensor([1.0, 10.0, 10.0]))
-    loss, parts = compute_losses(out, batch, loss_fn)
+    weights = torch.tensor([1.0, 10.0, 10.0])
+    loss_fn = build_loss(
+        spec, TrainConfig(variant=variant), weights if spec.class_weights else None
+    )
+    loss, parts = compute_losses(out, batch, loss_fn, variant=spec, sample_weights=weights)
     assert torch.isfinite(loss)
     loss.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
@@ -155,6 +158,7 @@ def test_every_variant_forward_backward(variant: str) -> None:
         + spec.w_stps * parts["stps"]
         + spec.w_ntps * parts["ntps"]
         + spec.w_imitation * parts["imitation"]
+        + parts["slot_ce"]  # the winner-takes-all control's slot scores (0 otherwise)
     )
     torch.testing.assert_close(parts["pgs"], expected)
     if spec.head == "topology":
