@@ -95,6 +95,9 @@ def run_demo(argv: Sequence[str] | None = None) -> dict[str, Any]:
             lr=args.lr,
             seed=args.seed,
             out=str(out / "runs"),
+            # 3 agent modes (the default 6 doubles the decoder's queries): keeps the demo
+            # inside 10 minutes on 2 cores with the 20 s merge / overtake episodes.
+            model={"num_modes": 3},
         )
         summary = train(cfg, data["train"], None)
         timings[f"train_{name}_s"] = round(summary["wall_s"], 1)
