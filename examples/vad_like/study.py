@@ -798,12 +798,36 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         l2 = [v["val"]["l2_avg_2s"] for v in runs.values() if v.get("val")]
         l2c = [v["val"]["l2_clean_avg_2s"] for v in runs.values() if v.get("val")]
         n_seeds = len(c.get("ability", {}).get("per_seed", [])) if "@" in key else "-"
+        iv = "t" if "@" in key else "boot"  # no training seeds: the episode bootstrap
         lines.append(
             f"| {_label(key)} | {n_seeds} | {f'{np.mean(l2):.3f}' if l2 else '-'} "
             f"| {f'{np.mean(l2c):.3f}' if l2c else '-'} "
-            f"| {_pct(c.get('merge'))} | {_pct(c.get('overtake'))} | **{_pct(c.get('ability'))}** "
-            f"| {_pct(c.get('ability'), 'boot')} | {_pct(c.get('highway'))} "
+            f"| {_pct(c.get('merge'), iv)} | {_pct(c.get('overtake'), iv)} "
+            f"| **{_pct(c.get('ability'), iv)}** "
+            f"| {_pct(c.get('ability'), 'boot')} | {_pct(c.get('highway'), iv)} "
             f"| {_per_seed(c.get('ability')) if '@' in key else '-'} |"
+        )
+    lines += [
+        "",
+        "### Competence of the imitation baseline (target: >= 50 % on highway, merge and "
+        "overtake each; the clean expert: 100 %)",
+        "",
+        "| model | seeds | highway | merge | overtake | per-seed (highway; merge; overtake) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for key in ("base@clean", "base@moderate", "base_ego@moderate"):
+        c = cells.get(key)
+        if not c:
+            continue
+        n_seeds = max(
+            (len(c[sc]["per_seed"]) for sc in ("highway", "merge", "overtake") if sc in c),
+            default=0,
+        )
+        lines.append(
+            f"| {_label(key)} | {n_seeds} | {_pct(c.get('highway'))} | {_pct(c.get('merge'))} "
+            f"| {_pct(c.get('overtake'))} | "
+            + "; ".join(_per_seed(c.get(sc)) for sc in ("highway", "merge", "overtake"))
+            + " |"
         )
     lines += [
         "",
@@ -814,15 +838,23 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         "means by seed index (sign test, two-sided). Verdict: a direction is claimed only "
         "when both intervals exclude 0.",
         "",
-        "| contrast | seeds | diff | Welch 95 % | bootstrap 95 % | wins/losses (p) | verdict |",
-        "|---|---|---|---|---|---|---|",
+        "| contrast | seeds | diff | Welch 95 % | bootstrap 95 % | wins/losses (p) "
+        "| paper (Table 3 Mean) | verdict |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for key, c in res["contrasts"].items():
         a, b = key.split(" - ")
+        na, nb = a.split("@")[0], b.split("@")[0]
+        paper = (
+            f"{PAPER_TABLE3[na][3] - PAPER_TABLE3[nb][3]:+.1f}"
+            if na in PAPER_TABLE3 and nb in PAPER_TABLE3
+            else "-"
+        )
         lines.append(
             f"| {c['label']} ({_label(a)} - {_label(b)}) | {c['seeds'][0]} vs {c['seeds'][1]} "
             f"| {100 * c['diff']:+.1f} | {_pct({'t': c['welch']})} | {_pct({'t': c['boot']})} "
-            f"| {c['seed_wins']}/{c['seed_losses']} ({c['sign_p']:.3f}) | {c['verdict']} |"
+            f"| {c['seed_wins']}/{c['seed_losses']} ({c['sign_p']:.3f}) | {paper} "
+            f"| {c['verdict']} |"
         )
     sweep_sc = [s for s in ("merge", "overtake") if s in main_sc] + [
         s for s, _ in cfg["sweep_episodes"]
