@@ -112,11 +112,12 @@ RUNS: tuple[RunSpec, ...] = (
     RunSpec("stps_mtps_unw", "stps_mtps_unw", tier=2, seeds=5),
     RunSpec("topo_imit", "topo_imit", tier=2, seeds=5),
     RunSpec("base_w", "base_w", tier=2, seeds=5),
-    # tier 3: the other Table 3 rows and the ego-state shortcut ablation
+    # the ego-state shortcut ablation: Base with the yaw rate and acceleration inputs
+    RunSpec("base_ego", "base", {"mask_ego_dynamics": False}, tier=2, seeds=3),
+    # tier 3: the other Table 3 rows
     RunSpec("stps", "stps", tier=3, seeds=3),
     RunSpec("ntps", "ntps", tier=3, seeds=3),
     RunSpec("self", "self", tier=3, seeds=3),
-    RunSpec("base_ego", "base", {"mask_ego_dynamics": False}, tier=3, seeds=3),
     # tier 4: the noise sweep (moderate is shared with tier 1)
     RunSpec("all", "all", noise="clean", tier=4, seeds=3, sweep=True),
     RunSpec("base", "base", noise="strong", tier=4, seeds=3, sweep=True),
