@@ -667,8 +667,8 @@ def _verdict(c: dict[str, Any] | None) -> str:
     """Plain words for a contrast: both intervals must agree for a directional claim."""
     if c is None:
         return "not measured"
-    lo = max(c["welch"]["low"], c["boot"]["low"])
-    hi = min(c["welch"]["high"], c["boot"]["high"])
+    lo = min(c["welch"]["low"], c["boot"]["low"])  # > 0: both intervals above 0
+    hi = max(c["welch"]["high"], c["boot"]["high"])  # < 0: both below
     if lo > 0:
         return "positive (both intervals above 0)"
     if hi < 0:

@@ -194,6 +194,23 @@ def test_report_from_runs_and_from_the_bundle(tmp_path) -> None:
     assert "PARTIAL" in md.read_text() and "all@moderate/s1" in md.read_text()
 
 
+def test_verdict_needs_both_intervals() -> None:
+    from examples.vad_like.study import _verdict
+
+    def c(welch, boot):
+        return {
+            "welch": {"low": welch[0], "high": welch[1]},
+            "boot": {"low": boot[0], "high": boot[1]},
+        }
+
+    assert _verdict(c((0.1, 0.5), (0.2, 0.4))).startswith("positive")
+    assert _verdict(c((-0.5, -0.1), (-0.4, -0.2))).startswith("negative")
+    # one seed: the Welch interval is unbounded, the bootstrap alone claims nothing
+    assert _verdict(c((-math.inf, math.inf), (0.2, 0.4))).startswith("inconclusive")
+    assert _verdict(c((-0.1, 0.5), (-0.2, 0.4))).startswith("no detectable")
+    assert _verdict(None) == "not measured"
+
+
 # ------------------------------------------------------------------------------ controls
 
 
