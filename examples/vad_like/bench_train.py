@@ -2,7 +2,7 @@
 
 ::
 
-    python -m examples.vad_like.bench_train --data outputs/study/data/<cache>.pt --steps 20
+    python -m examples.vad_like.bench_train --data outputs/study/data/<cache>.pt ... --steps 20
 
 Trains ``--steps`` optimizer steps (after 2 warm-up steps) of ``base`` and ``all`` on real
 samples in each setting, one torch thread, the settings interleaved round by round so
@@ -51,13 +51,16 @@ def _rate(data: dict, variant: str, setting: dict, steps: int, batch: int) -> fl
 def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     """Command-line entry point; returns samples/s per ``variant/setting``."""
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    p.add_argument("--data", required=True, help="a dataset dict saved with torch.save")
+    p.add_argument(
+        "--data", required=True, nargs="+", help="dataset dicts saved with torch.save (joined)"
+    )
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--rounds", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    data = load_data(args.data)
+    parts = [load_data(path) for path in args.data]
+    data = {k: torch.cat([d[k] for d in parts]) for k in parts[0]}
     rates: dict[str, list[float]] = {}
     for _ in range(args.rounds):
         for variant in ("base", "all"):
