@@ -490,7 +490,7 @@ def test_ntps_hinge_gradcheck_and_hand_case() -> None:
 def test_polygon_kernel_equals_the_reference(
     seed: int, verts: tuple[int, int], special: str
 ) -> None:
-    """Convex polygons (regular n-gons, segments, points) against ``_poly_sep_core``."""
+    """Convex polygons (regular n-gons, segments, points) against ``_reference.poly_sep_core``."""
     g = torch.Generator().manual_seed(seed)
 
     def polygons(n: int, count: int) -> torch.Tensor:

@@ -22,6 +22,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from . import _reference
+
 #: The calling convention this module speaks (``PGS_ABI_VERSION`` of the C source).
 _ABI_VERSION = 7
 #: Outputs per thread below which a call stays on one thread (a thread start costs
@@ -299,22 +301,21 @@ def lane_nearest(
     return valid, d2, arg, near
 
 
-def _hinge_operands(*args: Tensor) -> list[Tensor] | None:
-    """The NTPS hinge's operands, contiguous, if all are float32 on CPU (the mask bool)."""
+def _hinge_operands(*args: Tensor) -> tuple[ctypes.CDLL, list[Tensor]] | None:
+    """The library and the NTPS hinge's operands, contiguous, if all are float32 on CPU."""
     floats = [t for i, t in enumerate(args) if i != 4]  # 4: the overlap mask
     if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in floats):
         return None
-    if args[4].dtype != torch.bool or library() is None:
-        return None
-    return [t.contiguous() for t in args]
+    lib = library() if args[4].dtype == torch.bool else None
+    return None if lib is None else (lib, [t.contiguous() for t in args])
 
 
 def ntps_hinge(*args: Tensor) -> Tensor | None:
     """``_reference.ntps_hinge_sum`` (same arguments, float32 on CPU) in one C pass."""
-    dense = _hinge_operands(*args)
-    lib = library()
-    if dense is None or lib is None:
+    ops = _hinge_operands(*args)
+    if ops is None:
         return None
+    lib, dense = ops
     steps, batch, modes, agents = dense[0].shape
     out = torch.empty(batch, dtype=torch.float32)
     lib.pgs_ntps_hinge(
@@ -326,10 +327,10 @@ def ntps_hinge(*args: Tensor) -> Tensor | None:
 
 def ntps_hinge_grad(*args: Tensor) -> list[Tensor] | None:
     """``_reference.ntps_hinge_sum_backward`` (same arguments, float32 on CPU) in one pass."""
-    dense = _hinge_operands(*args)
-    lib = library()
-    if dense is None or lib is None:
+    ops = _hinge_operands(*args)
+    if ops is None:
         return None
+    lib, dense = ops
     steps, batch, modes, agents = dense[0].shape
     grads = [
         torch.empty_like(dense[0]),
@@ -454,7 +455,7 @@ _MAX_VERTS = 16  # MAX_VERTS of the C source
 def poly_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
     """Separations (float32) or overlap masks (bool) of float32 convex polygons on CPU.
 
-    ``_reference.poly_separation``'s values; pairs in a tile with a non-finite coordinate
+    ``_reference.poly_pairs``' values; pairs in a tile with a non-finite coordinate
     are recomputed by the reference (they are rare; the C pass leaves them marked).
     Returns ``None`` where the kernel does not apply (another dtype or device, more than
     16 vertices, more than eight strided dims) or is not installed.
@@ -492,12 +493,7 @@ def poly_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
         redo = (out == 2) if mask else torch.isnan(out)
         if redo.any():
             where = redo.nonzero(as_tuple=True)
-            sep = _reference_poly(a[where], b[where])
+            aw, bw = a[where], b[where]
+            sep = _reference.poly_sep_core(aw[..., 0], aw[..., 1], bw[..., 0], bw[..., 1])
             out[where] = (sep <= 0).to(out.dtype) if mask else sep
     return out.view(torch.bool) if mask else out
-
-
-def _reference_poly(a: Tensor, b: Tensor) -> Tensor:
-    from .sat import _poly_sep_core  # the polygon reference lives with its docs in sat
-
-    return _poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1])

@@ -223,24 +223,40 @@ static void advise_huge(void *p, size_t bytes) {
 
 /* --------------------------------------------------------------------------- pair grids */
 
+/* A position in a strided grid, walked in row-major (odometer) order. */
+typedef struct {
+    int64_t index[MAX_DIMS];
+    int64_t offset; /* floats from the operand's start */
+} cursor_t;
+
+static inline void cursor_start(cursor_t *c, int64_t i, int32_t ndim, const int64_t *shape,
+                                const int64_t *stride) {
+    c->offset = 0;
+    for (int32_t d = ndim - 1; d >= 0; d--) {
+        c->index[d] = i % shape[d];
+        i /= shape[d];
+        c->offset += c->index[d] * stride[d];
+    }
+}
+
+static inline void cursor_next(cursor_t *c, int32_t ndim, const int64_t *shape,
+                               const int64_t *stride) {
+    for (int32_t d = ndim - 1; d >= 0; d--) {
+        c->offset += stride[d];
+        if (++c->index[d] < shape[d]) return;
+        c->offset -= c->index[d] * stride[d];
+        c->index[d] = 0;
+    }
+}
+
 /* Fields [0, nf) of the `count` grid elements from flat index i on, as rows; zeros after. */
 static inline void gather(const float *p, int64_t i, int64_t count, int32_t ndim,
                           const int64_t *shape, const int64_t *stride, int nf, rows_t rows) {
-    int64_t index[MAX_DIMS];
-    int64_t offset = 0;
-    for (int32_t d = ndim - 1; d >= 0; d--) {
-        index[d] = i % shape[d];
-        i /= shape[d];
-        offset += index[d] * stride[d];
-    }
+    cursor_t c;
+    cursor_start(&c, i, ndim, shape, stride);
     for (int64_t t = 0; t < count; t++) {
-        for (int f = 0; f < nf; f++) rows[f][t] = p[offset + f];
-        for (int32_t d = ndim - 1; d >= 0; d--) { /* next index, odometer order */
-            offset += stride[d];
-            if (++index[d] < shape[d]) break;
-            offset -= index[d] * stride[d];
-            index[d] = 0;
-        }
+        for (int f = 0; f < nf; f++) rows[f][t] = p[c.offset + f];
+        cursor_next(&c, ndim, shape, stride);
     }
     for (int f = 0; f < nf; f++)
         for (int64_t t = count; t < TILE; t++) rows[f][t] = 0.0f;
@@ -1094,26 +1110,16 @@ typedef struct {
 static int gather_polys(const float *p, int64_t i, int64_t count, int32_t ndim,
                         const int64_t *shape, const int64_t *stride, int64_t nv,
                         float x[MAX_VERTS][TILE], float y[MAX_VERTS][TILE]) {
-    int64_t index[MAX_DIMS];
-    int64_t offset = 0;
+    cursor_t c;
     int finite = 1;
-    for (int32_t d = ndim - 1; d >= 0; d--) {
-        index[d] = i % shape[d];
-        i /= shape[d];
-        offset += index[d] * stride[d];
-    }
+    cursor_start(&c, i, ndim, shape, stride);
     for (int64_t t = 0; t < count; t++) {
         for (int64_t v = 0; v < nv; v++) {
-            x[v][t] = p[offset + 2 * v];
-            y[v][t] = p[offset + 2 * v + 1];
+            x[v][t] = p[c.offset + 2 * v];
+            y[v][t] = p[c.offset + 2 * v + 1];
             finite &= is_finite(x[v][t]) & is_finite(y[v][t]);
         }
-        for (int32_t d = ndim - 1; d >= 0; d--) {
-            offset += stride[d];
-            if (++index[d] < shape[d]) break;
-            offset -= index[d] * stride[d];
-            index[d] = 0;
-        }
+        cursor_next(&c, ndim, shape, stride);
     }
     for (int64_t v = 0; v < nv; v++)
         for (int64_t t = count; t < TILE; t++) x[v][t] = y[v][t] = 0.0f;

@@ -204,10 +204,10 @@ def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
     if triton is None:
         return _reference.box_separation_backward(a, b, grad)
     batch = _batch(a, b)
-    ga, gb = triton.box_separation_backward(
+    out: Tensor = triton.box_separation_backward(
         a.expand(*batch, 5), b.expand(*batch, 5), grad.expand(batch)
     )
-    return torch.stack([ga, gb])
+    return out
 
 
 @_fake("box_separation")
@@ -514,34 +514,28 @@ torch.library.register_vmap("pgs_supervision::first_collision", _first_collision
 # --------------------------------------------------------------------------- polygons
 
 
-def _poly_reference(a: Tensor, b: Tensor, *, mask: bool) -> Tensor:
-    from .sat import poly_pairs_reference  # the polygon formula lives with its docs in sat
-
-    return poly_pairs_reference(a, b, mask=mask)
-
-
 @_kernel("poly_separation", _ANY)
 def _(a: Tensor, b: Tensor) -> Tensor:
     """Signed SAT separations of convex polygons: (..., N, 2), (..., M, 2) -> broadcast(...)."""
-    return _poly_reference(a, b, mask=False)
+    return _reference.poly_pairs(a, b, mask=False)
 
 
 @_kernel("poly_overlap", _ANY)
 def _(a: Tensor, b: Tensor) -> Tensor:
     """Overlap masks of convex polygons: (..., N, 2), (..., M, 2) -> broadcast(...) bool."""
-    return _poly_reference(a, b, mask=True)
+    return _reference.poly_pairs(a, b, mask=True)
 
 
 @_kernel("poly_separation", "CPU")
 def _(a: Tensor, b: Tensor) -> Tensor:
     out = _cpu.poly_pairs(a, b, mask=False) if _use_kernels() else None
-    return _poly_reference(a, b, mask=False) if out is None else out
+    return _reference.poly_pairs(a, b, mask=False) if out is None else out
 
 
 @_kernel("poly_overlap", "CPU")
 def _(a: Tensor, b: Tensor) -> Tensor:
     out = _cpu.poly_pairs(a, b, mask=True) if _use_kernels() else None
-    return _poly_reference(a, b, mask=True) if out is None else out
+    return _reference.poly_pairs(a, b, mask=True) if out is None else out
 
 
 @_fake("poly_separation")

@@ -140,6 +140,86 @@ def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
     return out
 
 
+# --------------------------------------------------------------------------- polygons
+
+
+def edge_normals(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Unit edge normals of closed polylines ``(..., N)``; zero-length edges are invalid."""
+    ex = torch.roll(x, -1, dims=-1) - x
+    ey = torch.roll(y, -1, dims=-1) - y
+    len2 = ex * ex + ey * ey
+    tiny = torch.finfo(x.dtype).tiny
+    valid = len2 > tiny
+    inv = torch.rsqrt(len2.clamp(min=tiny))  # safe: finite value and gradient at 0
+    return ey * inv, -ex * inv, valid
+
+
+def is_degenerate(x: Tensor, y: Tensor) -> Tensor:
+    """Zero-area polygons (points, segments, collinear vertices), ``(..., N) -> (...)``."""
+    x, y = x.detach(), y.detach()
+    xn, yn = torch.roll(x, -1, dims=-1), torch.roll(y, -1, dims=-1)
+    area2 = (x * yn - xn * y).sum(-1).abs()
+    perimeter = ((xn - x).square() + (yn - y).square()).sqrt().sum(-1)
+    tol = 64.0 * torch.finfo(x.dtype).eps
+    return area2 <= tol * perimeter.square()
+
+
+def poly_sep_core(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
+    """Signed SAT separation of convex polygons, vertices on the last dim, ``(..., N)``.
+
+    Axes: the unit edge normals of both polygons; where either polygon has zero area
+    (points, segments), also the direction between the vertex means, which the edge normals
+    of a point or a segment lack (collinear segments, a point beyond a segment's end).
+    Extra axes never change an overlap's depth (the minimum over all directions is attained
+    at an edge normal) and only tighten a separation's lower bound.
+    """
+    # Normals and degeneracy of each polygon from its own vertices only, so the axis set
+    # does not depend on the argument order (a 1e-17 edge must not survive one centring and
+    # vanish in the other).
+    nax, nay, va = edge_normals(ax, ay)
+    nbx, nby, vb = edge_normals(bx, by)
+    oax, oay = ax.mean(-1, keepdim=True), ay.mean(-1, keepdim=True)
+    obx, oby = bx.mean(-1, keepdim=True), by.mean(-1, keepdim=True)
+    degenerate = is_degenerate(ax - oax, ay - oay) | is_degenerate(bx - obx, by - oby)
+    degenerate = degenerate.unsqueeze(-1)
+    ax, ay, bx, by = ax - oax, ay - oay, bx - oax, by - oay
+    dx, dy = obx - oax, oby - oay
+    d2 = dx * dx + dy * dy
+    tiny = torch.finfo(ax.dtype).tiny
+    inv = torch.rsqrt(d2.clamp(min=tiny))
+    vd = degenerate & (d2 > tiny)
+    shape = torch.broadcast_shapes(nax.shape[:-1], nbx.shape[:-1], vd.shape[:-1])
+    ux = torch.cat([t.expand(*shape, -1) for t in (nax, nbx, dx * inv)], dim=-1)
+    uy = torch.cat([t.expand(*shape, -1) for t in (nay, nby, dy * inv)], dim=-1)
+    valid = torch.cat([t.expand(*shape, -1) for t in (va, vb, vd)], dim=-1)
+    ux, uy = ux.unsqueeze(-1), uy.unsqueeze(-1)  # (..., K, 1)
+    pa = ux * ax.unsqueeze(-2) + uy * ay.unsqueeze(-2)  # (..., K, N)
+    pb = ux * bx.unsqueeze(-2) + uy * by.unsqueeze(-2)  # (..., K, M)
+    gap = torch.maximum(pb.amin(-1) - pa.amax(-1), pa.amin(-1) - pb.amax(-1))
+    gap = torch.where(valid, gap, torch.full_like(gap, -math.inf))
+    sep = gap.amax(-1)
+    # No axis at all: two coincident points (or vertex means), which touch.
+    return torch.where(torch.isneginf(sep), torch.zeros_like(sep), sep)
+
+
+def poly_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor:
+    """The polygon ops' reference: :func:`poly_sep_core` in blocks of pairs, no gradient.
+
+    Shape:
+        a: (..., N, 2), b: (..., M, 2) -> broadcast(...).
+    """
+    batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
+    a = a.expand(*batch, *a.shape[-2:])
+    b = b.expand(*batch, *b.shape[-2:])
+    out = torch.empty(batch, dtype=torch.bool if mask else a.dtype, device=a.device)
+    with torch.no_grad():
+        for index in blocks(tuple(batch), _BLOCK // 8):
+            sa, sb = a[index], b[index]
+            sep = poly_sep_core(sa[..., 0], sa[..., 1], sb[..., 0], sb[..., 1])
+            out[index] = sep <= 0 if mask else sep
+    return out
+
+
 # --------------------------------------------------------------------------- trajectories
 
 
@@ -270,23 +350,14 @@ def trajectory_overlap(
         intersect. Computed in blocks of samples.
     """
     steps, batch, modes, agents = ax.shape
+    operands = (ax, ay, ex, ey, a_start, e_start, a_size, e_size)  # the batch on dim 1
     out = torch.empty(ax.shape, dtype=torch.bool, device=ax.device)
-    per_sample = max(1, steps * modes * agents)
-    rows = max(1, _BLOCK // per_sample)
+    rows = max(1, _BLOCK // max(1, steps * modes * agents))
     with torch.no_grad():
         for b0 in range(0, batch, rows):
             s = slice(b0, min(b0 + rows, batch))
-            out[:, s] = _trajectory_overlap_block(
-                ax[:, s],
-                ay[:, s],
-                ex[:, s],
-                ey[:, s],
-                a_start[:, s],
-                e_start[:, s],
-                a_size[:, s],
-                e_size[:, s],
-                min_step,
-            )
+            x, y, ex_, ey_, a0, e0, asz, esz = (t[:, s] for t in operands)
+            out[:, s] = _trajectory_overlap_block(x, y, ex_, ey_, a0, e0, asz, esz, min_step)
     return out
 
 

@@ -45,7 +45,7 @@ import torch
 from torch import Tensor
 
 from . import _ops, _reference
-from ._reference import last_valid_step, step_offsets
+from ._reference import last_valid_step, poly_sep_core, step_offsets
 from ._validation import Dims, check_floating, check_same_device, compute_dtype
 
 __all__ = [
@@ -111,87 +111,10 @@ def box_corners(boxes: Tensor) -> Tensor:
 # --------------------------------------------------------------------------- polygons
 
 
-def _edge_normals(x: Tensor, y: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Unit edge normals of closed polylines ``(..., N)``; zero-length edges are invalid."""
-    ex = torch.roll(x, -1, dims=-1) - x
-    ey = torch.roll(y, -1, dims=-1) - y
-    len2 = ex * ex + ey * ey
-    tiny = torch.finfo(x.dtype).tiny
-    valid = len2 > tiny
-    inv = torch.rsqrt(len2.clamp(min=tiny))  # safe: finite value and gradient at 0
-    return ey * inv, -ex * inv, valid
-
-
-def _is_degenerate(x: Tensor, y: Tensor) -> Tensor:
-    """Zero-area polygons (points, segments, collinear vertices), ``(..., N) -> (...)``."""
-    x, y = x.detach(), y.detach()
-    xn, yn = torch.roll(x, -1, dims=-1), torch.roll(y, -1, dims=-1)
-    area2 = (x * yn - xn * y).sum(-1).abs()
-    perimeter = ((xn - x).square() + (yn - y).square()).sqrt().sum(-1)
-    tol = 64.0 * torch.finfo(x.dtype).eps
-    return area2 <= tol * perimeter.square()
-
-
-def _poly_sep_core(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> Tensor:
-    """Signed SAT separation of convex polygons, vertices on the last dim, ``(..., N)``.
-
-    Axes: the unit edge normals of both polygons; where either polygon has zero area
-    (points, segments), also the direction between the vertex means, which the edge normals
-    of a point or a segment lack (collinear segments, a point beyond a segment's end).
-    Extra axes never change an overlap's depth (the minimum over all directions is attained
-    at an edge normal) and only tighten a separation's lower bound.
-    """
-    # Normals and degeneracy of each polygon from its own vertices only, so the axis set
-    # does not depend on the argument order (a 1e-17 edge must not survive one centring and
-    # vanish in the other).
-    nax, nay, va = _edge_normals(ax, ay)
-    nbx, nby, vb = _edge_normals(bx, by)
-    oax, oay = ax.mean(-1, keepdim=True), ay.mean(-1, keepdim=True)
-    obx, oby = bx.mean(-1, keepdim=True), by.mean(-1, keepdim=True)
-    degenerate = _is_degenerate(ax - oax, ay - oay) | _is_degenerate(bx - obx, by - oby)
-    degenerate = degenerate.unsqueeze(-1)
-    ax, ay, bx, by = ax - oax, ay - oay, bx - oax, by - oay
-    dx, dy = obx - oax, oby - oay
-    d2 = dx * dx + dy * dy
-    tiny = torch.finfo(ax.dtype).tiny
-    inv = torch.rsqrt(d2.clamp(min=tiny))
-    vd = degenerate & (d2 > tiny)
-    shape = torch.broadcast_shapes(nax.shape[:-1], nbx.shape[:-1], vd.shape[:-1])
-    ux = torch.cat([t.expand(*shape, -1) for t in (nax, nbx, dx * inv)], dim=-1)
-    uy = torch.cat([t.expand(*shape, -1) for t in (nay, nby, dy * inv)], dim=-1)
-    valid = torch.cat([t.expand(*shape, -1) for t in (va, vb, vd)], dim=-1)
-    ux, uy = ux.unsqueeze(-1), uy.unsqueeze(-1)  # (..., K, 1)
-    pa = ux * ax.unsqueeze(-2) + uy * ay.unsqueeze(-2)  # (..., K, N)
-    pb = ux * bx.unsqueeze(-2) + uy * by.unsqueeze(-2)  # (..., K, M)
-    gap = torch.maximum(pb.amin(-1) - pa.amax(-1), pa.amin(-1) - pb.amax(-1))
-    gap = torch.where(valid, gap, torch.full_like(gap, -math.inf))
-    sep = gap.amax(-1)
-    # No axis at all: two coincident points (or vertex means), which touch.
-    return torch.where(torch.isneginf(sep), torch.zeros_like(sep), sep)
-
-
 def _poly_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor:
-    """:func:`_poly_sep_core` (or its ``<= 0`` mask) without gradient: the polygon ops."""
+    """``_reference.poly_sep_core`` (or its ``<= 0`` mask) without gradient: the polygon ops."""
     op = _ops.poly_overlap if mask else _ops.poly_separation
     out: Tensor = op(a.detach(), b.detach())
-    return out
-
-
-def poly_pairs_reference(a: Tensor, b: Tensor, *, mask: bool) -> Tensor:
-    """The polygon ops' reference: :func:`_poly_sep_core` in blocks of pairs, no gradient.
-
-    Shape:
-        a: (..., N, 2), b: (..., M, 2) -> broadcast(...).
-    """
-    batch = torch.broadcast_shapes(a.shape[:-2], b.shape[:-2])
-    a = a.expand(*batch, *a.shape[-2:])
-    b = b.expand(*batch, *b.shape[-2:])
-    out = torch.empty(batch, dtype=torch.bool if mask else a.dtype, device=a.device)
-    with torch.no_grad():
-        for index in _reference.blocks(tuple(batch), _reference._BLOCK // 8):
-            sa, sb = a[index], b[index]
-            sep = _poly_sep_core(sa[..., 0], sa[..., 1], sb[..., 0], sb[..., 1])
-            out[index] = sep <= 0 if mask else sep
     return out
 
 
@@ -292,7 +215,7 @@ def sat_separation(poly_a: Tensor, poly_b: Tensor) -> Tensor:
     """
     a, b, batch = _prepare_polygons(poly_a, poly_b)
     if torch.is_grad_enabled() and (a.requires_grad or b.requires_grad):
-        return _poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1]).expand(batch)
+        return poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1]).expand(batch)
     return _poly_pairs(a, b, batch, mask=False)
 
 
