@@ -361,10 +361,10 @@ def test_trajectory_overlap_op_on_the_reference_matches_the_eager_formula() -> N
 @given(
     st.integers(0, 2**31 - 1),
     st.integers(1, 3),
-    st.integers(0, 70),
+    st.integers(0, 150),
     st.integers(1, 6),
     st.integers(0, 7),
-    st.sampled_from(["none", "ties", "nan"]),
+    st.sampled_from(["none", "ties", "nan", "many_nan", "inf"]),
 )
 def test_top1_modes_kernel_equals_the_reference(
     seed: int, b: int, a: int, k: int, t: int, special: str
@@ -376,6 +376,12 @@ def test_top1_modes_kernel_equals_the_reference(
         scores = scores.round()  # many equal maxima: the first wins
     elif special == "nan" and a:
         scores[0, 0, k - 1] = math.nan  # NaN is the largest (torch.argmax)
+    elif special == "many_nan":  # several NaNs in a row: the first one wins
+        scores[torch.rand(scores.shape, generator=g) < 0.3] = math.nan
+    elif special == "inf":
+        pick = torch.rand(scores.shape, generator=g)
+        scores[pick < 0.2] = math.inf
+        scores[pick > 0.8] = -math.inf
     out = OPS.top1_modes(agents, scores)
     assert out.shape == (2, t, b, a)
     assert torch.equal(out, _reference.top1_modes(agents, scores))

@@ -563,25 +563,55 @@ typedef struct {
     int64_t batch, agents_n, modes, steps;
 } top1_t;
 
+/* Rows per tile of the top-1 pass. Inside a full tile the mode comparison runs across its
+ * rows (the compiler vectorises that loop: compares and blends, no branch); a loop over the
+ * modes of one row at a time branches on random winners and measured 2x slower at K = 6. */
+#define TOP1_ROWS 64
+
+static inline void top1_copy(const top1_t *p, int64_t r, int64_t best) {
+    int64_t plane = p->batch * p->agents_n; /* one step of (B, A) */
+    const float *src = p->agents + (r * p->modes + best) * p->steps * 2;
+    float *ox = p->out + r, *oy = p->out + p->steps * plane + r;
+    for (int64_t t = 0; t < p->steps; t++) {
+        ox[t * plane] = src[2 * t];
+        oy[t * plane] = src[2 * t + 1];
+    }
+}
+
+/* torch.argmax's winner: the first maximum, a NaN before any number. */
+#define TOP1_BETTER(v, top) (((top) == (top)) & (((v) > (top)) | ((v) != (v))))
+
 CLONES static void top1_range(const void *ctx, int64_t r0, int64_t r1) {
     const top1_t *p = (const top1_t *)ctx;
-    int64_t plane = p->batch * p->agents_n; /* one step of (B, A) */
-    for (int64_t r = r0; r < r1; r++) {     /* r = b * A + a */
-        const float *s = p->scores + r * p->modes;
+    int64_t modes = p->modes, r = r0;
+    for (; r + TOP1_ROWS <= r1; r += TOP1_ROWS) { /* r = b * A + a */
+        const float *s = p->scores + r * modes;
+        float top[TOP1_ROWS];
+        int32_t best[TOP1_ROWS];
+        for (int j = 0; j < TOP1_ROWS; j++) {
+            top[j] = s[j * modes];
+            best[j] = 0;
+        }
+        for (int32_t k = 1; k < modes; k++) {
+            for (int j = 0; j < TOP1_ROWS; j++) {
+                float v = s[j * modes + k], t = top[j];
+                int better = TOP1_BETTER(v, t);
+                best[j] = better ? k : best[j];
+                top[j] = better ? v : t;
+            }
+        }
+        for (int j = 0; j < TOP1_ROWS; j++) top1_copy(p, r + j, best[j]);
+    }
+    for (; r < r1; r++) {
+        const float *s = p->scores + r * modes;
         int64_t best = 0;
         float top = s[0];
-        for (int64_t k = 1; k < p->modes; k++) { /* torch.argmax: the first maximum, NaN first */
-            float v = s[k];
-            int better = (top == top) & ((v > top) | (v != v)); /* branch-free: random winners */
+        for (int64_t k = 1; k < modes; k++) {
+            int better = TOP1_BETTER(s[k], top);
             best = better ? k : best;
-            top = better ? v : top;
+            top = better ? s[k] : top;
         }
-        const float *src = p->agents + (r * p->modes + best) * p->steps * 2;
-        float *ox = p->out + r, *oy = p->out + p->steps * plane + r;
-        for (int64_t t = 0; t < p->steps; t++) {
-            ox[t * plane] = src[2 * t];
-            oy[t * plane] = src[2 * t + 1];
-        }
+        top1_copy(p, r, best);
     }
 }
 
