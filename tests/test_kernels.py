@@ -421,6 +421,89 @@ def test_lane_nearest_kernel_equals_the_reference_bit_for_bit(
         torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True)
 
 
+def polyline_args(
+    seed: int, n: int, q: int, p: int, special: str
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    poly = torch.randn(n, p, 2, generator=g) * 5
+    query = torch.randn(n, q, 2, generator=g) * 6
+    mask = torch.rand(n, p, generator=g) > 0.25
+    if special == "grid":  # integer coordinates: many exact ties between candidates
+        poly, query = poly.round(), query.round()
+    elif special == "repeated" and p > 1:  # zero-length segments
+        poly[:, 1::2] = poly[:, ::2][:, : poly[:, 1::2].shape[1]]
+    elif special == "on_line":  # queries on the polyline: distance 0, location = query
+        query = poly[:, :1].expand(n, q, 2).clone() if p else query
+    elif special == "nonfinite" and poly.numel():
+        poly.view(-1)[:: max(1, poly.numel() // 5)] = math.nan
+        query.view(-1)[1 :: max(1, query.numel() // 3)] = math.inf
+    elif special == "empty_mask":
+        mask[: n // 2] = False
+    return query, poly, mask
+
+
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(0, 5),
+    st.integers(0, 7),
+    st.integers(0, 9),
+    st.booleans(),
+    st.sampled_from(["none", "grid", "repeated", "on_line", "nonfinite", "empty_mask"]),
+)
+def test_polyline_nearest_kernel_equals_the_reference_bit_for_bit(
+    seed: int, n: int, q: int, p: int, segments: bool, special: str
+) -> None:
+    query, poly, mask = polyline_args(seed, n, q, p, special)
+    dist, loc = OPS.polyline_nearest(query, poly, mask, segments)
+    ref_dist, ref_loc = _reference.polyline_nearest(query, poly, mask, segments)
+    assert dist.shape == (n, q) and loc.shape == (n, q, 2)
+    torch.testing.assert_close(dist, ref_dist, rtol=0, atol=0, equal_nan=True)
+    torch.testing.assert_close(loc, ref_loc, rtol=0, atol=0, equal_nan=True)
+    # strided operands (a transposed copy viewed back) give the same answers
+    strided = poly.transpose(0, 1).contiguous().transpose(0, 1)
+    out = OPS.polyline_nearest(query, strided, mask, segments)
+    torch.testing.assert_close(out[1], loc, rtol=0, atol=0, equal_nan=True)
+
+
+def _brute_polyline(
+    q: tuple[float, float], pts: list[tuple[float, float]], ok: list[bool], segments: bool
+) -> float:
+    """Distance from q to the valid vertices (and valid segments), in float64."""
+    best = math.inf
+    for i, (x, y) in enumerate(pts):
+        if ok[i]:
+            best = min(best, math.hypot(q[0] - x, q[1] - y))
+        if segments and i + 1 < len(pts) and ok[i] and ok[i + 1]:
+            (x2, y2), (ux, uy) = pts[i + 1], (pts[i + 1][0] - x, pts[i + 1][1] - y)
+            t = ((q[0] - x) * ux + (q[1] - y) * uy) / max(ux * ux + uy * uy, 1e-300)
+            t = min(max(t, 0.0), 1.0)
+            best = min(best, math.hypot(q[0] - x - t * ux, q[1] - y - t * uy))
+    return best
+
+
+@given(st.integers(0, 2**31 - 1), st.integers(1, 6), st.integers(0, 8), st.booleans())
+def test_polyline_nearest_agrees_with_a_brute_force_oracle(
+    seed: int, q: int, p: int, segments: bool
+) -> None:
+    query, poly, mask = polyline_args(seed, 2, q, p, "none")
+    dist, loc = OPS.polyline_nearest(query, poly, mask, segments)
+    for n in range(2):
+        pts = [tuple(v) for v in poly[n].double().tolist()]
+        for j in range(q):
+            want = _brute_polyline(
+                tuple(query[n, j].double().tolist()), pts, mask[n].tolist(), segments
+            )
+            got = math.sqrt(float(dist[n, j]))
+            if math.isinf(want):
+                assert math.isinf(got) and torch.equal(loc[n, j], query[n, j])
+                continue
+            assert abs(got - want) <= 1e-4 * (1 + want)
+            # the location is where the distance is measured, on the polyline
+            assert abs(float(torch.linalg.vector_norm(loc[n, j] - query[n, j])) - want) <= 1e-3 * (
+                1 + want
+            )
+
+
 def hinge_args(seed: int, t: int, b: int, m: int, a: int, dtype: torch.dtype) -> list[torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     ax = torch.randn(t, b, m, a, generator=g, dtype=dtype) * 3
@@ -541,7 +624,8 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
     ops = ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap")
-    more = ("top1_modes", "lane_nearest", "ntps_hinge_sum", "poly_separation", "poly_overlap")
+    more = ("top1_modes", "lane_nearest", "polyline_nearest", "ntps_hinge_sum")
+    more = (*more, "poly_separation", "poly_overlap")
     for op in (*ops, *more):
         torch.library.opcheck(
             getattr(OPS, op),
@@ -562,6 +646,8 @@ def _opcheck_args(op: str) -> tuple[Any, ...]:
         return (sat.box_corners(boxes((3, 1), 0)), sat.box_corners(boxes((1, 4), 1))[..., :3, :])
     if op == "ntps_hinge_sum":
         return tuple(hinge_args(0, 3, 2, 2, 5, torch.float32))
+    if op == "polyline_nearest":
+        return (*polyline_args(0, 3, 4, 6, "none"), True)
     if op == "lane_nearest":
         pts = torch.randn(2, 5, 4, 2)
         return (pts, torch.rand(2, 5, 4) > 0.2, None, torch.randn(2, 2))
@@ -647,6 +733,7 @@ def test_compiled_pgs_loss_keeps_the_ops_and_its_gradients() -> None:
     rec = _Recorder()
     torch.compile(step, fullgraph=True, backend=rec)(x["logits"], x["ego"])
     assert {"pgs_supervision.lane_nearest.default", "pgs_supervision.top1_modes.default",
+            "pgs_supervision.polyline_nearest.default",
             "pgs_supervision.trajectory_overlap.default",
             "pgs_supervision.ntps_hinge_sum.default"} <= rec.ops()  # fmt: skip
     torch._dynamo.reset()
@@ -695,6 +782,13 @@ def test_vmap_and_func_grad_use_the_ops() -> None:
     out = torch.vmap(lambda *xs: OPS.trajectory_overlap(*xs, 0.05))(*stacked)
     assert torch.equal(out[0], OPS.trajectory_overlap(*args, 0.05))
     assert torch.equal(out[1], OPS.trajectory_overlap(*(x * 1.01 for x in args), 0.05))
+    # ... and the polyline op into its rows, with an unbatched polyline broadcast
+    query, poly, mask = polyline_args(2, 3, 4, 6, "none")
+    both = torch.stack([query, query + 1])
+    dist, loc = torch.vmap(lambda x: OPS.polyline_nearest(x, poly, mask, True))(both)
+    for i, shift in enumerate((0, 1)):
+        want = OPS.polyline_nearest(query + shift, poly, mask, True)
+        assert torch.equal(dist[i], want[0]) and torch.equal(loc[i], want[1])
 
 
 # --------------------------------------------------------------------------- processes

@@ -25,7 +25,7 @@ from torch import Tensor
 from . import _reference
 
 #: The calling convention this module speaks (``PGS_ABI_VERSION`` of the C source).
-_ABI_VERSION = 7
+_ABI_VERSION = 8
 #: Outputs per thread below which a call stays on one thread (a thread start costs
 #: ~20-50 us; 2**15 box pairs take ~80 us).
 _PAIRS_PER_THREAD = 1 << 15
@@ -48,6 +48,7 @@ _SIGNATURES = {
     ),
     "pgs_top1_modes": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I64, _I64, _I32]),
     "pgs_lane_nearest": (ctypes.c_int, [_P] * 8 + [_I64] * 3 + [_I32]),
+    "pgs_polyline_nearest": (ctypes.c_int, [_P] * 5 + [_I64] * 3 + [_I32, _I32]),
     "pgs_ntps_hinge": (ctypes.c_int, [_P] * 8 + [_I64] * 4 + [_I32]),
     "pgs_ntps_hinge_grad": (ctypes.c_int, [_P] * 13 + [_I64] * 4 + [_I32]),
     "pgs_poly_pairs": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I32, _P, _P, _P, _I32, _I32]),
@@ -299,6 +300,33 @@ def lane_nearest(
             _threads(batch * lanes * points),
         )  # fmt: skip
     return valid, d2, arg, near
+
+
+def polyline_nearest(
+    query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool
+) -> tuple[Tensor, Tensor] | None:
+    """``_reference.polyline_nearest`` (float32 on CPU) in one C pass, or ``None``.
+
+    Shape:
+        query: (N, Q, 2), poly: (N, P, 2), poly_mask: (N, P) bool -> (N, Q), (N, Q, 2).
+    """
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in (query, poly)):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    rows, queries, _ = query.shape
+    points = poly.shape[1]
+    query, poly, mask = query.contiguous(), poly.contiguous(), poly_mask.contiguous()
+    dist2 = torch.empty((rows, queries), dtype=torch.float32)
+    loc = torch.empty((rows, queries, 2), dtype=torch.float32)
+    if rows * queries:
+        lib.pgs_polyline_nearest(
+            query.data_ptr(), poly.data_ptr(), mask.data_ptr(), dist2.data_ptr(),
+            loc.data_ptr(), rows, queries, points, int(segments),
+            _threads(rows * queries * max(points, 1) * 2),
+        )  # fmt: skip
+    return dist2, loc
 
 
 def _hinge_operands(*args: Tensor) -> tuple[ctypes.CDLL, list[Tensor]] | None:

@@ -33,7 +33,7 @@
 #include <string.h>
 
 /* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
-#define PGS_ABI_VERSION 7
+#define PGS_ABI_VERSION 8
 
 #define TILE 64
 #define MAX_DIMS 8
@@ -693,6 +693,111 @@ int pgs_lane_nearest(const float *pts, const uint8_t *point_mask, const uint8_t 
                      int64_t batch, int64_t lanes, int64_t points, int32_t threads) {
     lanes_t p = {pts, ego, point_mask, lane_mask, d2, near, arg, valid, batch, lanes, points};
     parallel_for(lane_range, &p, batch * lanes, threads);
+    return 0;
+}
+
+/* ------------------------------------------------------------------ polyline nearest */
+
+typedef struct {
+    const float *query, *poly;
+    const uint8_t *mask;
+    float *dist2, *loc;
+    int64_t rows, queries, points;
+    int32_t segments;
+} polyline_t;
+
+/* Candidate c of a polyline (see pgs_polyline_nearest): its start and its vector. */
+static inline int polyline_candidate(const polyline_t *p, const float *v, const uint8_t *m,
+                                     int64_t c, float *sx, float *sy, float *ux, float *uy) {
+    int64_t i = c, j = c; /* segment (i, j); a vertex is (i, i) */
+    if (p->segments) {
+        if (c < p->points - 1)
+            j = c + 1;
+        else
+            i = j = c - (p->points - 1);
+    }
+    *sx = v[2 * i];
+    *sy = v[2 * i + 1];
+    *ux = p->segments ? v[2 * j] - *sx : 0.0f;
+    *uy = p->segments ? v[2 * j + 1] - *sy : 0.0f;
+    return m[i] && m[j];
+}
+
+/* The clamped projection parameter of r onto u (0 for vertex-only candidates). */
+static inline float polyline_t_param(int segments, float rx, float ry, float ux, float uy) {
+    if (!segments) return 0.0f;
+    float len2 = ux * ux + uy * uy;
+    len2 = len2 < 1e-12f ? 1e-12f : len2; /* torch.clamp: NaN stays NaN */
+    float t = (rx * ux + ry * uy) / len2;
+    t = t < 0.0f ? 0.0f : t;
+    return t > 1.0f ? 1.0f : t;
+}
+
+/* No multiply-add contraction: bit-equal to the reference's separate multiplies and adds,
+ * so the winner between equally near candidates agrees too. */
+#if !defined(__clang__)
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+#endif
+CLONES static void polyline_range(const void *ctx, int64_t r0, int64_t r1) {
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#endif
+    const polyline_t *p = (const polyline_t *)ctx;
+    int64_t cands = p->segments ? (p->points ? 2 * p->points - 1 : 0) : p->points;
+    for (int64_t r = r0; r < r1; r++) { /* r = n * Q + q */
+        int64_t n = r / p->queries;
+        const float *v = p->poly + n * p->points * 2, *q = p->query + 2 * r;
+        const uint8_t *m = p->mask + n * p->points;
+        float qx = q[0], qy = q[1], best = INFINITY, sx, sy, ux, uy;
+        int64_t arg = 0;
+        int found = 0;
+        for (int64_t c = 0; c < cands; c++) {
+            int ok = polyline_candidate(p, v, m, c, &sx, &sy, &ux, &uy);
+            if (!ok) continue; /* +inf: never below best, as torch.where(valid, d2, inf) */
+            found = 1;
+            float rx = qx - sx, ry = qy - sy;
+            float t = polyline_t_param(p->segments, rx, ry, ux, uy);
+            float ex = rx - t * ux, ey = ry - t * uy, d2 = ex * ex + ey * ey;
+            if (d2 != d2) { /* torch.min: the first NaN wins */
+                best = d2;
+                arg = c;
+                break;
+            }
+            if (d2 < best) { /* the first minimum */
+                best = d2;
+                arg = c;
+            }
+        }
+        p->dist2[r] = best;
+        if (!found) {
+            p->loc[2 * r] = qx;
+            p->loc[2 * r + 1] = qy;
+            continue;
+        }
+        polyline_candidate(p, v, m, arg, &sx, &sy, &ux, &uy);
+        float t = polyline_t_param(p->segments, qx - sx, qy - sy, ux, uy);
+        p->loc[2 * r] = sx + t * ux;
+        p->loc[2 * r + 1] = sy + t * uy;
+    }
+}
+#if !defined(__clang__)
+#pragma GCC pop_options
+#endif
+
+/*
+ * The nearest location on a masked polyline for every query point: query (N, Q, 2), poly
+ * (N, P, 2), mask (N, P) uint8 0/1, all contiguous. segments != 0: the candidates are the
+ * segments (i, i + 1) with both ends valid, then every valid vertex; else the valid
+ * vertices. Outputs dist2 (N, Q), the squared distance (+inf where no candidate is valid),
+ * and loc (N, Q, 2) (the query where none is): those of _reference.polyline_nearest, bit
+ * for bit. Returns 0.
+ */
+int pgs_polyline_nearest(const float *query, const float *poly, const uint8_t *mask,
+                         float *dist2, float *loc, int64_t rows, int64_t queries,
+                         int64_t points, int32_t segments, int32_t threads) {
+    polyline_t p = {query, poly, mask, dist2, loc, rows, queries, points, segments};
+    parallel_for(polyline_range, &p, rows * queries, threads);
     return 0;
 }
 

@@ -13,6 +13,7 @@ op                                     CPU (float32)         CUDA (float32, floa
 ``trajectory_overlap(..., min_step)``  C                     Triton
 ``top1_modes(agents, scores)``         C                     (reference)
 ``lane_nearest(pts, masks, ego)``      C                     (reference)
+``polyline_nearest(q, poly, mask, s)``  C                     (reference)
 ``ntps_hinge_sum(...)`` + backward      C                     (reference)
 ``poly_separation``, ``poly_overlap``   C (<= 16 vertices)    (reference)
 =====================================  ====================  =========================
@@ -54,6 +55,10 @@ _LIB.define(
     "-> (Tensor, Tensor, Tensor, Tensor)"
 )
 _LIB.define(
+    "polyline_nearest(Tensor query, Tensor poly, Tensor poly_mask, bool segments) "
+    "-> (Tensor, Tensor)"
+)
+_LIB.define(
     "ntps_hinge_sum(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
     "Tensor weight) -> Tensor"
 )
@@ -70,6 +75,7 @@ box_separation_backward = _OPS.box_separation_backward.default
 trajectory_overlap = _OPS.trajectory_overlap.default
 top1_modes = _OPS.top1_modes.default
 lane_nearest = _OPS.lane_nearest.default
+polyline_nearest = _OPS.polyline_nearest.default
 ntps_hinge_sum = _OPS.ntps_hinge_sum.default
 poly_separation = _OPS.poly_separation.default
 poly_overlap = _OPS.poly_overlap.default
@@ -387,6 +393,45 @@ def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Ten
         pts.new_empty((batch, lanes), dtype=torch.long),
         pts.new_empty((2, batch, lanes)),
     )
+
+
+# --------------------------------------------------------------------------- lane targets
+
+_Located = tuple[Tensor, Tensor]
+
+
+@_kernel("polyline_nearest", _ANY)
+def _(query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool) -> _Located:
+    """Nearest location on a masked polyline: see ``_reference.polyline_nearest``."""
+    return _reference.polyline_nearest(query, poly, poly_mask, segments)
+
+
+@_kernel("polyline_nearest", "CPU")
+def _(query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool) -> _Located:
+    out = _cpu.polyline_nearest(query, poly, poly_mask, segments) if _use_kernels() else None
+    return _reference.polyline_nearest(query, poly, poly_mask, segments) if out is None else out
+
+
+@_fake("polyline_nearest")
+def _(query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool) -> _Located:
+    return query.new_empty(query.shape[:2]), query.new_empty(query.shape)
+
+
+def _polyline_vmap(
+    info: Any, in_dims: tuple[int | None, ...], query: Tensor, poly: Tensor,
+    poly_mask: Tensor, segments: bool,
+) -> tuple[_Located, tuple[int, int]]:  # fmt: skip
+    """Fold the vmapped dim into the rows (dim 0 of every operand)."""
+    size = info.batch_size
+    moved = [
+        x.unsqueeze(0).expand(size, *x.shape) if d is None else x.movedim(d, 0)
+        for x, d in zip((query, poly, poly_mask), in_dims[:3], strict=True)
+    ]
+    dist, loc = polyline_nearest(*(x.reshape(-1, *x.shape[2:]) for x in moved), segments)
+    return (dist.view(size, -1, dist.shape[-1]), loc.view(size, -1, *loc.shape[-2:])), (0, 0)
+
+
+torch.library.register_vmap("pgs_supervision::polyline_nearest", _polyline_vmap, lib=_LIB)
 
 
 # --------------------------------------------------------------------------- NTPS hinge

@@ -420,6 +420,58 @@ def lane_nearest(
     return valid, d2, arg, torch.stack([near_x, near_y])
 
 
+def polyline_nearest(
+    query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool
+) -> tuple[Tensor, Tensor]:
+    """The nearest location on a masked polyline for every query point (no gradient).
+
+    ``segments``: the candidates are the segments ``(i, i + 1)`` with both ends valid, then
+    every valid vertex (a degenerate segment, so an isolated point counts); otherwise the
+    valid vertices only. Each candidate's nearest location is ``p_i + t (p_{i+1} - p_i)``
+    with ``t = clamp(r . u / max(|u|^2, 1e-12), 0, 1)``, ``r = q - p_i``; the smallest
+    squared distance wins (the first one on ties, NaN as ``torch.min``).
+
+    Returns:
+        ``dist2`` (N, Q): the squared distance to the winner, +inf where no candidate is
+        valid (squared: the square root is left to torch, whose float32 ``sqrt`` need not
+        round as C's does); ``loc`` (N, Q, 2): the winner's location, the query point
+        itself where no candidate is valid.
+
+    Shape:
+        query: (N, Q, 2), poly: (N, P, 2), poly_mask: (N, P) bool.
+    """
+    # Separate x / y components: kernels on (..., 2)-last tensors run inner loops of length 2.
+    px, py = poly[..., 0], poly[..., 1]  # (N, P)
+    if segments:
+        sx, sy = torch.cat([px[:, :-1], px], dim=-1), torch.cat([py[:, :-1], py], dim=-1)
+        ux = torch.cat([px[:, 1:], px], dim=-1) - sx  # (N, S), S = 2P - 1; 0 at vertices
+        uy = torch.cat([py[:, 1:], py], dim=-1) - sy
+        valid = torch.cat([poly_mask[:, :-1] & poly_mask[:, 1:], poly_mask], dim=-1)
+    else:
+        sx, sy, ux, uy, valid = px, py, torch.zeros_like(px), torch.zeros_like(py), poly_mask
+    qx, qy = query[..., 0:1], query[..., 1:2]  # (N, Q, 1)
+    sx, sy, ux, uy = sx[:, None], sy[:, None], ux[:, None], uy[:, None]  # (N, 1, S)
+    rx, ry = qx - sx, qy - sy  # (N, Q, S)
+    if segments:
+        len2 = (ux * ux + uy * uy).clamp(min=1e-12)
+        t = ((rx * ux + ry * uy) / len2).clamp(0.0, 1.0)
+        ex, ey = rx - t * ux, ry - t * uy
+    else:
+        t = torch.zeros_like(rx)
+        ex, ey = rx, ry
+    d2 = torch.where(valid[:, None], ex * ex + ey * ey, math.inf)
+    if d2.shape[-1] == 0:
+        return d2.new_full(d2.shape[:-1], math.inf), query.clone()
+    best, arg = d2.min(dim=-1)
+    pick = arg.unsqueeze(-1)  # (N, Q, 1)
+    tp = t.gather(-1, pick)
+    size = rx.shape
+    loc_x = sx.expand(size).gather(-1, pick) + tp * ux.expand(size).gather(-1, pick)
+    loc_y = sy.expand(size).gather(-1, pick) + tp * uy.expand(size).gather(-1, pick)
+    found = valid.any(-1)[:, None, None]  # (N, 1, 1)
+    return best, torch.where(found, torch.cat([loc_x, loc_y], dim=-1), query)
+
+
 # --------------------------------------------------------------------------- NTPS hinge
 
 

@@ -157,44 +157,33 @@ def _masked_argmin(values: Tensor, valid: Tensor, dim: int) -> tuple[Tensor, Ten
     return masked.min(dim=dim)
 
 
-def _segment_nearest(query: Tensor, poly: Tensor, poly_mask: Tensor) -> tuple[Tensor, Tensor]:
-    """Nearest location on a masked polyline for every query point.
+def _polyline_nearest(
+    query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool
+) -> tuple[Tensor, Tensor]:
+    """Nearest location on a masked polyline for every query point (the op, any batch).
 
-    Segments join consecutive valid points; an isolated valid point is a degenerate
-    segment (its projection is the point itself).
+    ``segments``: segments join consecutive valid points and an isolated valid point is a
+    degenerate segment; otherwise only the valid points are candidates.
 
     Args:
-        query: (..., Q, 2) query points.
-        poly: (..., P, 2) polyline vertices, zeros where invalid.
+        query: (..., Q, 2) query points, finite.
+        poly: (..., P, 2) polyline vertices, finite where valid.
         poly_mask: (..., P) valid vertices.
+        segments: project onto segments (True) or pick vertices (False).
 
     Returns:
         ``(distance (..., Q), location (..., Q, 2))``; +inf distance and the query point
         itself where the polyline has no valid vertex.
     """
-    # Segments (i, i+1) with both ends valid, plus every valid vertex as (i, i). Separate
-    # contiguous x / y components: on (..., 2)-last tensors every elementwise kernel runs
-    # an inner loop of length 2 (measured 3-5x slower at B=32 x 3 lanes).
-    px, py = poly[..., 0].contiguous(), poly[..., 1].contiguous()  # (..., P)
-    sx, sy = torch.cat([px[..., :-1], px], dim=-1), torch.cat([py[..., :-1], py], dim=-1)
-    ux = torch.cat([px[..., 1:], px], dim=-1) - sx  # segment vectors (..., S), S = 2P - 1
-    uy = torch.cat([py[..., 1:], py], dim=-1) - sy
-    seg_valid = torch.cat([poly_mask[..., :-1] & poly_mask[..., 1:], poly_mask], dim=-1)
-    qx, qy = query[..., 0:1], query[..., 1:2]  # (..., Q, 1)
-    sx, sy, ux, uy = sx.unsqueeze(-2), sy.unsqueeze(-2), ux.unsqueeze(-2), uy.unsqueeze(-2)
-    rx, ry = qx - sx, qy - sy  # (..., Q, S)
-    seg_len2 = (ux * ux + uy * uy).clamp(min=1e-12)
-    tproj = ((rx * ux + ry * uy) / seg_len2).clamp(0.0, 1.0)
-    dist = torch.hypot(rx - tproj * ux, ry - tproj * uy)  # |query - location|
-    best, arg = _masked_argmin(dist, seg_valid.unsqueeze(-2).expand_as(dist), dim=-1)
-    if dist.shape[-1] == 0:
-        return best, query.clone()
-    pick = arg.unsqueeze(-1)  # (..., Q, 1)
-    t = tproj.gather(-1, pick)
-    loc_x = sx.expand_as(dist).gather(-1, pick) + t * ux.expand_as(dist).gather(-1, pick)
-    loc_y = sy.expand_as(dist).gather(-1, pick) + t * uy.expand_as(dist).gather(-1, pick)
-    nearest = torch.cat([loc_x, loc_y], dim=-1)
-    return best, nearest
+    lead, num_queries, num_points = query.shape[:-2], query.shape[-2], poly.shape[-2]
+    rows = math.prod(lead)
+    dist2, loc = _ops.polyline_nearest(
+        query.reshape(rows, num_queries, 2),
+        poly.reshape(rows, num_points, 2),
+        poly_mask.reshape(rows, num_points),
+        segments,
+    )
+    return dist2.sqrt().view(*lead, num_queries), loc.view(*lead, num_queries, 2)
 
 
 # --------------------------------------------------------------------------- lane filter
@@ -443,10 +432,11 @@ def label_target_lane(
     rank_from_end = valid.flip(-1).long().cumsum(-1).flip(-1)
     selected = valid & (rank_from_end <= terminal)  # (B, T')
 
-    dist, _ = _segment_nearest(
+    dist, _ = _polyline_nearest(
         traj.unsqueeze(1).expand(-1, NUM_SLOTS, -1, -1),
         lanes.points.to(dtype),
         lanes.point_mask,
+        segments=True,
     )  # (B, 3, T')
     sel = selected.unsqueeze(1)
     count = sel.sum(-1)
@@ -664,15 +654,7 @@ def snap_to_centerline(
     step_valid = _point_validity(xy, traj_mask)
     query = torch.where(step_valid.unsqueeze(-1), xy, torch.zeros_like(xy))
 
-    if mode == "point":
-        dist = torch.linalg.vector_norm(query.unsqueeze(2) - line.unsqueeze(1), dim=-1)
-        best, arg = _masked_argmin(dist, line_valid.unsqueeze(1).expand_as(dist), dim=-1)
-        if line.shape[1] > 0:
-            nearest = line.gather(1, arg.unsqueeze(-1).expand(*arg.shape, 2))
-        else:
-            nearest = query
-    else:
-        best, nearest = _segment_nearest(query, line, line_valid)
+    best, nearest = _polyline_nearest(query, line, line_valid, segments=mode == "segment")
     snapped = step_valid & (best <= rad[:, None])
     return Snapped(torch.where(snapped.unsqueeze(-1), nearest, xy), snapped)
 
