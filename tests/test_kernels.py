@@ -474,7 +474,7 @@ def _brute_polyline(
         if ok[i]:
             best = min(best, math.hypot(q[0] - x, q[1] - y))
         if segments and i + 1 < len(pts) and ok[i] and ok[i + 1]:
-            (x2, y2), (ux, uy) = pts[i + 1], (pts[i + 1][0] - x, pts[i + 1][1] - y)
+            ux, uy = pts[i + 1][0] - x, pts[i + 1][1] - y
             t = ((q[0] - x) * ux + (q[1] - y) * uy) / max(ux * ux + uy * uy, 1e-300)
             t = min(max(t, 0.0), 1.0)
             best = min(best, math.hypot(q[0] - x - t * ux, q[1] - y - t * uy))
