@@ -421,6 +421,49 @@ def test_lane_nearest_kernel_equals_the_reference_bit_for_bit(
         torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True)
 
 
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(0, 4),
+    st.integers(0, 12),
+    st.integers(0, 6),
+    st.sampled_from(["none", "masks", "candidate", "grid", "nan", "huge", "rotated"]),
+)
+def test_lane_slots_kernel_equals_the_reference_bit_for_bit(
+    seed: int, b: int, lanes: int, points: int, special: str
+) -> None:
+    g = torch.Generator().manual_seed(seed)
+    # lanes around the ego at lateral offsets of about -2 to +2 lane widths
+    offsets = (torch.rand(b, lanes, 1, generator=g) - 0.5) * 14
+    xs = torch.linspace(-10, 10, points).expand(b, lanes, points)
+    pts = torch.stack([xs, offsets.expand(b, lanes, points)], -1)
+    pts = pts + torch.randn(b, lanes, points, 2, generator=g) * 0.3
+    ego = torch.randn(b, 2, generator=g)
+    heading = (torch.rand(b, generator=g) - 0.5) * 0.6
+    half_w = 0.5 * (3.0 + torch.rand(b, generator=g))
+    point_mask = lane_mask = candidate = None
+    if special == "masks":
+        point_mask = torch.rand(b, lanes, points, generator=g) > 0.3
+        lane_mask = torch.rand(b, lanes, generator=g) > 0.3
+    elif special == "candidate":
+        candidate = torch.rand(b, lanes, generator=g) > 0.4
+    elif special == "grid":  # equal distances: the first lane of a slot wins
+        pts, ego, heading = pts.round(), ego.round(), torch.zeros(b)
+        pts[:, 1::2] = pts[:, : lanes // 2]  # duplicated lanes: exact ties
+        half_w = torch.full((b,), 1.75)
+    elif special == "nan" and pts.numel():
+        pts.view(-1, 2)[:: max(1, pts.numel() // 7), 1] = math.nan
+    elif special == "huge" and pts.numel():
+        pts.view(-1)[0] = 3e38  # its squared distance overflows: invalid in both
+    elif special == "rotated":
+        heading = heading + math.pi / 2
+    args = (pts, point_mask, lane_mask, candidate, ego, heading.cos(), heading.sin(), half_w)
+    out = OPS.lane_slots(*args)
+    ref = _reference.lane_slots(*args)
+    for got, want in zip(out, ref, strict=True):
+        assert got.shape == want.shape and got.dtype == want.dtype
+        torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True)
+
+
 def polyline_args(
     seed: int, n: int, q: int, p: int, special: str
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -624,7 +667,7 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
     ops = ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap")
-    more = ("top1_modes", "lane_nearest", "polyline_nearest", "ntps_hinge_sum")
+    more = ("top1_modes", "lane_nearest", "lane_slots", "polyline_nearest", "ntps_hinge_sum")
     more = (*more, "poly_separation", "poly_overlap")
     for op in (*ops, *more):
         torch.library.opcheck(
@@ -648,6 +691,10 @@ def _opcheck_args(op: str) -> tuple[Any, ...]:
         return tuple(hinge_args(0, 3, 2, 2, 5, torch.float32))
     if op == "polyline_nearest":
         return (*polyline_args(0, 3, 4, 6, "none"), True)
+    if op == "lane_slots":
+        pts, h = torch.randn(2, 5, 4, 2) * 3, torch.randn(2)
+        masks = (torch.rand(2, 5, 4) > 0.2, None, torch.rand(2, 5) > 0.2)
+        return (pts, *masks, torch.randn(2, 2), h.cos(), h.sin(), torch.full((2,), 1.75))
     if op == "lane_nearest":
         pts = torch.randn(2, 5, 4, 2)
         return (pts, torch.rand(2, 5, 4) > 0.2, None, torch.randn(2, 2))
@@ -732,7 +779,7 @@ def test_compiled_pgs_loss_keeps_the_ops_and_its_gradients() -> None:
     torch._dynamo.reset()
     rec = _Recorder()
     torch.compile(step, fullgraph=True, backend=rec)(x["logits"], x["ego"])
-    assert {"pgs_supervision.lane_nearest.default", "pgs_supervision.top1_modes.default",
+    assert {"pgs_supervision.lane_slots.default", "pgs_supervision.top1_modes.default",
             "pgs_supervision.polyline_nearest.default",
             "pgs_supervision.trajectory_overlap.default",
             "pgs_supervision.ntps_hinge_sum.default"} <= rec.ops()  # fmt: skip

@@ -48,6 +48,7 @@ _SIGNATURES = {
     ),
     "pgs_top1_modes": (ctypes.c_int, [_P, _P, _P, _I64, _I64, _I64, _I64, _I32]),
     "pgs_lane_nearest": (ctypes.c_int, [_P] * 8 + [_I64] * 3 + [_I32]),
+    "pgs_lane_slots": (ctypes.c_int, [_P] * 13 + [_I64] * 3 + [_I32]),
     "pgs_polyline_nearest": (ctypes.c_int, [_P] * 5 + [_I64] * 3 + [_I32, _I32]),
     "pgs_ntps_hinge": (ctypes.c_int, [_P] * 8 + [_I64] * 4 + [_I32]),
     "pgs_ntps_hinge_grad": (ctypes.c_int, [_P] * 13 + [_I64] * 4 + [_I32]),
@@ -300,6 +301,47 @@ def lane_nearest(
             _threads(batch * lanes * points),
         )  # fmt: skip
     return valid, d2, arg, near
+
+
+def lane_slots(
+    pts: Tensor,
+    point_mask: Tensor | None,
+    lane_mask: Tensor | None,
+    candidate: Tensor | None,
+    ego: Tensor,
+    cos_h: Tensor,
+    sin_h: Tensor,
+    half_w: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor] | None:
+    """``_reference.lane_slots`` (float32 on CPU) in one C pass, or ``None``.
+
+    Shape:
+        pts: (B, L, P, 2), point_mask: (B, L, P), lane_mask / candidate: (B, L), ego:
+        (B, 2), cos_h / sin_h / half_w: (B,) -> index, valid, d2 (B, 3), points
+        (B, 3, P, 2), point_mask (B, 3, P).
+    """
+    floats = (pts, ego, cos_h, sin_h, half_w)
+    if any(t.dtype != torch.float32 or t.device.type != "cpu" for t in floats):
+        return None
+    lib = library()
+    if lib is None:
+        return None
+    batch, _, points, _ = pts.shape
+    pts, ego, cos_h, sin_h, half_w = (t.contiguous() for t in floats)
+    masks = [None if m is None else m.contiguous() for m in (point_mask, lane_mask, candidate)]
+    index = torch.empty((batch, 3), dtype=torch.int64)
+    valid = torch.empty((batch, 3), dtype=torch.bool)
+    d2 = torch.empty((batch, 3), dtype=torch.float32)
+    slot_pts = torch.empty((batch, 3, points, 2), dtype=torch.float32)
+    slot_pmask = torch.empty((batch, 3, points), dtype=torch.bool)
+    if batch:
+        lib.pgs_lane_slots(
+            pts.data_ptr(), *(None if m is None else m.data_ptr() for m in masks),
+            ego.data_ptr(), cos_h.data_ptr(), sin_h.data_ptr(), half_w.data_ptr(),
+            index.data_ptr(), valid.data_ptr(), d2.data_ptr(), slot_pts.data_ptr(),
+            slot_pmask.data_ptr(), *pts.shape[:3], _threads(pts.numel() // 2),
+        )  # fmt: skip
+    return index, valid, d2, slot_pts, slot_pmask
 
 
 def polyline_nearest(

@@ -696,6 +696,106 @@ int pgs_lane_nearest(const float *pts, const uint8_t *point_mask, const uint8_t 
     return 0;
 }
 
+/* ------------------------------------------------------------------------ lane slots */
+
+typedef struct {
+    const float *pts, *ego, *cos_h, *sin_h, *half_w;
+    const uint8_t *point_mask, *lane_mask, *candidate;
+    int64_t *index;
+    uint8_t *slot_valid, *slot_pmask;
+    float *slot_d2, *slot_pts;
+    int64_t batch, lanes, points;
+} slots_t;
+
+/* Point i of lane r (= b * L + l) is valid: finite squared distance, both masks hold. */
+static inline int slot_point_ok(const slots_t *p, int64_t r, int64_t i, float ex, float ey,
+                                float *d2) {
+    const float *q = p->pts + (r * p->points + i) * 2;
+    float rx = q[0] - ex, ry = q[1] - ey;
+    *d2 = rx * rx + ry * ry;
+    return is_finite(*d2) & (p->lane_mask ? p->lane_mask[r] != 0 : 1) &
+           (p->point_mask ? p->point_mask[r * p->points + i] != 0 : 1);
+}
+
+/* Bit-equal to the reference's separate multiplies and adds (no contraction): the slot
+ * thresholds and the nearest-lane choice between equally near lanes agree too. */
+#if !defined(__clang__)
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=off")
+#endif
+CLONES static void slots_range(const void *ctx, int64_t b0, int64_t b1) {
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#endif
+    const slots_t *p = (const slots_t *)ctx;
+    int64_t points = p->points;
+    for (int64_t b = b0; b < b1; b++) {
+        float ex = p->ego[2 * b], ey = p->ego[2 * b + 1];
+        float hw = p->half_w[b], inner = hw * hw, outer_w = 3.0f * hw;
+        float outer = outer_w * outer_w;
+        float best[3] = {INFINITY, INFINITY, INFINITY};
+        int64_t arg[3] = {0, 0, 0};
+        int found[3] = {0, 0, 0};
+        for (int64_t l = 0; l < p->lanes; l++) {
+            int64_t r = b * p->lanes + l;
+            float d2 = INFINITY, d;
+            int64_t near = 0;
+            for (int64_t i = 0; i < points; i++) /* the first minimum, as torch.min */
+                if (slot_point_ok(p, r, i, ex, ey, &d) && d < d2) {
+                    d2 = d;
+                    near = i;
+                }
+            if (!is_finite(d2) || (p->candidate && !p->candidate[r])) continue;
+            const float *q = p->pts + (r * points + near) * 2;
+            float phi = (q[0] - ex) * p->sin_h[b] - (q[1] - ey) * p->cos_h[b];
+            int slot = d2 <= inner ? 0 : (d2 <= outer ? (phi < 0.0f ? 1 : (phi > 0.0f ? 2 : -1)) : -1);
+            if (slot >= 0 && d2 < best[slot]) {
+                best[slot] = d2;
+                arg[slot] = l;
+                found[slot] = 1;
+            }
+        }
+        for (int s = 0; s < 3; s++) {
+            int64_t o = b * 3 + s, r = b * p->lanes + arg[s];
+            p->index[o] = found[s] ? arg[s] : -1;
+            p->slot_valid[o] = (uint8_t)found[s];
+            p->slot_d2[o] = best[s];
+            float *sp = p->slot_pts + o * points * 2;
+            uint8_t *sm = p->slot_pmask + o * points;
+            for (int64_t i = 0; i < points; i++) {
+                float d;
+                int ok = found[s] && slot_point_ok(p, r, i, ex, ey, &d);
+                const float *q = p->pts + (r * points + i) * 2;
+                sm[i] = (uint8_t)ok;
+                sp[2 * i] = ok ? q[0] : 0.0f;
+                sp[2 * i + 1] = ok ? q[1] : 0.0f;
+            }
+        }
+    }
+}
+#if !defined(__clang__)
+#pragma GCC pop_options
+#endif
+
+/*
+ * The lane filter's CURRENT, LEFT and RIGHT slots (_reference.lane_slots, bit for bit):
+ * pts (B, L, P, 2); point_mask (B, L, P), lane_mask and candidate (B, L) uint8 0/1 or
+ * NULL; ego (B, 2); cos_h, sin_h, half_w (B,); all contiguous. Outputs index (B, 3) (-1:
+ * empty), slot_valid (B, 3) uint8, slot_d2 (B, 3) (+inf: empty), slot_pts (B, 3, P, 2)
+ * (zeros where not valid) and slot_pmask (B, 3, P) uint8. Returns 0.
+ */
+int pgs_lane_slots(const float *pts, const uint8_t *point_mask, const uint8_t *lane_mask,
+                   const uint8_t *candidate, const float *ego, const float *cos_h,
+                   const float *sin_h, const float *half_w, int64_t *index,
+                   uint8_t *slot_valid, float *slot_d2, float *slot_pts, uint8_t *slot_pmask,
+                   int64_t batch, int64_t lanes, int64_t points, int32_t threads) {
+    slots_t p = {pts,   ego,        cos_h,   sin_h,    half_w,    point_mask,
+                 lane_mask, candidate, index, slot_valid, slot_pmask, slot_d2,
+                 slot_pts, batch,     lanes,   points};
+    parallel_for(slots_range, &p, batch, threads);
+    return 0;
+}
+
 /* ------------------------------------------------------------------ polyline nearest */
 
 typedef struct {

@@ -13,6 +13,7 @@ op                                     CPU (float32)         CUDA (float32, floa
 ``trajectory_overlap(..., min_step)``  C                     Triton
 ``top1_modes(agents, scores)``         C                     (reference)
 ``lane_nearest(pts, masks, ego)``      C                     (reference)
+``lane_slots(pts, masks, ego, ...)``    C                     (reference)
 ``polyline_nearest(q, poly, mask, s)``  C                     (reference)
 ``ntps_hinge_sum(...)`` + backward      C                     (reference)
 ``poly_separation``, ``poly_overlap``   C (<= 16 vertices)    (reference)
@@ -55,6 +56,11 @@ _LIB.define(
     "-> (Tensor, Tensor, Tensor, Tensor)"
 )
 _LIB.define(
+    "lane_slots(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor? candidate, "
+    "Tensor ego, Tensor cos_h, Tensor sin_h, Tensor half_w) "
+    "-> (Tensor, Tensor, Tensor, Tensor, Tensor)"
+)
+_LIB.define(
     "polyline_nearest(Tensor query, Tensor poly, Tensor poly_mask, bool segments) "
     "-> (Tensor, Tensor)"
 )
@@ -76,6 +82,7 @@ trajectory_overlap = _OPS.trajectory_overlap.default
 top1_modes = _OPS.top1_modes.default
 lane_nearest = _OPS.lane_nearest.default
 polyline_nearest = _OPS.polyline_nearest.default
+lane_slots = _OPS.lane_slots.default
 ntps_hinge_sum = _OPS.ntps_hinge_sum.default
 poly_separation = _OPS.poly_separation.default
 poly_overlap = _OPS.poly_overlap.default
@@ -392,6 +399,36 @@ def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Ten
         pts.new_empty((batch, lanes)),
         pts.new_empty((batch, lanes), dtype=torch.long),
         pts.new_empty((2, batch, lanes)),
+    )
+
+
+_Slots = tuple[Tensor, Tensor, Tensor, Tensor, Tensor]
+
+
+@_kernel("lane_slots", _ANY)
+def _(
+    pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None,
+    candidate: Tensor | None, ego: Tensor, cos_h: Tensor, sin_h: Tensor, half_w: Tensor,
+) -> _Slots:  # fmt: skip
+    """The lane filter's slots: see ``_reference.lane_slots``."""
+    return _reference.lane_slots(pts, point_mask, lane_mask, candidate, ego, cos_h, sin_h, half_w)
+
+
+@_kernel("lane_slots", "CPU")
+def _(*args: Any) -> _Slots:
+    out = _cpu.lane_slots(*args) if _use_kernels() else None
+    return _reference.lane_slots(*args) if out is None else out
+
+
+@_fake("lane_slots")
+def _(pts: Tensor, *args: Any) -> _Slots:
+    batch, _, points, _ = pts.shape
+    return (
+        pts.new_empty((batch, 3), dtype=torch.long),
+        pts.new_empty((batch, 3), dtype=torch.bool),
+        pts.new_empty((batch, 3)),
+        pts.new_empty((batch, 3, points, 2)),
+        pts.new_empty((batch, 3, points), dtype=torch.bool),
     )
 
 

@@ -420,6 +420,66 @@ def lane_nearest(
     return valid, d2, arg, torch.stack([near_x, near_y])
 
 
+def lane_slots(
+    pts: Tensor,
+    point_mask: Tensor | None,
+    lane_mask: Tensor | None,
+    candidate: Tensor | None,
+    ego: Tensor,
+    cos_h: Tensor,
+    sin_h: Tensor,
+    half_w: Tensor,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The CURRENT, LEFT and RIGHT slots of the lane filter (paper Eq. 9; no gradient).
+
+    With ``d2_j`` the squared distance from the ego to lane ``j``'s nearest valid point
+    (:func:`lane_nearest`) and ``phi_j = near_x sin h - near_y cos h`` its side, a lane
+    with a valid point (and ``candidate`` where given) is CURRENT where
+    ``d2_j <= half_w^2``, a side lane where ``half_w^2 < d2_j <= (3 half_w)^2``, LEFT for
+    ``phi_j < 0`` and RIGHT for ``phi_j > 0``; each slot takes its nearest lane (the first
+    one on ties). Squared distances throughout: the square root is left to the caller
+    (torch's float32 ``sqrt`` need not round as C's does).
+
+    Returns:
+        ``index`` (B, 3) long, -1 for an empty slot; ``valid`` (B, 3) bool; ``d2``
+        (B, 3), +inf for an empty slot; ``points`` (B, 3, P, 2), zeros where not valid;
+        ``point_mask`` (B, 3, P) bool.
+
+    Shape:
+        pts: (B, L, P, 2); point_mask: (B, L, P); lane_mask, candidate: (B, L);
+        ego: (B, 2); cos_h, sin_h, half_w: (B,).
+    """
+    batch, lanes, points, _ = pts.shape
+    valid, d2, _, near = lane_nearest(pts, point_mask, lane_mask, ego)
+    phi = near[0] * sin_h[:, None] - near[1] * cos_h[:, None]  # (B, L)
+    ok = torch.isfinite(d2)
+    if candidate is not None:
+        ok = ok & candidate
+    inner = (half_w * half_w)[:, None]
+    outer_w = 3.0 * half_w
+    outer = (outer_w * outer_w)[:, None]
+    current = ok & (d2 <= inner)
+    side = ok & (d2 > inner) & (d2 <= outer)
+    masks = torch.stack([current, side & (phi < 0), side & (phi > 0)], dim=1)  # (B, 3, L)
+    slot_valid = masks.any(dim=-1)
+    if lanes == 0:
+        shape = (batch, 3)
+        return (
+            torch.full(shape, -1, dtype=torch.long, device=pts.device),
+            slot_valid,
+            torch.full(shape, math.inf, dtype=pts.dtype, device=pts.device),
+            pts.new_zeros((batch, 3, points, 2)),
+            torch.zeros((batch, 3, points), dtype=torch.bool, device=pts.device),
+        )
+    slot_d2, slot_idx = torch.where(masks, d2.unsqueeze(1), math.inf).min(dim=-1)
+    index = torch.where(slot_valid, slot_idx, -1)
+    slot_pts = pts.gather(1, slot_idx[..., None, None].expand(batch, 3, points, 2))
+    slot_pmask = valid.gather(1, slot_idx[..., None].expand(batch, 3, points))
+    slot_pmask = slot_pmask & slot_valid.unsqueeze(-1)
+    slot_pts = torch.where(slot_pmask.unsqueeze(-1), slot_pts, 0.0)
+    return index, slot_valid, slot_d2, slot_pts, slot_pmask
+
+
 def polyline_nearest(
     query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool
 ) -> tuple[Tensor, Tensor]:

@@ -458,7 +458,11 @@ def diagnose_lanes(
     return _lane_findings(v) + _heading_finding(v["ego_heading"], "ego_heading")
 
 
-def check_lanes_once(*args: Tensor) -> None:
-    """:func:`diagnose_lanes` on the lane filter's first (and every N-th) call; warn once."""
-    if _due("lanes"):
-        _warn(diagnose_lanes(*args))
+def lanes_due() -> bool:
+    """Whether this lane-filter call is checked (counts the call)."""
+    return _due("lanes")
+
+
+def check_lanes(*args: Tensor) -> None:
+    """:func:`diagnose_lanes` and warn once per finding code (the filter's automatic check)."""
+    _warn(diagnose_lanes(*args))

@@ -280,7 +280,7 @@ def _filter_relevant_lanes(
     _check_filter_inputs(centerlines, ego_xy, ego_heading, lane_mask, point_mask)
     if max_heading_diff is not None:
         max_heading_diff = check_number("max_heading_diff", max_heading_diff)
-    batch, num_lanes, num_points, _ = centerlines.shape
+    batch, _, num_points, _ = centerlines.shape
     dtype = compute_dtype(centerlines, ego_xy, ego_heading)
     dev = centerlines.device
     pts = centerlines.to(dtype)
@@ -295,39 +295,22 @@ def _filter_relevant_lanes(
         else torch.nan_to_num(ego_heading.to(dtype))
     )
 
-    # One pass over the (B, L, P) points (the ``lane_nearest`` op: validity, nearest valid
-    # point and its offset from the ego); the labels it feeds are computed without gradient.
-    valid, d2, arg, near = _ops.lane_nearest(pts.detach(), point_mask, lane_mask, ego.detach())
-    d = d2.sqrt()
-    near_x, near_y = near.unbind(0)
-    cos_h, sin_h = torch.cos(heading)[:, None], torch.sin(heading)[:, None]
-    phi = near_x * sin_h - near_y * cos_h  # (B, L)
-
-    candidate = torch.isfinite(d)
+    cos_h, sin_h = torch.cos(heading), torch.sin(heading)
+    half_w = 0.5 * width
+    candidate = None
     if max_heading_diff is not None and num_points > 0:
-        candidate = candidate & _heading_ok(pts, valid, arg, heading, float(max_heading_diff))
-
-    half_w = 0.5 * width[:, None]
-    current = candidate & (d <= half_w)
-    side = candidate & (d > half_w) & (d <= 3.0 * half_w)
-    slot_masks = torch.stack([current, side & (phi < 0), side & (phi > 0)], dim=1)  # (B, 3, L)
-    slot_d, slot_idx = _masked_argmin(d.unsqueeze(1).expand(-1, NUM_SLOTS, -1), slot_masks, -1)
-    slot_valid = slot_masks.any(dim=-1)
-    index = torch.where(slot_valid, slot_idx, torch.full_like(slot_idx, -1))
-
-    gather_idx = slot_idx.clamp(min=0)
-    if num_lanes > 0:
-        slot_pts = pts.gather(
-            1, gather_idx[..., None, None].expand(batch, NUM_SLOTS, num_points, 2)
-        )
-        slot_pmask = valid.gather(1, gather_idx[..., None].expand(batch, NUM_SLOTS, num_points))
-    else:
-        slot_pts = torch.zeros(batch, NUM_SLOTS, num_points, 2, dtype=dtype, device=dev)
-        slot_pmask = torch.zeros(batch, NUM_SLOTS, num_points, dtype=torch.bool, device=dev)
-    slot_pmask = slot_pmask & slot_valid.unsqueeze(-1)
-    slot_pts = torch.where(slot_pmask.unsqueeze(-1), slot_pts, torch.zeros_like(slot_pts))
-    _diagnostics.check_lanes_once(pts, valid, ego, heading, width, slot_valid[:, 0])
-    return RelevantLanes(index, slot_valid, slot_d, slot_pts, slot_pmask)
+        # The opt-in direction check needs each lane's nearest point first (``lane_nearest``).
+        valid, _, arg, _ = _ops.lane_nearest(pts, point_mask, lane_mask, ego)
+        candidate = _heading_ok(pts, valid, arg, heading, float(max_heading_diff))
+    # One pass over the (B, L, P) points: nearest valid point per lane, the slot rule and
+    # the gather of the chosen lanes (the ``lane_slots`` op); labels, so no gradient.
+    index, slot_valid, slot_d2, slot_pts, slot_pmask = _ops.lane_slots(
+        pts.detach(), point_mask, lane_mask, candidate, ego, cos_h, sin_h, half_w
+    )
+    if _diagnostics.lanes_due():  # the points' validity only when the check runs
+        valid = _ops.lane_nearest(pts, point_mask, lane_mask, ego)[0]
+        _diagnostics.check_lanes(pts, valid, ego, heading, width, slot_valid[:, 0])
+    return RelevantLanes(index, slot_valid, slot_d2.sqrt(), slot_pts, slot_pmask)
 
 
 def _heading_ok(
