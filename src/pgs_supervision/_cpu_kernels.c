@@ -717,12 +717,45 @@ static inline int slot_point_ok(const slots_t *p, int64_t r, int64_t i, float ex
            (p->point_mask ? p->point_mask[r * p->points + i] != 0 : 1);
 }
 
+/* Points per block of the nearest-point search: the squared distances of a block are
+ * computed in one vectorisable loop, then scanned for the first minimum. */
+#define SLOT_BLOCK 64
+
 /* Bit-equal to the reference's separate multiplies and adds (no contraction): the slot
  * thresholds and the nearest-lane choice between equally near lanes agree too. */
 #if !defined(__clang__)
 #pragma GCC push_options
 #pragma GCC optimize("fp-contract=off")
 #endif
+/* The smallest squared distance from (ex, ey) to a valid point of lane r (+inf if none)
+ * and, in *near, its index (the first minimum, as torch.min). The lane mask is the
+ * caller's. */
+CLONES static float slot_nearest(const slots_t *p, int64_t r, float ex, float ey,
+                                 int64_t *near) {
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#endif
+    const float *q = p->pts + r * p->points * 2;
+    const uint8_t *pm = p->point_mask ? p->point_mask + r * p->points : NULL;
+    float best = INFINITY, v[SLOT_BLOCK];
+    *near = 0;
+    for (int64_t i0 = 0; i0 < p->points; i0 += SLOT_BLOCK) {
+        int64_t n = p->points - i0 < SLOT_BLOCK ? p->points - i0 : SLOT_BLOCK;
+        for (int64_t i = 0; i < n; i++) {
+            float rx = q[2 * (i0 + i)] - ex, ry = q[2 * (i0 + i) + 1] - ey;
+            float d2 = rx * rx + ry * ry;
+            int ok = is_finite(d2) & (pm ? pm[i0 + i] != 0 : 1);
+            v[i] = ok ? d2 : INFINITY;
+        }
+        for (int64_t i = 0; i < n; i++)
+            if (v[i] < best) { /* the first minimum, as torch.min */
+                best = v[i];
+                *near = i0 + i;
+            }
+    }
+    return best;
+}
+
 CLONES static void slots_range(const void *ctx, int64_t b0, int64_t b1) {
 #if defined(__clang__)
 #pragma clang fp contract(off)
@@ -734,18 +767,14 @@ CLONES static void slots_range(const void *ctx, int64_t b0, int64_t b1) {
         float hw = p->half_w[b], inner = hw * hw, outer_w = 3.0f * hw;
         float outer = outer_w * outer_w;
         float best[3] = {INFINITY, INFINITY, INFINITY};
-        int64_t arg[3] = {0, 0, 0};
+        int64_t arg[3] = {0, 0, 0}, near = 0;
         int found[3] = {0, 0, 0};
         for (int64_t l = 0; l < p->lanes; l++) {
             int64_t r = b * p->lanes + l;
-            float d2 = INFINITY, d;
-            int64_t near = 0;
-            for (int64_t i = 0; i < points; i++) /* the first minimum, as torch.min */
-                if (slot_point_ok(p, r, i, ex, ey, &d) && d < d2) {
-                    d2 = d;
-                    near = i;
-                }
-            if (!is_finite(d2) || (p->candidate && !p->candidate[r])) continue;
+            if ((p->lane_mask && !p->lane_mask[r]) || (p->candidate && !p->candidate[r]))
+                continue;
+            float d2 = slot_nearest(p, r, ex, ey, &near);
+            if (!is_finite(d2)) continue;
             const float *q = p->pts + (r * points + near) * 2;
             float phi = (q[0] - ex) * p->sin_h[b] - (q[1] - ey) * p->cos_h[b];
             int slot = d2 <= inner ? 0 : (d2 <= outer ? (phi < 0.0f ? 1 : (phi > 0.0f ? 2 : -1)) : -1);
