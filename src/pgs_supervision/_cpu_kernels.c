@@ -486,14 +486,16 @@ CLONES static void trajectory_range(const void *ctx, int64_t q0, int64_t q1) {
         int64_t row = q / per_row, a0 = (q % per_row) * TILE, b = row / p->modes;
         int count = (int)(agents - a0 < TILE ? agents - a0 : TILE);
         float pc[TILE], ps[TILE], px[TILE], py[TILE], al[TILE], aw[TILE], gap[TILE];
+        float heading[TILE] = {0.0f};
         const float *as = p->a_start + row * agents + a0;
         for (int k = 0; k < count; k++) {
             px[k] = as[k];
             py[k] = as[plane + k];
-            axis_any(as[2 * plane + k], &pc[k], &ps[k]);
+            heading[k] = as[2 * plane + k];
             al[k] = p->a_size[b * agents + a0 + k];
             aw[k] = p->a_size[(batch + b) * agents + a0 + k];
         }
+        tile_axes(heading, pc, ps); /* the start axes: one vectorised pass per tile */
         float epx = p->e_start[b], epy = p->e_start[batch + b], ec, es;
         axis_any(p->e_start[2 * batch + b], &ec, &es);
         float el = p->e_size[b], ew = p->e_size[batch + b];
