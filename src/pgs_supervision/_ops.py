@@ -4,20 +4,21 @@ Registered with ``torch.library`` (namespace ``pgs_supervision``), each with a f
 implementation, so ``torch.compile(fullgraph=True)``, ``torch.export``, FakeTensor and
 ``vmap`` see the op and keep its fast kernel instead of tracing the reference:
 
-=====================================  ====================  =========================
-op                                     CPU (float32)         CUDA (float32, float64)
-=====================================  ====================  =========================
-``box_separation(a, b)``               C (``_cpu``)          Triton (``_triton``)
-``box_separation_backward(a, b, g)``   C                     Triton
-``box_overlap(a, b)``                  C                     Triton
-``trajectory_overlap(..., min_step)``  C                     Triton
-``top1_modes(agents, scores)``         C                     (reference)
-``lane_nearest(pts, masks, ego)``      C                     (reference)
-``lane_slots(pts, masks, ego, ...)``    C                     (reference)
-``polyline_nearest(q, poly, mask, s)``  C                     (reference)
-``ntps_hinge_sum(...)`` + backward      C                     (reference)
-``poly_separation``, ``poly_overlap``   C (<= 16 vertices)    (reference)
-=====================================  ====================  =========================
+======================================  ==================  =========================
+op                                      CPU (float32)       CUDA (float32, float64)
+======================================  ==================  =========================
+``box_separation(a, b)``                C (``_cpu``)        Triton (``_triton``)
+``box_separation_backward(a, b, g)``    C                   Triton
+``box_overlap(a, b)``                   C                   Triton
+``trajectory_overlap(..., min_step)``   C                   Triton
+``top1_modes(agents, scores)``          C                   (reference)
+``lane_nearest(pts, masks, ego)``       C                   (reference)
+``lane_slots(pts, masks, ego, ...)``    C                   (reference)
+``polyline_nearest(q, poly, mask, s)``  C                   (reference)
+``ntps_hinge_sum(...)`` + backward      C                   (reference)
+``poly_separation``, ``poly_overlap``   C (<= 16 vertices)  (reference)
+``first_collision(ego, agents, ...)``   C                   blocks of ``box_overlap``
+======================================  ==================  =========================
 
 Every other device and dtype (float64 on CPU, MPS, CUDA without Triton) runs the chunked
 eager reference (``_reference``), which is also the tests' oracle. ``box_separation`` has
