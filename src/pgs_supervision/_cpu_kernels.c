@@ -583,37 +583,54 @@ static inline void top1_copy(const top1_t *p, int64_t r, int64_t best) {
 /* torch.argmax's winner: the first maximum, a NaN before any number. */
 #define TOP1_BETTER(v, top) (((top) == (top)) & (((v) > (top)) | ((v) != (v))))
 
+/* The winners of one full tile of rows (r .. r + TOP1_ROWS): compares across rows. */
+static inline void top1_tile(const top1_t *p, int64_t r, int32_t best[TOP1_ROWS]) {
+    int64_t modes = p->modes;
+    const float *s = p->scores + r * modes;
+    float top[TOP1_ROWS];
+    for (int j = 0; j < TOP1_ROWS; j++) {
+        top[j] = s[j * modes];
+        best[j] = 0;
+    }
+    for (int32_t k = 1; k < modes; k++) {
+        for (int j = 0; j < TOP1_ROWS; j++) {
+            float v = s[j * modes + k], t = top[j];
+            int better = TOP1_BETTER(v, t);
+            best[j] = better ? k : best[j];
+            top[j] = better ? v : t;
+        }
+    }
+}
+
 CLONES static void top1_range(const void *ctx, int64_t r0, int64_t r1) {
     const top1_t *p = (const top1_t *)ctx;
-    int64_t modes = p->modes, r = r0;
+    int64_t modes = p->modes, row = modes * p->steps * 2, r = r0;
+    int32_t best[2][TOP1_ROWS];
+    int cur = 0, pending = 0; /* pending: the previous tile's winners await their copy */
+    /* Software pipeline: a tile's winners are found and their points prefetched one tile
+     * before they are copied (the winners' points are a scattered, cold read). */
     for (; r + TOP1_ROWS <= r1; r += TOP1_ROWS) { /* r = b * A + a */
-        const float *s = p->scores + r * modes;
-        float top[TOP1_ROWS];
-        int32_t best[TOP1_ROWS];
-        for (int j = 0; j < TOP1_ROWS; j++) {
-            top[j] = s[j * modes];
-            best[j] = 0;
-        }
-        for (int32_t k = 1; k < modes; k++) {
-            for (int j = 0; j < TOP1_ROWS; j++) {
-                float v = s[j * modes + k], t = top[j];
-                int better = TOP1_BETTER(v, t);
-                best[j] = better ? k : best[j];
-                top[j] = better ? v : t;
-            }
-        }
-        for (int j = 0; j < TOP1_ROWS; j++) top1_copy(p, r + j, best[j]);
+        top1_tile(p, r, best[cur]);
+        for (int j = 0; j < TOP1_ROWS; j++)
+            __builtin_prefetch(p->agents + (r + j) * row + best[cur][j] * p->steps * 2);
+        if (pending)
+            for (int j = 0; j < TOP1_ROWS; j++)
+                top1_copy(p, r - TOP1_ROWS + j, best[cur ^ 1][j]);
+        pending = 1;
+        cur ^= 1;
     }
+    if (pending)
+        for (int j = 0; j < TOP1_ROWS; j++) top1_copy(p, r - TOP1_ROWS + j, best[cur ^ 1][j]);
     for (; r < r1; r++) {
         const float *s = p->scores + r * modes;
-        int64_t best = 0;
+        int64_t b = 0;
         float top = s[0];
         for (int64_t k = 1; k < modes; k++) {
             int better = TOP1_BETTER(s[k], top);
-            best = better ? k : best;
+            b = better ? k : b;
             top = better ? s[k] : top;
         }
-        top1_copy(p, r, best);
+        top1_copy(p, r, b);
     }
 }
 
