@@ -547,6 +547,29 @@ def test_polyline_nearest_agrees_with_a_brute_force_oracle(
             )
 
 
+def test_lane_and_polyline_ops_agree_across_thread_counts() -> None:
+    """Inputs large enough for several threads give the one-thread answers, bit for bit."""
+    g = torch.Generator().manual_seed(5)
+    b, lanes, points = 64, 40, 60  # 153,600 points: two threads or more
+    pts = torch.randn(b, lanes, points, 2, generator=g) * 6
+    h = torch.randn(b, generator=g) * 0.2
+    mask = torch.rand(b, lanes, points, generator=g) > 0.1
+    ego = torch.randn(b, 2, generator=g)
+    slot_args = (pts, mask, None, None, ego, h.cos(), h.sin(), torch.full((b,), 1.75))
+    poly_args = (*polyline_args(6, 4096, 8, 40, "none"), True)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = [OPS.lane_slots(*slot_args), OPS.polyline_nearest(*poly_args)]
+        torch.set_num_threads(max(2, before))
+        many = [OPS.lane_slots(*slot_args), OPS.polyline_nearest(*poly_args)]
+    finally:
+        torch.set_num_threads(before)
+    for outs_many, outs_one in zip(many, one, strict=True):
+        for got, want in zip(outs_many, outs_one, strict=True):
+            torch.testing.assert_close(got, want, rtol=0, atol=0, equal_nan=True)
+
+
 def hinge_args(seed: int, t: int, b: int, m: int, a: int, dtype: torch.dtype) -> list[torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
     ax = torch.randn(t, b, m, a, generator=g, dtype=dtype) * 3
