@@ -300,12 +300,59 @@ static inline void transpose(const float *p, rows_t rows) {
         FIELD(4);
     }
 }
+/* The inverse: 16 boxes' rows back to 80 interleaved floats. Float 16 K + L of the 80 is
+ * field E % 5 of box E / 5 (E = 16 K + L): four two-source shuffles bring in the fields in
+ * turn (a lane of another field keeps its value; its index is then only a placeholder). */
+#define OE(K, L) (16 * (K) + (L))
+#define OJ(K, L) (OE(K, L) / 5)
+#define OF(K, L) (OE(K, L) % 5)
+#define O01(L, K) (OF(K, L) == 1 ? 16 + OJ(K, L) : OJ(K, L))
+#define O2(L, K) (OF(K, L) == 2 ? 16 + OJ(K, L) : (L))
+#define O3(L, K) (OF(K, L) == 3 ? 16 + OJ(K, L) : (L))
+#define O4(L, K) (OF(K, L) == 4 ? 16 + OJ(K, L) : (L))
+#define INTERLEAVE(K)                                                                    \
+    do {                                                                                 \
+        v16 w = __builtin_shufflevector(r0, r1, LANES(O01, K));                          \
+        w = __builtin_shufflevector(w, r2, LANES(O2, K));                                \
+        w = __builtin_shufflevector(w, r3, LANES(O3, K));                                \
+        w = __builtin_shufflevector(w, r4, LANES(O4, K));                                \
+        memcpy(q + 16 * (K), &w, sizeof w);                                              \
+    } while (0)
+
+/* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes). */
+static inline void untranspose(const rows_t rows, float *p) {
+    for (int t = 0; t < TILE; t += 16) {
+        float *q = p + 5 * t;
+        v16 r0 = load16(&rows[0][t]), r1 = load16(&rows[1][t]), r2 = load16(&rows[2][t]);
+        v16 r3 = load16(&rows[3][t]), r4 = load16(&rows[4][t]);
+        INTERLEAVE(0);
+        INTERLEAVE(1);
+        INTERLEAVE(2);
+        INTERLEAVE(3);
+        INTERLEAVE(4);
+    }
+}
 #else
 static inline void transpose(const float *p, rows_t rows) {
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) rows[f][t] = p[5 * t + f];
 }
+
+static inline void untranspose(const rows_t rows, float *p) {
+    for (int t = 0; t < TILE; t++)
+        for (int f = 0; f < 5; f++) p[5 * t + f] = rows[f][t];
+}
 #endif
+
+/* Rows (fields [0, count)) of `count` boxes to interleaved boxes at p. */
+static inline void store_boxes(const rows_t rows, float *p, int64_t count) {
+    if (count == TILE) {
+        untranspose(rows, p);
+        return;
+    }
+    for (int64_t t = 0; t < count; t++)
+        for (int f = 0; f < 5; f++) p[5 * t + f] = rows[f][t];
+}
 
 typedef struct {
     const float *a, *b, *grad;
@@ -313,6 +360,7 @@ typedef struct {
     int64_t n;
     int32_t ndim, mask;
     const int64_t *shape, *sa, *sb, *sg;
+    int32_t grad_step; /* 0: grad is one value; 1: contiguous; -1: strided (sg) */
 } pairs_t;
 
 /* Rows of both operands of tile q (its first pair index i, `count` pairs). */
@@ -381,7 +429,7 @@ int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
     if (ndim < 1 || ndim > MAX_DIMS) return -1;
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
-    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL};
+    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1};
     parallel_for(box_pairs_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
 }
@@ -397,7 +445,12 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
         int64_t i = q * TILE;
         int64_t count = p->n - i < TILE ? p->n - i : TILE;
         load_tile(p, i, count, ra, rb);
-        gather(p->grad, i, count, p->ndim, p->shape, p->sg, 1, rg);
+        if (p->grad_step == 0) /* a broadcast grad (e.g. of a sum): one value */
+            for (int t = 0; t < TILE; t++) rg[0][t] = p->grad[0];
+        else if (p->grad_step == 1 && count == TILE)
+            memcpy(rg[0], p->grad + i, sizeof rg[0]);
+        else
+            gather(p->grad, i, count, p->ndim, p->shape, p->sg, 1, rg);
         int big = 0;
 #pragma omp simd reduction(| : big)
         for (int t = 0; t < TILE; t++) {
@@ -417,12 +470,8 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
                     box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
                                   ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
                 }
-        float *oa = (float *)p->out + 5 * i, *ob = (float *)p->out_b + 5 * i;
-        for (int64_t t = 0; t < count; t++)
-            for (int f = 0; f < 5; f++) {
-                oa[5 * t + f] = ga[f][t];
-                ob[5 * t + f] = gb[f][t];
-            }
+        store_boxes(ga, (float *)p->out + 5 * i, count);
+        store_boxes(gb, (float *)p->out_b + 5 * i, count);
     }
 }
 
@@ -438,7 +487,10 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
     if (ndim < 1 || ndim > MAX_DIMS) return -1;
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
-    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg};
+    int zero = 1;
+    for (int32_t d = 0; d < ndim; d++) zero &= sg[d] == 0;
+    int32_t step = zero ? 0 : (ndim == 1 && sg[0] == 1 ? 1 : -1);
+    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step};
     advise_huge(out_a, (size_t)n * 5 * sizeof(float));
     advise_huge(out_b, (size_t)n * 5 * sizeof(float));
     parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
