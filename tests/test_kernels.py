@@ -6,6 +6,7 @@ reference, so each comparison below runs the same public call both ways.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import subprocess
@@ -230,6 +231,78 @@ def test_gradient_follows_the_first_maximal_axis_on_every_path(
         sat.box_separation(a, b).sum().backward()
         assert a.grad is not None
         assert a.grad[0, 0].item() == pytest.approx(-1.0), mode
+
+
+def _grad_layouts(batch: tuple[int, ...]) -> dict[str, torch.Tensor]:
+    """The separations' gradient in every layout the C kernel reads differently."""
+    n = math.prod(batch)
+    g = torch.linspace(-1.5, 2.0, 2 * n)
+    return {
+        "one value (sum)": torch.tensor(0.75).expand(batch),
+        "contiguous": g[:n].reshape(batch),
+        "strided": g[::2].reshape(batch),
+        "broadcast along the last dim": g[: batch[0]].reshape(batch[0], 1).expand(batch),
+    }
+
+
+@needs_kernels
+@pytest.mark.parametrize("batch", [(1, 1), (1, 63), (1, 64), (3, 65), (5, 200)])
+def test_box_gradient_kernel_on_every_grad_layout(
+    batch: tuple[int, int], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The C gradients equal the reference's for every grad layout the kernel reads.
+
+    Full and partial tiles of 64 pairs; a stride-0, contiguous, strided or partly
+    broadcast grad; contiguous and broadcast boxes.
+    """
+    operands = {
+        "contiguous": (boxes(batch, 20), boxes(batch, 21)),
+        "a broadcast": (boxes((batch[0], 1), 22), boxes(batch, 23)),
+    }
+    for (kind, (a, b)), (layout, grad) in itertools.product(
+        operands.items(), _grad_layouts(batch).items()
+    ):
+        monkeypatch.setenv("PGS_KERNELS", "auto")
+        fast = OPS.box_separation_backward(a, b, grad)
+        monkeypatch.setenv("PGS_KERNELS", "reference")
+        ref = OPS.box_separation_backward(a, b, grad)
+        for f, r in zip(fast, ref, strict=True):
+            assert f.shape == (*batch, 5) and f.is_contiguous(), (kind, layout)
+            torch.testing.assert_close(f, r, atol=2e-4, rtol=1e-4, msg=f"{kind}, {layout}")
+
+
+@pytest.mark.parametrize("mode", ["auto", "reference"])
+def test_box_gradients_are_separate_buffers_that_become_grad(
+    mode: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each operand's gradient is its own allocation, taken over by ``.grad`` uncopied.
+
+    Not two halves of one (2, ..., 5) buffer: a buffer twice the size is past glibc's
+    largest mmap threshold (32 MiB) at 1e6 pairs, so every call faulted it in afresh.
+    """
+    monkeypatch.setenv("PGS_KERNELS", mode)
+    a, b = boxes((300,), 24), boxes((300,), 25)
+    grad_a, grad_b = OPS.box_separation_backward(a, b, torch.ones(300))
+    for g in (grad_a, grad_b):
+        assert g.untyped_storage().nbytes() == 300 * 5 * 4
+    assert grad_a.data_ptr() != grad_b.data_ptr()
+    ag, bg = a.clone().requires_grad_(), b.clone().requires_grad_()
+    sat.box_separation(ag, bg).sum().backward()
+    assert ag.grad is not None and bg.grad is not None
+    for g in (ag.grad, bg.grad):
+        assert g.untyped_storage().nbytes() == 300 * 5 * 4
+
+
+def test_box_gradient_op_under_vmap() -> None:
+    """The backward op's vmap rule (two outputs, batched at dim 0), broadcast operands."""
+    a, b = boxes((3, 4, 1), 26), boxes((6,), 27)  # a batched with a size-1 dim, b not
+    grad = torch.linspace(-1.0, 1.0, 3 * 4 * 6).reshape(3, 4, 6)
+    ga, gb = torch.vmap(OPS.box_separation_backward, in_dims=(0, None, 0))(a, b, grad)
+    assert ga.shape == gb.shape == (3, 4, 6, 5)
+    for i in range(3):
+        ea, eb = OPS.box_separation_backward(a[i], b, grad[i])
+        torch.testing.assert_close(ga[i], ea)
+        torch.testing.assert_close(gb[i], eb)
 
 
 @given(st.lists(st.integers(0, 9), min_size=1, max_size=4), st.integers(1, 50))
@@ -530,7 +603,8 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         assert OPS.box_overlap(a, b).shape == (7, 30, 6)
         assert OPS.box_overlap(a, b).dtype == torch.bool
         assert sat.box_separation(a, b).shape == (7, 30, 6)
-        assert OPS.box_separation_backward(a, b, torch.empty(7, 30, 6)).shape == (2, 7, 30, 6, 5)
+        grads = OPS.box_separation_backward(a, b, torch.empty(7, 30, 6))
+        assert [g.shape for g in grads] == [(7, 30, 6, 5)] * 2
         args = trajectory_args(0)
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape

@@ -191,8 +191,11 @@ def box_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
     return out
 
 
-def box_grad(a: Tensor, b: Tensor, grad: Tensor) -> Tensor | None:
-    """Per-pair gradients of ``sum(grad * separation)``: (2, *broadcast(...), 5), or ``None``."""
+def box_grad(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor] | None:
+    """Per-pair gradients of ``sum(grad * separation)``: 2 x (*broadcast(...), 5), or ``None``.
+
+    Two tensors with their own storage (see ``_ops``' ``box_separation_backward``).
+    """
     ops = _operands(a, b)
     if ops is None or grad.dtype != torch.float32 or grad.device.type != "cpu":
         return None
@@ -204,8 +207,8 @@ def box_grad(a: Tensor, b: Tensor, grad: Tensor) -> Tensor | None:
     lib = library()
     if lib is None:
         return None
-    out = torch.empty((2, *batch, 5), dtype=torch.float32)
-    grad_a, grad_b = out[0], out[1]
+    grad_a = torch.empty((*batch, 5), dtype=torch.float32)
+    grad_b = torch.empty((*batch, 5), dtype=torch.float32)
     n = g.numel()
     if n:
         shape, sa, sb, sg = _arrays(grid)
@@ -215,7 +218,7 @@ def box_grad(a: Tensor, b: Tensor, grad: Tensor) -> Tensor | None:
         )  # fmt: skip
         if rc != 0:
             raise RuntimeError(f"pgs_box_grad failed on the grid {grid}")
-    return out
+    return grad_a, grad_b
 
 
 def trajectory_overlap(*args: Tensor, min_step: float) -> Tensor | None:

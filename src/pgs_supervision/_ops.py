@@ -43,7 +43,7 @@ _MODES = ("auto", "reference")
 _LIB = torch.library.Library("pgs_supervision", "DEF")
 _LIB.define("box_separation(Tensor a, Tensor b) -> Tensor")
 _LIB.define("box_overlap(Tensor a, Tensor b) -> Tensor")
-_LIB.define("box_separation_backward(Tensor a, Tensor b, Tensor grad) -> Tensor")
+_LIB.define("box_separation_backward(Tensor a, Tensor b, Tensor grad) -> (Tensor, Tensor)")
 _LIB.define(
     "trajectory_overlap(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor a_start, "
     "Tensor e_start, Tensor a_size, Tensor e_size, float min_step) -> Tensor"
@@ -152,8 +152,13 @@ def _(a: Tensor, b: Tensor) -> Tensor:
 
 
 @_kernel("box_separation_backward", _ANY)
-def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
-    """Per-pair input gradients of ``sum(grad * box_separation(a, b))``: (2, *batch, 5)."""
+def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
+    """Per-pair input gradients of ``sum(grad * box_separation(a, b))``: 2 x (*batch, 5).
+
+    Two tensors with their own storage (not halves of one buffer): each becomes ``.grad``
+    as it is (autograd steals it), and an allocator can reuse a freed one of the same size
+    where one twice as large is a fresh ``mmap`` (page faults) on every call.
+    """
     return _reference.box_separation_backward(a, b, grad)
 
 
@@ -170,7 +175,7 @@ def _(a: Tensor, b: Tensor) -> Tensor:
 
 
 @_kernel("box_separation_backward", "CPU")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     out = _cpu.box_grad(a, b, grad) if _use_kernels() else None
     return _reference.box_separation_backward(a, b, grad) if out is None else out
 
@@ -199,15 +204,15 @@ def _(a: Tensor, b: Tensor) -> Tensor:
 
 
 @_kernel("box_separation_backward", "CUDA")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     triton = _triton() if a.dtype in (torch.float32, torch.float64) and _use_kernels() else None
     if triton is None:
         return _reference.box_separation_backward(a, b, grad)
     batch = _batch(a, b)
-    out: Tensor = triton.box_separation_backward(
+    grad_a, grad_b = triton.box_separation_backward(
         a.expand(*batch, 5), b.expand(*batch, 5), grad.expand(batch)
     )
-    return out
+    return grad_a, grad_b
 
 
 @_fake("box_separation")
@@ -221,8 +226,9 @@ def _(a: Tensor, b: Tensor) -> Tensor:
 
 
 @_fake("box_separation_backward")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
-    return a.new_empty((2, *_batch(a, b), 5))
+def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
+    shape = (*_batch(a, b), 5)
+    return a.new_empty(shape), a.new_empty(shape)
 
 
 def _setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:
@@ -231,7 +237,7 @@ def _setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> N
 
 def _backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
     a, b = ctx.saved_tensors
-    ga, gb = box_separation_backward(a, b, grad).unbind(0)
+    ga, gb = box_separation_backward(a, b, grad)
     need_a, need_b = ctx.needs_input_grad
     grad_a = ga.sum_to_size(a.shape) if need_a else None
     grad_b = gb.sum_to_size(b.shape) if need_b else None
@@ -267,7 +273,7 @@ def _pair_vmap(op: Any) -> Any:
         if len(args) == 3:  # the backward's grad: logical shape broadcast(a, b)
             moved.append(_front(args[2], in_dims[2], lead, 0))
         out = op(*moved)
-        return out, 1 if len(args) == 3 else 0  # the backward's output: (2, V, ...)
+        return out, (0, 0) if len(args) == 3 else 0  # the backward's: two (V, ..., 5)
 
     return rule
 

@@ -118,26 +118,27 @@ def box_overlap(a: Tensor, b: Tensor) -> Tensor:
     return out
 
 
-def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     """Gradients of ``sum(grad * box_separation(a, b))`` per pair, by autograd, in blocks.
 
     ``torch.func.vjp`` of :func:`box_sep_fields` (it works inside an op's kernel, where the
     autograd dispatch keys are off), so the reference has no second, hand-derived formula.
 
     Shape:
-        a: (..., 5), b: (..., 5), grad: broadcast(...) -> (2, *broadcast(...), 5): the
-        gradients of ``a`` and ``b`` per pair; the caller sums over the dims that ``a`` and
-        ``b`` were broadcast along.
+        a: (..., 5), b: (..., 5), grad: broadcast(...) -> 2 x (*broadcast(...), 5): the
+        gradients of ``a`` and ``b`` per pair (two tensors); the caller sums over the dims
+        that ``a`` and ``b`` were broadcast along.
     """
     a, b, batch = _expanded(a, b)
     grad = grad.expand(batch)
-    out = torch.empty((2, *batch, 5), dtype=a.dtype, device=a.device)
+    out_a = torch.empty((*batch, 5), dtype=a.dtype, device=a.device)
+    out_b = torch.empty((*batch, 5), dtype=a.dtype, device=a.device)
     for index in blocks(batch):
         vjp = torch.func.vjp(box_sep_fields, a[index], b[index])[1]
         ga, gb = vjp(grad[index])
-        out[0][index] = ga
-        out[1][index] = gb
-    return out
+        out_a[index] = ga
+        out_b[index] = gb
+    return out_a, out_b
 
 
 # --------------------------------------------------------------------------- polygons

@@ -460,7 +460,7 @@ def box_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor:
     return out
 
 
-def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     """Input gradients of ``sum(grad * box_pairs(a, b, mask=False))``.
 
     The gradient flows through the first axis attaining the maximum gap (the order of
@@ -473,18 +473,17 @@ def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
         grad: the gradient of the separations (any strides; cast to the boxes' dtype).
 
     Returns:
-        ``grad_a`` and ``grad_b`` stacked in one contiguous buffer (the op's layout, so
-        nothing is copied after the kernel), in the boxes' dtype; broadcast dims are not
-        reduced.
+        ``grad_a`` and ``grad_b``, two contiguous tensors (the op's outputs, so nothing is
+        copied after the kernel), in the boxes' dtype; broadcast dims are not reduced.
 
     Shape:
-        a: (*batch, 5), b: (*batch, 5), grad: (*batch) -> (2, *batch, 5).
+        a: (*batch, 5), b: (*batch, 5), grad: (*batch) -> 2 x (*batch, 5).
     """
     batch = a.shape[:-1]
-    out = torch.empty((2, *a.shape), dtype=a.dtype, device=a.device)
-    grad_a, grad_b = out[0], out[1]
+    grad_a = torch.empty(a.shape, dtype=a.dtype, device=a.device)
+    grad_b = torch.empty(a.shape, dtype=a.dtype, device=a.device)
     if grad_a.numel() == 0:
-        return out
+        return grad_a, grad_b
     grad = grad.to(a.dtype).expand(batch)
     (a, b, grad), sizes, (sa, sb, sg), idx64 = _strided_layout(batch, [a, b, grad], [1, 1, 0])
     n = math.prod(batch)
@@ -510,7 +509,7 @@ def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
             BLOCK=BLOCK_PAIRS,
             num_warps=NUM_WARPS,
         )
-    return out
+    return grad_a, grad_b
 
 
 def trajectory_overlap(
