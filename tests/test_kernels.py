@@ -293,6 +293,32 @@ def test_box_gradients_are_separate_buffers_that_become_grad(
         assert g.untyped_storage().nbytes() == 300 * 5 * 4
 
 
+@needs_kernels
+def test_c_box_gradient_writes_any_output_alignment() -> None:
+    """16-byte aligned outputs take non-temporal stores; others plain stores, same values."""
+    n = 200
+    a, b, grad = boxes((n,), 28), boxes((n,), 29), torch.linspace(-1.0, 1.0, n)
+    lib = _cpu.library()
+    assert lib is not None
+    shape, sa, sb, sg = _cpu._arrays(((n,), (5,), (5,), (1,)))
+    results = []
+    for offset in (0, 1, 3):  # floats: 0, 4 and 12 bytes past a 64-byte aligned start
+        out = torch.full((2, n * 5 + 8), math.nan)
+        oa, ob = out[0, offset:], out[1, offset:]
+        rc = lib.pgs_box_grad(
+            a.data_ptr(), b.data_ptr(), grad.data_ptr(), oa.data_ptr(), ob.data_ptr(), 1,
+            shape, sa, sb, sg, 1,
+        )  # fmt: skip
+        assert rc == 0
+        assert out[:, :offset].isnan().all() and out[:, offset + 5 * n :].isnan().all()
+        results.append((oa[: 5 * n].clone(), ob[: 5 * n].clone()))
+    for ga, gb in results[1:]:
+        assert torch.equal(ga, results[0][0]) and torch.equal(gb, results[0][1])
+    ref_a, ref_b = _reference.box_separation_backward(a, b, grad)
+    torch.testing.assert_close(results[0][0].view(n, 5), ref_a, atol=2e-4, rtol=1e-4)
+    torch.testing.assert_close(results[0][1].view(n, 5), ref_b, atol=2e-4, rtol=1e-4)
+
+
 def test_box_gradient_op_under_vmap() -> None:
     """The backward op's vmap rule (two outputs, batched at dim 0), broadcast operands."""
     a, b = boxes((3, 4, 1), 26), boxes((6,), 27)  # a batched with a size-1 dim, b not

@@ -316,11 +316,34 @@ static inline void transpose(const float *p, rows_t rows) {
         w = __builtin_shufflevector(w, r2, LANES(O2, K));                                \
         w = __builtin_shufflevector(w, r3, LANES(O3, K));                                \
         w = __builtin_shufflevector(w, r4, LANES(O4, K));                                \
-        memcpy(q + 16 * (K), &w, sizeof w);                                              \
+        if (stream)                                                                      \
+            stream16(q + 16 * (K), w);                                                   \
+        else                                                                             \
+            memcpy(q + 16 * (K), &w, sizeof w);                                          \
     } while (0)
 
-/* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes). */
-static inline void untranspose(const rows_t rows, float *p) {
+#if defined(__x86_64__)
+#define PGS_STREAM 1
+typedef float v4f __attribute__((vector_size(16)));
+
+/* 16 floats to p (16-byte aligned) with non-temporal stores (SSE movntps: every clone has
+ * it; the write-combining buffers join the four into whole lines). A gradient is written
+ * once and not read back by the kernel, so its lines need not be read for ownership nor
+ * take cache space (measured: 13 % of the kernel at 1e6 pairs, 18 % at 1e7). */
+static inline void stream16(float *p, v16 w) {
+    __builtin_ia32_movntps(p, __builtin_shufflevector(w, w, 0, 1, 2, 3));
+    __builtin_ia32_movntps(p + 4, __builtin_shufflevector(w, w, 4, 5, 6, 7));
+    __builtin_ia32_movntps(p + 8, __builtin_shufflevector(w, w, 8, 9, 10, 11));
+    __builtin_ia32_movntps(p + 12, __builtin_shufflevector(w, w, 12, 13, 14, 15));
+}
+#else
+#define PGS_STREAM 0
+static inline void stream16(float *p, v16 w) { memcpy(p, &w, sizeof w); }
+#endif
+
+/* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes); stream: with
+ * non-temporal stores (p 16-byte aligned). */
+static inline void untranspose(const rows_t rows, float *p, int stream) {
     for (int t = 0; t < TILE; t += 16) {
         float *q = p + 5 * t;
         v16 r0 = load16(&rows[0][t]), r1 = load16(&rows[1][t]), r2 = load16(&rows[2][t]);
@@ -338,16 +361,18 @@ static inline void transpose(const float *p, rows_t rows) {
         for (int f = 0; f < 5; f++) rows[f][t] = p[5 * t + f];
 }
 
-static inline void untranspose(const rows_t rows, float *p) {
+#define PGS_STREAM 0
+static inline void untranspose(const rows_t rows, float *p, int stream) {
+    (void)stream;
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) p[5 * t + f] = rows[f][t];
 }
 #endif
 
-/* Rows (fields [0, count)) of `count` boxes to interleaved boxes at p. */
-static inline void store_boxes(const rows_t rows, float *p, int64_t count) {
+/* Rows of `count` boxes to interleaved boxes at p (streamed: see untranspose). */
+static inline void store_boxes(const rows_t rows, float *p, int64_t count, int stream) {
     if (count == TILE) {
-        untranspose(rows, p);
+        untranspose(rows, p, stream);
         return;
     }
     for (int64_t t = 0; t < count; t++)
@@ -361,6 +386,7 @@ typedef struct {
     int32_t ndim, mask;
     const int64_t *shape, *sa, *sb, *sg;
     int32_t grad_step; /* 0: grad is one value; 1: contiguous; -1: strided (sg) */
+    int32_t stream;    /* gradient outputs: 1 for non-temporal stores (16-byte aligned) */
 } pairs_t;
 
 /* Rows of both operands of tile q (its first pair index i, `count` pairs). */
@@ -429,7 +455,7 @@ int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
     if (ndim < 1 || ndim > MAX_DIMS) return -1;
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
-    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1};
+    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1, 0};
     parallel_for(box_pairs_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
 }
@@ -470,9 +496,12 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
                     box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
                                   ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
                 }
-        store_boxes(ga, (float *)p->out + 5 * i, count);
-        store_boxes(gb, (float *)p->out_b + 5 * i, count);
+        store_boxes(ga, (float *)p->out + 5 * i, count, p->stream);
+        store_boxes(gb, (float *)p->out_b + 5 * i, count, p->stream);
     }
+#if PGS_STREAM
+    if (p->stream) __builtin_ia32_sfence(); /* the streamed stores before the thread's end */
+#endif
 }
 
 /*
@@ -490,7 +519,8 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
     int zero = 1;
     for (int32_t d = 0; d < ndim; d++) zero &= sg[d] == 0;
     int32_t step = zero ? 0 : (ndim == 1 && sg[0] == 1 ? 1 : -1);
-    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step};
+    int stream = PGS_STREAM && (((uintptr_t)out_a | (uintptr_t)out_b) & 15) == 0;
+    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step, stream};
     advise_huge(out_a, (size_t)n * 5 * sizeof(float));
     advise_huge(out_b, (size_t)n * 5 * sizeof(float));
     parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
