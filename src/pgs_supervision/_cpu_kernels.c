@@ -221,6 +221,28 @@ static void advise_huge(void *p, size_t bytes) {
 #endif
 }
 
+/* Whether the pages of [p, p + bytes) are already resident, judged by the first, middle
+ * and last page (mincore). A reused buffer is; a fresh mmap is not: its first write faults
+ * each page in and the kernel zeroes it, leaving its lines in the cache, where a
+ * non-temporal store must first evict them (measured: 25 % slower than plain stores into
+ * fresh memory at 1e7 pairs, 7-13 % faster into reused memory at 1e6). */
+static int resident(const void *p, size_t bytes) {
+#if defined(__linux__)
+    if (bytes == 0) return 1;
+    const uintptr_t page = 4096, lo = (uintptr_t)p;
+    const uintptr_t at[3] = {lo, lo + bytes / 2, lo + bytes - 1};
+    for (int k = 0; k < 3; k++) {
+        unsigned char in = 0;
+        if (mincore((void *)(at[k] & ~(page - 1)), 1, &in) != 0 || !(in & 1)) return 0;
+    }
+    return 1;
+#else
+    (void)p;
+    (void)bytes;
+    return 0;
+#endif
+}
+
 /* --------------------------------------------------------------------------- pair grids */
 
 /* A position in a strided grid, walked in row-major (odometer) order. */
@@ -329,7 +351,7 @@ typedef float v4f __attribute__((vector_size(16)));
 /* 16 floats to p (16-byte aligned) with non-temporal stores (SSE movntps: every clone has
  * it; the write-combining buffers join the four into whole lines). A gradient is written
  * once and not read back by the kernel, so its lines need not be read for ownership nor
- * take cache space (measured: 13 % of the kernel at 1e6 pairs, 18 % at 1e7). */
+ * take cache space (into resident pages only: see resident()). */
 static inline void stream16(float *p, v16 w) {
     __builtin_ia32_movntps(p, __builtin_shufflevector(w, w, 0, 1, 2, 3));
     __builtin_ia32_movntps(p + 4, __builtin_shufflevector(w, w, 4, 5, 6, 7));
@@ -519,10 +541,12 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
     int zero = 1;
     for (int32_t d = 0; d < ndim; d++) zero &= sg[d] == 0;
     int32_t step = zero ? 0 : (ndim == 1 && sg[0] == 1 ? 1 : -1);
-    int stream = PGS_STREAM && (((uintptr_t)out_a | (uintptr_t)out_b) & 15) == 0;
+    size_t bytes = (size_t)n * 5 * sizeof(float);
+    int stream = PGS_STREAM && (((uintptr_t)out_a | (uintptr_t)out_b) & 15) == 0 &&
+                 resident(out_a, bytes) && resident(out_b, bytes);
     pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step, stream};
-    advise_huge(out_a, (size_t)n * 5 * sizeof(float));
-    advise_huge(out_b, (size_t)n * 5 * sizeof(float));
+    advise_huge(out_a, bytes);
+    advise_huge(out_b, bytes);
     parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
 }
