@@ -129,7 +129,17 @@ static inline float box_sep_dirs(float dx, float dy, float la, float wa, float c
     return nan ? __builtin_nanf("") : m;
 }
 
-static inline float sign(float x) { return x > 0.0f ? 1.0f : (x < 0.0f ? -1.0f : 0.0f); }
+/* w * sign(x) (sign: 1, -1, or 0 at 0 and NaN) without the multiply: w with x's sign bit
+ * flipped in, or 0 (fewer vector instructions than the two compares, two blends and a
+ * multiply of the product; the same value, up to the sign of a zero). */
+static inline float times_sign(float w, float x) {
+    uint32_t uw, ux;
+    memcpy(&uw, &w, sizeof uw);
+    memcpy(&ux, &x, sizeof ux);
+    uw ^= ux & 0x80000000u;
+    memcpy(&w, &uw, sizeof w);
+    return __builtin_islessgreater(x, 0.0f) ? w : 0.0f;
+}
 
 /* Gradient of g * box_sep_dirs with respect to both boxes' five fields. The gradient
  * flows through the first axis attaining the maximum gap (g1 before g2, g3, g4), and
@@ -151,12 +161,13 @@ static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float
     int s3 = !s1 & !s2 & (g3 >= g4);
     int s4 = !(s1 | s2 | s3);
     float w1 = s1 ? g : 0.0f, w2 = s2 ? g : 0.0f, w3 = s3 ? g : 0.0f, w4 = s4 ? g : 0.0f;
-    float q1 = w1 * sign(p1), q2 = w2 * sign(p2), q3 = w3 * sign(p3), q4 = w4 * sign(p4);
+    float q1 = times_sign(w1, p1), q2 = times_sign(w2, p2);
+    float q3 = times_sign(w3, p3), q4 = times_sign(w4, p4);
     float gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb;
     float gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb;
     float g_c = -(w1 * lb + w2 * wb + w3 * la + w4 * wa);
     float g_s = -(w1 * wb + w2 * lb + w3 * wa + w4 * la);
-    float g_phi = -g_c * sign(cs) * ss + g_s * sign(ss) * cs; /* d / d(hb - ha) */
+    float g_phi = times_sign(-g_c, cs) * ss + times_sign(g_s, ss) * cs; /* d / d(hb - ha) */
     ga[0][t] = -gdx;
     ga[1][t] = -gdy;
     ga[2][t] = -0.5f * (w1 + w3 * c + w4 * s);
@@ -411,9 +422,22 @@ typedef struct {
     int32_t stream;    /* gradient outputs: 1 for non-temporal stores (16-byte aligned) */
 } pairs_t;
 
+/* Tiles ahead whose boxes load_tile prefetches (contiguous operands; the hardware
+ * prefetcher alone left 4-7 % of the gradient kernel waiting at 1e6 pairs). */
+#define PREFETCH_TILES 4
+
+static inline void prefetch_boxes(const float *p) {
+    const char *c = (const char *)p;
+    for (int k = 0; k < 5 * TILE * (int)sizeof(float); k += 64) __builtin_prefetch(c + k);
+}
+
 /* Rows of both operands of tile q (its first pair index i, `count` pairs). */
 static inline void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
                              rows_t rb) {
+    if (p->ndim == 1 && i + (PREFETCH_TILES + 1) * TILE <= p->n) {
+        if (p->sa[0] == 5) prefetch_boxes(p->a + 5 * (i + PREFETCH_TILES * TILE));
+        if (p->sb[0] == 5) prefetch_boxes(p->b + 5 * (i + PREFETCH_TILES * TILE));
+    }
     if (p->ndim == 1 && p->sa[0] == 5 && count == TILE)
         transpose(p->a + 5 * i, ra);
     else
