@@ -502,6 +502,7 @@ int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
     pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1, 0};
+    advise_huge(out, (size_t)n * (mask ? 1 : sizeof(float)));
     parallel_for(box_pairs_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
 }
