@@ -295,14 +295,18 @@ def test_box_gradients_are_separate_buffers_that_become_grad(
 
 @needs_kernels
 def test_c_box_gradient_writes_any_output_alignment() -> None:
-    """16-byte aligned outputs take non-temporal stores; others plain stores, same values."""
+    """Every store path of the gradient rows gives the same values.
+
+    64-byte aligned outputs take AVX-512 non-temporal stores (where the CPU has them),
+    16-byte aligned ones SSE non-temporal stores, others plain stores.
+    """
     n = 200
     a, b, grad = boxes((n,), 28), boxes((n,), 29), torch.linspace(-1.0, 1.0, n)
     lib = _cpu.library()
     assert lib is not None
     shape, sa, sb, sg = _cpu._arrays(((n,), (5,), (5,), (1,)))
     results = []
-    for offset in (0, 1, 3):  # floats: 0, 4 and 12 bytes past a 64-byte aligned start
+    for offset in (0, 4, 1, 3):  # floats: 0, 16, 4 and 12 bytes past a 64-byte aligned start
         out = torch.full((2, n * 5 + 8), math.nan)
         oa, ob = out[0, offset:], out[1, offset:]
         rc = lib.pgs_box_grad(

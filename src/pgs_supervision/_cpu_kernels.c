@@ -343,17 +343,27 @@ static inline void transpose(const float *p, rows_t rows) {
 #define O2(L, K) (OF(K, L) == 2 ? 16 + OJ(K, L) : (L))
 #define O3(L, K) (OF(K, L) == 3 ? 16 + OJ(K, L) : (L))
 #define O4(L, K) (OF(K, L) == 4 ? 16 + OJ(K, L) : (L))
-#define INTERLEAVE(K)                                                                    \
+#define INTERLEAVE(K, STORE)                                                             \
     do {                                                                                 \
         v16 w = __builtin_shufflevector(r0, r1, LANES(O01, K));                          \
         w = __builtin_shufflevector(w, r2, LANES(O2, K));                                \
         w = __builtin_shufflevector(w, r3, LANES(O3, K));                                \
         w = __builtin_shufflevector(w, r4, LANES(O4, K));                                \
-        if (stream)                                                                      \
-            stream16(q + 16 * (K), w);                                                   \
-        else                                                                             \
-            memcpy(q + 16 * (K), &w, sizeof w);                                          \
+        STORE(q + 16 * (K), w);                                                          \
     } while (0)
+#define UNTRANSPOSE(STORE)                                                               \
+    for (int t = 0; t < TILE; t += 16) {                                                 \
+        float *q = p + 5 * t;                                                            \
+        v16 r0 = load16(&rows[0][t]), r1 = load16(&rows[1][t]), r2 = load16(&rows[2][t]); \
+        v16 r3 = load16(&rows[3][t]), r4 = load16(&rows[4][t]);                          \
+        INTERLEAVE(0, STORE);                                                            \
+        INTERLEAVE(1, STORE);                                                            \
+        INTERLEAVE(2, STORE);                                                            \
+        INTERLEAVE(3, STORE);                                                            \
+        INTERLEAVE(4, STORE);                                                            \
+    }
+#define STORE_PLAIN(P, W) memcpy((P), &(W), sizeof(W))
+#define STORE_STREAM(P, W) stream16((P), (W))
 
 #if defined(__x86_64__)
 #define PGS_STREAM 1
@@ -369,23 +379,41 @@ static inline void stream16(float *p, v16 w) {
     __builtin_ia32_movntps(p + 8, __builtin_shufflevector(w, w, 8, 9, 10, 11));
     __builtin_ia32_movntps(p + 12, __builtin_shufflevector(w, w, 12, 13, 14, 15));
 }
+
+#if PGS_CLONES
+#define PGS_STREAM512 1
+#define STORE_STREAM512(P, W) __builtin_ia32_movntps512((P), (W))
+
+/* untranspose with 64-byte non-temporal stores (p 64-byte aligned; AVX-512 CPUs only:
+ * pgs_box_grad checks). One store-buffer entry per line instead of four: the 160 SSE
+ * streamed stores of a tile's two gradients otherwise stall the core on a full store
+ * buffer. Not inlined into the clones without AVX-512, which never call it. */
+__attribute__((target("avx512f"))) static void untranspose_stream512(const rows_t rows,
+                                                                     float *p) {
+    UNTRANSPOSE(STORE_STREAM512)
+}
+#endif
 #else
 #define PGS_STREAM 0
 static inline void stream16(float *p, v16 w) { memcpy(p, &w, sizeof w); }
 #endif
+#ifndef PGS_STREAM512
+#define PGS_STREAM512 0
+#endif
 
-/* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes); stream: with
- * non-temporal stores (p 16-byte aligned). */
+/* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes); stream 1:
+ * with SSE non-temporal stores (p 16-byte aligned), 2: AVX-512 ones (64-byte aligned). */
 static inline void untranspose(const rows_t rows, float *p, int stream) {
-    for (int t = 0; t < TILE; t += 16) {
-        float *q = p + 5 * t;
-        v16 r0 = load16(&rows[0][t]), r1 = load16(&rows[1][t]), r2 = load16(&rows[2][t]);
-        v16 r3 = load16(&rows[3][t]), r4 = load16(&rows[4][t]);
-        INTERLEAVE(0);
-        INTERLEAVE(1);
-        INTERLEAVE(2);
-        INTERLEAVE(3);
-        INTERLEAVE(4);
+#if PGS_STREAM512
+    if (stream == 2) {
+        untranspose_stream512(rows, p);
+        return;
+    }
+#endif
+    if (stream) {
+        UNTRANSPOSE(STORE_STREAM)
+    } else {
+        UNTRANSPOSE(STORE_PLAIN)
     }
 }
 #else
@@ -419,7 +447,7 @@ typedef struct {
     int32_t ndim, mask;
     const int64_t *shape, *sa, *sb, *sg;
     int32_t grad_step; /* 0: grad is one value; 1: contiguous; -1: strided (sg) */
-    int32_t stream;    /* gradient outputs: 1 for non-temporal stores (16-byte aligned) */
+    int32_t stream;    /* gradient outputs: 0 plain stores, 1 or 2 non-temporal (untranspose) */
 } pairs_t;
 
 /* Tiles ahead whose boxes load_tile prefetches (contiguous operands; the hardware
@@ -567,8 +595,11 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
     for (int32_t d = 0; d < ndim; d++) zero &= sg[d] == 0;
     int32_t step = zero ? 0 : (ndim == 1 && sg[0] == 1 ? 1 : -1);
     size_t bytes = (size_t)n * 5 * sizeof(float);
-    int stream = PGS_STREAM && (((uintptr_t)out_a | (uintptr_t)out_b) & 15) == 0 &&
-                 resident(out_a, bytes) && resident(out_b, bytes);
+    uintptr_t align = (uintptr_t)out_a | (uintptr_t)out_b;
+    int stream = PGS_STREAM && (align & 15) == 0 && resident(out_a, bytes) && resident(out_b, bytes);
+#if PGS_STREAM512
+    if (stream && (align & 63) == 0 && __builtin_cpu_supports("avx512f")) stream = 2;
+#endif
     pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step, stream};
     advise_huge(out_a, bytes);
     advise_huge(out_b, bytes);
