@@ -36,6 +36,12 @@
 #define PGS_ABI_VERSION 7
 
 #define TILE 64
+/* Tiles ahead whose boxes load_tile prefetches: contiguous operands of more than
+ * PREFETCH_MIN_BYTES (two boxes: 40 bytes per pair), which come from memory, not the
+ * last-level cache. Measured at 1e7 pairs (400 MB): separations 43.4 -> 35.2 ms, gradient
+ * 68.9 -> 62.2 ms; at 1e6 (40 MB, partly cached) the prefetches cost the separations 4 %. */
+#define PREFETCH_TILES 4
+#define PREFETCH_MIN_BYTES ((int64_t)64 << 20)
 #define MAX_DIMS 8
 #define MAX_THREADS 256
 
@@ -448,11 +454,14 @@ typedef struct {
     const int64_t *shape, *sa, *sb, *sg;
     int32_t grad_step; /* 0: grad is one value; 1: contiguous; -1: strided (sg) */
     int32_t stream;    /* gradient outputs: 0 plain stores, 1 or 2 non-temporal (untranspose) */
+    int32_t prefetch;  /* 1: load_tile prefetches (see PREFETCH_TILES) */
 } pairs_t;
 
-/* Tiles ahead whose boxes load_tile prefetches (contiguous operands; the hardware
- * prefetcher alone left 4-7 % of the gradient kernel waiting at 1e6 pairs). */
-#define PREFETCH_TILES 4
+/* Whether load_tile prefetches for a grid of n pairs (see PREFETCH_TILES). */
+static int32_t wants_prefetch(int32_t ndim, int64_t n) {
+    return ndim == 1 && n * 40 > PREFETCH_MIN_BYTES;
+}
+
 
 static inline void prefetch_boxes(const float *p) {
     const char *c = (const char *)p;
@@ -462,7 +471,7 @@ static inline void prefetch_boxes(const float *p) {
 /* Rows of both operands of tile q (its first pair index i, `count` pairs). */
 static inline void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
                              rows_t rb) {
-    if (p->ndim == 1 && i + (PREFETCH_TILES + 1) * TILE <= p->n) {
+    if (p->prefetch && i + (PREFETCH_TILES + 1) * TILE <= p->n) {
         if (p->sa[0] == 5) prefetch_boxes(p->a + 5 * (i + PREFETCH_TILES * TILE));
         if (p->sb[0] == 5) prefetch_boxes(p->b + 5 * (i + PREFETCH_TILES * TILE));
     }
@@ -529,7 +538,8 @@ int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
     if (ndim < 1 || ndim > MAX_DIMS) return -1;
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
-    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1, 0};
+    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1, 0,
+                 wants_prefetch(ndim, n)};
     advise_huge(out, (size_t)n * (mask ? 1 : sizeof(float)));
     parallel_for(box_pairs_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
@@ -600,7 +610,8 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
 #if PGS_STREAM512
     if (stream && (align & 63) == 0 && __builtin_cpu_supports("avx512f")) stream = 2;
 #endif
-    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step, stream};
+    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step, stream,
+                 wants_prefetch(ndim, n)};
     advise_huge(out_a, bytes);
     advise_huge(out_b, bytes);
     parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
