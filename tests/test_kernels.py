@@ -6,6 +6,7 @@ reference, so each comparison below runs the same public call both ways.
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import subprocess
@@ -230,6 +231,108 @@ def test_gradient_follows_the_first_maximal_axis_on_every_path(
         sat.box_separation(a, b).sum().backward()
         assert a.grad is not None
         assert a.grad[0, 0].item() == pytest.approx(-1.0), mode
+
+
+def _grad_layouts(batch: tuple[int, ...]) -> dict[str, torch.Tensor]:
+    """The separations' gradient in every layout the C kernel reads differently."""
+    n = math.prod(batch)
+    g = torch.linspace(-1.5, 2.0, 2 * n)
+    return {
+        "one value (sum)": torch.tensor(0.75).expand(batch),
+        "contiguous": g[:n].reshape(batch),
+        "strided": g[::2].reshape(batch),
+        "broadcast along the last dim": g[: batch[0]].reshape(batch[0], 1).expand(batch),
+    }
+
+
+@needs_kernels
+@pytest.mark.parametrize("batch", [(1, 1), (1, 63), (1, 64), (3, 65), (5, 200)])
+def test_box_gradient_kernel_on_every_grad_layout(
+    batch: tuple[int, int], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The C gradients equal the reference's for every grad layout the kernel reads.
+
+    Full and partial tiles of 64 pairs; a stride-0, contiguous, strided or partly
+    broadcast grad; contiguous and broadcast boxes.
+    """
+    operands = {
+        "contiguous": (boxes(batch, 20), boxes(batch, 21)),
+        "a broadcast": (boxes((batch[0], 1), 22), boxes(batch, 23)),
+    }
+    for (kind, (a, b)), (layout, grad) in itertools.product(
+        operands.items(), _grad_layouts(batch).items()
+    ):
+        monkeypatch.setenv("PGS_KERNELS", "auto")
+        fast = OPS.box_separation_backward(a, b, grad)
+        monkeypatch.setenv("PGS_KERNELS", "reference")
+        ref = OPS.box_separation_backward(a, b, grad)
+        for f, r in zip(fast, ref, strict=True):
+            assert f.shape == (*batch, 5) and f.is_contiguous(), (kind, layout)
+            torch.testing.assert_close(f, r, atol=2e-4, rtol=1e-4, msg=f"{kind}, {layout}")
+
+
+@pytest.mark.parametrize("mode", ["auto", "reference"])
+def test_box_gradients_are_separate_buffers_that_become_grad(
+    mode: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each operand's gradient is its own allocation, taken over by ``.grad`` uncopied.
+
+    Not two halves of one (2, ..., 5) buffer: a buffer twice the size is past glibc's
+    largest mmap threshold (32 MiB) at 1e6 pairs, so every call faulted it in afresh.
+    """
+    monkeypatch.setenv("PGS_KERNELS", mode)
+    a, b = boxes((300,), 24), boxes((300,), 25)
+    grad_a, grad_b = OPS.box_separation_backward(a, b, torch.ones(300))
+    for g in (grad_a, grad_b):
+        assert g.untyped_storage().nbytes() == 300 * 5 * 4
+    assert grad_a.data_ptr() != grad_b.data_ptr()
+    ag, bg = a.clone().requires_grad_(), b.clone().requires_grad_()
+    sat.box_separation(ag, bg).sum().backward()
+    assert ag.grad is not None and bg.grad is not None
+    for g in (ag.grad, bg.grad):
+        assert g.untyped_storage().nbytes() == 300 * 5 * 4
+
+
+@needs_kernels
+def test_c_box_gradient_writes_any_output_alignment() -> None:
+    """Every store path of the gradient rows gives the same values.
+
+    64-byte aligned outputs take AVX-512 non-temporal stores (where the CPU has them),
+    16-byte aligned ones SSE non-temporal stores, others plain stores.
+    """
+    n = 200
+    a, b, grad = boxes((n,), 28), boxes((n,), 29), torch.linspace(-1.0, 1.0, n)
+    lib = _cpu.library()
+    assert lib is not None
+    shape, sa, sb, sg = _cpu._arrays(((n,), (5,), (5,), (1,)))
+    results = []
+    for offset in (0, 4, 1, 3):  # floats: 0, 16, 4 and 12 bytes past a 64-byte aligned start
+        out = torch.full((2, n * 5 + 8), math.nan)
+        oa, ob = out[0, offset:], out[1, offset:]
+        rc = lib.pgs_box_grad(
+            a.data_ptr(), b.data_ptr(), grad.data_ptr(), oa.data_ptr(), ob.data_ptr(), 1,
+            shape, sa, sb, sg, 1,
+        )  # fmt: skip
+        assert rc == 0
+        assert out[:, :offset].isnan().all() and out[:, offset + 5 * n :].isnan().all()
+        results.append((oa[: 5 * n].clone(), ob[: 5 * n].clone()))
+    for ga, gb in results[1:]:
+        assert torch.equal(ga, results[0][0]) and torch.equal(gb, results[0][1])
+    ref_a, ref_b = _reference.box_separation_backward(a, b, grad)
+    torch.testing.assert_close(results[0][0].view(n, 5), ref_a, atol=2e-4, rtol=1e-4)
+    torch.testing.assert_close(results[0][1].view(n, 5), ref_b, atol=2e-4, rtol=1e-4)
+
+
+def test_box_gradient_op_under_vmap() -> None:
+    """The backward op's vmap rule (two outputs, batched at dim 0), broadcast operands."""
+    a, b = boxes((3, 4, 1), 26), boxes((6,), 27)  # a batched with a size-1 dim, b not
+    grad = torch.linspace(-1.0, 1.0, 3 * 4 * 6).reshape(3, 4, 6)
+    ga, gb = torch.vmap(OPS.box_separation_backward, in_dims=(0, None, 0))(a, b, grad)
+    assert ga.shape == gb.shape == (3, 4, 6, 5)
+    for i in range(3):
+        ea, eb = OPS.box_separation_backward(a[i], b, grad[i])
+        torch.testing.assert_close(ga[i], ea)
+        torch.testing.assert_close(gb[i], eb)
 
 
 @given(st.lists(st.integers(0, 9), min_size=1, max_size=4), st.integers(1, 50))
@@ -685,7 +788,8 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         assert OPS.box_overlap(a, b).shape == (7, 30, 6)
         assert OPS.box_overlap(a, b).dtype == torch.bool
         assert sat.box_separation(a, b).shape == (7, 30, 6)
-        assert OPS.box_separation_backward(a, b, torch.empty(7, 30, 6)).shape == (2, 7, 30, 6, 5)
+        grads = OPS.box_separation_backward(a, b, torch.empty(7, 30, 6))
+        assert [g.shape for g in grads] == [(7, 30, 6, 5)] * 2
         args = trajectory_args(0)
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape

@@ -36,6 +36,12 @@
 #define PGS_ABI_VERSION 8
 
 #define TILE 64
+/* Tiles ahead whose boxes load_tile prefetches: contiguous operands of more than
+ * PREFETCH_MIN_BYTES (two boxes: 40 bytes per pair), which come from memory, not the
+ * last-level cache. Measured at 1e7 pairs (400 MB): separations 43.4 -> 35.2 ms, gradient
+ * 68.9 -> 62.2 ms; at 1e6 (40 MB, partly cached) the prefetches cost the separations 4 %. */
+#define PREFETCH_TILES 4
+#define PREFETCH_MIN_BYTES ((int64_t)64 << 20)
 #define MAX_DIMS 8
 #define MAX_THREADS 256
 
@@ -129,7 +135,17 @@ static inline float box_sep_dirs(float dx, float dy, float la, float wa, float c
     return nan ? __builtin_nanf("") : m;
 }
 
-static inline float sign(float x) { return x > 0.0f ? 1.0f : (x < 0.0f ? -1.0f : 0.0f); }
+/* w * sign(x) (sign: 1, -1, or 0 at 0 and NaN) without the multiply: w with x's sign bit
+ * flipped in, or 0 (fewer vector instructions than the two compares, two blends and a
+ * multiply of the product; the same value, up to the sign of a zero). */
+static inline float times_sign(float w, float x) {
+    uint32_t uw, ux;
+    memcpy(&uw, &w, sizeof uw);
+    memcpy(&ux, &x, sizeof ux);
+    uw ^= ux & 0x80000000u;
+    memcpy(&w, &uw, sizeof w);
+    return __builtin_islessgreater(x, 0.0f) ? w : 0.0f;
+}
 
 /* Gradient of g * box_sep_dirs with respect to both boxes' five fields. The gradient
  * flows through the first axis attaining the maximum gap (g1 before g2, g3, g4), and
@@ -151,12 +167,13 @@ static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float
     int s3 = !s1 & !s2 & (g3 >= g4);
     int s4 = !(s1 | s2 | s3);
     float w1 = s1 ? g : 0.0f, w2 = s2 ? g : 0.0f, w3 = s3 ? g : 0.0f, w4 = s4 ? g : 0.0f;
-    float q1 = w1 * sign(p1), q2 = w2 * sign(p2), q3 = w3 * sign(p3), q4 = w4 * sign(p4);
+    float q1 = times_sign(w1, p1), q2 = times_sign(w2, p2);
+    float q3 = times_sign(w3, p3), q4 = times_sign(w4, p4);
     float gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb;
     float gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb;
     float g_c = -(w1 * lb + w2 * wb + w3 * la + w4 * wa);
     float g_s = -(w1 * wb + w2 * lb + w3 * wa + w4 * la);
-    float g_phi = -g_c * sign(cs) * ss + g_s * sign(ss) * cs; /* d / d(hb - ha) */
+    float g_phi = times_sign(-g_c, cs) * ss + times_sign(g_s, ss) * cs; /* d / d(hb - ha) */
     ga[0][t] = -gdx;
     ga[1][t] = -gdy;
     ga[2][t] = -0.5f * (w1 + w3 * c + w4 * s);
@@ -218,6 +235,28 @@ static void advise_huge(void *p, size_t bytes) {
 #else
     (void)p;
     (void)bytes;
+#endif
+}
+
+/* Whether the pages of [p, p + bytes) are already resident, judged by the first, middle
+ * and last page (mincore). A reused buffer is; a fresh mmap is not: its first write faults
+ * each page in and the kernel zeroes it, leaving its lines in the cache, where a
+ * non-temporal store must first evict them (measured: 25 % slower than plain stores into
+ * fresh memory at 1e7 pairs, 7-13 % faster into reused memory at 1e6). */
+static int resident(const void *p, size_t bytes) {
+#if defined(__linux__)
+    if (bytes == 0) return 1;
+    const uintptr_t page = 4096, lo = (uintptr_t)p;
+    const uintptr_t at[3] = {lo, lo + bytes / 2, lo + bytes - 1};
+    for (int k = 0; k < 3; k++) {
+        unsigned char in = 0;
+        if (mincore((void *)(at[k] & ~(page - 1)), 1, &in) != 0 || !(in & 1)) return 0;
+    }
+    return 1;
+#else
+    (void)p;
+    (void)bytes;
+    return 0;
 #endif
 }
 
@@ -300,12 +339,112 @@ static inline void transpose(const float *p, rows_t rows) {
         FIELD(4);
     }
 }
+/* The inverse: 16 boxes' rows back to 80 interleaved floats. Float 16 K + L of the 80 is
+ * field E % 5 of box E / 5 (E = 16 K + L): four two-source shuffles bring in the fields in
+ * turn (a lane of another field keeps its value; its index is then only a placeholder). */
+#define OE(K, L) (16 * (K) + (L))
+#define OJ(K, L) (OE(K, L) / 5)
+#define OF(K, L) (OE(K, L) % 5)
+#define O01(L, K) (OF(K, L) == 1 ? 16 + OJ(K, L) : OJ(K, L))
+#define O2(L, K) (OF(K, L) == 2 ? 16 + OJ(K, L) : (L))
+#define O3(L, K) (OF(K, L) == 3 ? 16 + OJ(K, L) : (L))
+#define O4(L, K) (OF(K, L) == 4 ? 16 + OJ(K, L) : (L))
+#define INTERLEAVE(K, STORE)                                                             \
+    do {                                                                                 \
+        v16 w = __builtin_shufflevector(r0, r1, LANES(O01, K));                          \
+        w = __builtin_shufflevector(w, r2, LANES(O2, K));                                \
+        w = __builtin_shufflevector(w, r3, LANES(O3, K));                                \
+        w = __builtin_shufflevector(w, r4, LANES(O4, K));                                \
+        STORE(q + 16 * (K), w);                                                          \
+    } while (0)
+#define UNTRANSPOSE(STORE)                                                               \
+    for (int t = 0; t < TILE; t += 16) {                                                 \
+        float *q = p + 5 * t;                                                            \
+        v16 r0 = load16(&rows[0][t]), r1 = load16(&rows[1][t]), r2 = load16(&rows[2][t]); \
+        v16 r3 = load16(&rows[3][t]), r4 = load16(&rows[4][t]);                          \
+        INTERLEAVE(0, STORE);                                                            \
+        INTERLEAVE(1, STORE);                                                            \
+        INTERLEAVE(2, STORE);                                                            \
+        INTERLEAVE(3, STORE);                                                            \
+        INTERLEAVE(4, STORE);                                                            \
+    }
+#define STORE_PLAIN(P, W) memcpy((P), &(W), sizeof(W))
+#define STORE_STREAM(P, W) stream16((P), (W))
+
+#if defined(__x86_64__)
+#define PGS_STREAM 1
+typedef float v4f __attribute__((vector_size(16)));
+
+/* 16 floats to p (16-byte aligned) with non-temporal stores (SSE movntps: every clone has
+ * it; the write-combining buffers join the four into whole lines). A gradient is written
+ * once and not read back by the kernel, so its lines need not be read for ownership nor
+ * take cache space (into resident pages only: see resident()). */
+static inline void stream16(float *p, v16 w) {
+    __builtin_ia32_movntps(p, __builtin_shufflevector(w, w, 0, 1, 2, 3));
+    __builtin_ia32_movntps(p + 4, __builtin_shufflevector(w, w, 4, 5, 6, 7));
+    __builtin_ia32_movntps(p + 8, __builtin_shufflevector(w, w, 8, 9, 10, 11));
+    __builtin_ia32_movntps(p + 12, __builtin_shufflevector(w, w, 12, 13, 14, 15));
+}
+
+#if PGS_CLONES
+#define PGS_STREAM512 1
+#define STORE_STREAM512(P, W) __builtin_ia32_movntps512((P), (W))
+
+/* untranspose with 64-byte non-temporal stores (p 64-byte aligned; AVX-512 CPUs only:
+ * pgs_box_grad checks). One store-buffer entry per line instead of four: the 160 SSE
+ * streamed stores of a tile's two gradients otherwise stall the core on a full store
+ * buffer. Not inlined into the clones without AVX-512, which never call it. */
+__attribute__((target("avx512f"))) static void untranspose_stream512(const rows_t rows,
+                                                                     float *p) {
+    UNTRANSPOSE(STORE_STREAM512)
+}
+#endif
+#else
+#define PGS_STREAM 0
+static inline void stream16(float *p, v16 w) { memcpy(p, &w, sizeof w); }
+#endif
+#ifndef PGS_STREAM512
+#define PGS_STREAM512 0
+#endif
+
+/* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes); stream 1:
+ * with SSE non-temporal stores (p 16-byte aligned), 2: AVX-512 ones (64-byte aligned). */
+static inline void untranspose(const rows_t rows, float *p, int stream) {
+#if PGS_STREAM512
+    if (stream == 2) {
+        untranspose_stream512(rows, p);
+        return;
+    }
+#endif
+    if (stream) {
+        UNTRANSPOSE(STORE_STREAM)
+    } else {
+        UNTRANSPOSE(STORE_PLAIN)
+    }
+}
 #else
 static inline void transpose(const float *p, rows_t rows) {
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) rows[f][t] = p[5 * t + f];
 }
+
+#define PGS_STREAM 0
+static inline void untranspose(const rows_t rows, float *p, int stream) {
+    (void)stream;
+    for (int t = 0; t < TILE; t++)
+        for (int f = 0; f < 5; f++) p[5 * t + f] = rows[f][t];
+}
 #endif
+
+/* Rows of `count` boxes to interleaved boxes at p (streamed: see untranspose). */
+static inline void store_boxes(const rows_t rows, float *p, int64_t count, int stream) {
+    if (count == TILE) {
+        untranspose(rows, p, stream);
+        return;
+    }
+    for (int64_t t = 0; t < count; t++)
+        for (int f = 0; f < 5; f++) p[5 * t + f] = rows[f][t];
+}
 
 typedef struct {
     const float *a, *b, *grad;
@@ -313,11 +452,29 @@ typedef struct {
     int64_t n;
     int32_t ndim, mask;
     const int64_t *shape, *sa, *sb, *sg;
+    int32_t grad_step; /* 0: grad is one value; 1: contiguous; -1: strided (sg) */
+    int32_t stream;    /* gradient outputs: 0 plain stores, 1 or 2 non-temporal (untranspose) */
+    int32_t prefetch;  /* 1: load_tile prefetches (see PREFETCH_TILES) */
 } pairs_t;
+
+/* Whether load_tile prefetches for a grid of n pairs (see PREFETCH_TILES). */
+static int32_t wants_prefetch(int32_t ndim, int64_t n) {
+    return ndim == 1 && n * 40 > PREFETCH_MIN_BYTES;
+}
+
+
+static inline void prefetch_boxes(const float *p) {
+    const char *c = (const char *)p;
+    for (int k = 0; k < 5 * TILE * (int)sizeof(float); k += 64) __builtin_prefetch(c + k);
+}
 
 /* Rows of both operands of tile q (its first pair index i, `count` pairs). */
 static inline void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
                              rows_t rb) {
+    if (p->prefetch && i + (PREFETCH_TILES + 1) * TILE <= p->n) {
+        if (p->sa[0] == 5) prefetch_boxes(p->a + 5 * (i + PREFETCH_TILES * TILE));
+        if (p->sb[0] == 5) prefetch_boxes(p->b + 5 * (i + PREFETCH_TILES * TILE));
+    }
     if (p->ndim == 1 && p->sa[0] == 5 && count == TILE)
         transpose(p->a + 5 * i, ra);
     else
@@ -381,7 +538,9 @@ int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
     if (ndim < 1 || ndim > MAX_DIMS) return -1;
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
-    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL};
+    pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1, 0,
+                 wants_prefetch(ndim, n)};
+    advise_huge(out, (size_t)n * (mask ? 1 : sizeof(float)));
     parallel_for(box_pairs_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
 }
@@ -397,7 +556,12 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
         int64_t i = q * TILE;
         int64_t count = p->n - i < TILE ? p->n - i : TILE;
         load_tile(p, i, count, ra, rb);
-        gather(p->grad, i, count, p->ndim, p->shape, p->sg, 1, rg);
+        if (p->grad_step == 0) /* a broadcast grad (e.g. of a sum): one value */
+            for (int t = 0; t < TILE; t++) rg[0][t] = p->grad[0];
+        else if (p->grad_step == 1 && count == TILE)
+            memcpy(rg[0], p->grad + i, sizeof rg[0]);
+        else
+            gather(p->grad, i, count, p->ndim, p->shape, p->sg, 1, rg);
         int big = 0;
 #pragma omp simd reduction(| : big)
         for (int t = 0; t < TILE; t++) {
@@ -417,13 +581,12 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
                     box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
                                   ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
                 }
-        float *oa = (float *)p->out + 5 * i, *ob = (float *)p->out_b + 5 * i;
-        for (int64_t t = 0; t < count; t++)
-            for (int f = 0; f < 5; f++) {
-                oa[5 * t + f] = ga[f][t];
-                ob[5 * t + f] = gb[f][t];
-            }
+        store_boxes(ga, (float *)p->out + 5 * i, count, p->stream);
+        store_boxes(gb, (float *)p->out_b + 5 * i, count, p->stream);
     }
+#if PGS_STREAM
+    if (p->stream) __builtin_ia32_sfence(); /* the streamed stores before the thread's end */
+#endif
 }
 
 /*
@@ -438,9 +601,19 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
     if (ndim < 1 || ndim > MAX_DIMS) return -1;
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
-    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg};
-    advise_huge(out_a, (size_t)n * 5 * sizeof(float));
-    advise_huge(out_b, (size_t)n * 5 * sizeof(float));
+    int zero = 1;
+    for (int32_t d = 0; d < ndim; d++) zero &= sg[d] == 0;
+    int32_t step = zero ? 0 : (ndim == 1 && sg[0] == 1 ? 1 : -1);
+    size_t bytes = (size_t)n * 5 * sizeof(float);
+    uintptr_t align = (uintptr_t)out_a | (uintptr_t)out_b;
+    int stream = PGS_STREAM && (align & 15) == 0 && resident(out_a, bytes) && resident(out_b, bytes);
+#if PGS_STREAM512
+    if (stream && (align & 63) == 0 && __builtin_cpu_supports("avx512f")) stream = 2;
+#endif
+    pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step, stream,
+                 wants_prefetch(ndim, n)};
+    advise_huge(out_a, bytes);
+    advise_huge(out_b, bytes);
     parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
 }
