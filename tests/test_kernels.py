@@ -263,9 +263,9 @@ def test_box_gradient_kernel_on_every_grad_layout(
         operands.items(), _grad_layouts(batch).items()
     ):
         monkeypatch.setenv("PGS_KERNELS", "auto")
-        fast = OPS.box_separation_backward(a, b, grad)
+        fast = OPS.box_separation_grads(a, b, grad)
         monkeypatch.setenv("PGS_KERNELS", "reference")
-        ref = OPS.box_separation_backward(a, b, grad)
+        ref = OPS.box_separation_grads(a, b, grad)
         for f, r in zip(fast, ref, strict=True):
             assert f.shape == (*batch, 5) and f.is_contiguous(), (kind, layout)
             torch.testing.assert_close(f, r, atol=2e-4, rtol=1e-4, msg=f"{kind}, {layout}")
@@ -282,7 +282,7 @@ def test_box_gradients_are_separate_buffers_that_become_grad(
     """
     monkeypatch.setenv("PGS_KERNELS", mode)
     a, b = boxes((300,), 24), boxes((300,), 25)
-    grad_a, grad_b = OPS.box_separation_backward(a, b, torch.ones(300))
+    grad_a, grad_b = OPS.box_separation_grads(a, b, torch.ones(300))
     for g in (grad_a, grad_b):
         assert g.untyped_storage().nbytes() == 300 * 5 * 4
     assert grad_a.data_ptr() != grad_b.data_ptr()
@@ -327,10 +327,10 @@ def test_box_gradient_op_under_vmap() -> None:
     """The backward op's vmap rule (two outputs, batched at dim 0), broadcast operands."""
     a, b = boxes((3, 4, 1), 26), boxes((6,), 27)  # a batched with a size-1 dim, b not
     grad = torch.linspace(-1.0, 1.0, 3 * 4 * 6).reshape(3, 4, 6)
-    ga, gb = torch.vmap(OPS.box_separation_backward, in_dims=(0, None, 0))(a, b, grad)
+    ga, gb = torch.vmap(OPS.box_separation_grads, in_dims=(0, None, 0))(a, b, grad)
     assert ga.shape == gb.shape == (3, 4, 6, 5)
     for i in range(3):
-        ea, eb = OPS.box_separation_backward(a[i], b, grad[i])
+        ea, eb = OPS.box_separation_grads(a[i], b, grad[i])
         torch.testing.assert_close(ga[i], ea)
         torch.testing.assert_close(gb[i], eb)
 
@@ -788,12 +788,13 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         assert OPS.box_overlap(a, b).shape == (7, 30, 6)
         assert OPS.box_overlap(a, b).dtype == torch.bool
         assert sat.box_separation(a, b).shape == (7, 30, 6)
-        grads = OPS.box_separation_backward(a, b, torch.empty(7, 30, 6))
+        grads = OPS.box_separation_grads(a, b, torch.empty(7, 30, 6))
         assert [g.shape for g in grads] == [(7, 30, 6, 5)] * 2
         args = trajectory_args(0)
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
-    ops = ("box_overlap", "box_separation", "box_separation_backward", "trajectory_overlap")
+    ops = ("box_overlap", "box_separation", "box_separation_grads", "box_separation_backward")
+    ops = (*ops, "trajectory_overlap")
     more = ("top1_modes", "lane_nearest", "lane_slots", "polyline_nearest", "ntps_hinge_sum")
     more = (*more, "poly_separation", "poly_overlap")
     for op in (*ops, *more):
@@ -804,9 +805,56 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         )
 
 
+#: The schemas of released ops. They never change: a user's warm inductor cache holds
+#: compiled graphs that call them with these signatures (a changed op is a new name).
+RELEASED_SCHEMAS = {
+    "box_separation": "(Tensor a, Tensor b) -> Tensor",
+    "box_overlap": "(Tensor a, Tensor b) -> Tensor",
+    "box_separation_backward": "(Tensor a, Tensor b, Tensor grad) -> Tensor",
+    "trajectory_overlap": (
+        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor a_start, Tensor e_start, "
+        "Tensor a_size, Tensor e_size, float min_step) -> Tensor"
+    ),
+    "top1_modes": "(Tensor agents, Tensor scores) -> Tensor",
+    "lane_nearest": (
+        "(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor ego) "
+        "-> (Tensor, Tensor, Tensor, Tensor)"
+    ),
+    "ntps_hinge_sum": (
+        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
+        "Tensor weight) -> Tensor"
+    ),
+    "ntps_hinge_sum_backward": (
+        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
+        "Tensor weight, Tensor grad) -> Tensor[]"
+    ),
+    "poly_separation": "(Tensor a, Tensor b) -> Tensor",
+    "poly_overlap": "(Tensor a, Tensor b) -> Tensor",
+    "first_collision": (
+        "(Tensor ego, Tensor agents, Tensor? ego_mask, Tensor? agent_mask) -> (Tensor, Tensor)"
+    ),
+}
+
+
+def test_released_op_schemas_are_unchanged() -> None:
+    for name, signature in RELEASED_SCHEMAS.items():
+        schema = str(getattr(OPS, name).default._schema)
+        assert schema == f"pgs_supervision::{name}{signature}", schema
+
+
+def test_the_previous_gradient_op_is_the_stacked_gradients() -> None:
+    """A graph compiled (and cached) by the previous release calls box_separation_backward."""
+    a, b = boxes((6, 1), 3), boxes((1, 7), 4)
+    grad = torch.randn(6, 7)
+    ga, gb = OPS.box_separation_grads(a, b, grad)
+    both = OPS.box_separation_backward(a, b, grad)
+    assert both.shape == (2, 6, 7, 5)
+    assert torch.equal(both[0], ga) and torch.equal(both[1], gb)
+
+
 def _opcheck_args(op: str) -> tuple[Any, ...]:
     a, b = boxes((4, 1, 3), 0), boxes((1, 5, 3), 1)
-    if op == "box_separation_backward":
+    if op in ("box_separation_grads", "box_separation_backward"):
         return (a, b, torch.randn(4, 5, 3))
     if op == "trajectory_overlap":
         return (*trajectory_args(0, a=9), 0.05)

@@ -8,7 +8,7 @@ implementation, so ``torch.compile(fullgraph=True)``, ``torch.export``, FakeTens
 op                                      CPU (float32)       CUDA (float32, float64)
 ======================================  ==================  =========================
 ``box_separation(a, b)``                C (``_cpu``)        Triton (``_triton``)
-``box_separation_backward(a, b, g)``    C                   Triton
+``box_separation_grads(a, b, g)``       C                   Triton
 ``box_overlap(a, b)``                   C                   Triton
 ``trajectory_overlap(..., min_step)``   C                   Triton
 ``top1_modes(agents, scores)``          C                   (reference)
@@ -22,7 +22,7 @@ op                                      CPU (float32)       CUDA (float32, float
 
 Every other device and dtype (float64 on CPU, MPS, CUDA without Triton) runs the chunked
 eager reference (``_reference``), which is also the tests' oracle. ``box_separation`` has
-a registered autograd formula (its backward is the ``box_separation_backward`` op; the
+a registered autograd formula (its backward is the ``box_separation_grads`` op; the
 gradient is first order only). The environment variable ``PGS_KERNELS=reference`` makes
 every op run the reference (read at each call).
 """
@@ -46,7 +46,11 @@ _MODES = ("auto", "reference")
 _LIB = torch.library.Library("pgs_supervision", "DEF")
 _LIB.define("box_separation(Tensor a, Tensor b) -> Tensor")
 _LIB.define("box_overlap(Tensor a, Tensor b) -> Tensor")
-_LIB.define("box_separation_backward(Tensor a, Tensor b, Tensor grad) -> (Tensor, Tensor)")
+_LIB.define("box_separation_grads(Tensor a, Tensor b, Tensor grad) -> (Tensor, Tensor)")
+# The schema of a released op never changes: inductor's caches key a compiled graph on its
+# forward graph only, so a warm cache of an earlier version would call a changed op with
+# the old outputs (a TypeError). A changed signature is a new op; the old one stays.
+_LIB.define("box_separation_backward(Tensor a, Tensor b, Tensor grad) -> Tensor")
 _LIB.define(
     "trajectory_overlap(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor a_start, "
     "Tensor e_start, Tensor a_size, Tensor e_size, float min_step) -> Tensor"
@@ -78,6 +82,7 @@ _LIB.define("poly_overlap(Tensor a, Tensor b) -> Tensor")
 _OPS = torch.ops.pgs_supervision
 box_separation = _OPS.box_separation.default
 box_overlap = _OPS.box_overlap.default
+box_separation_grads = _OPS.box_separation_grads.default
 box_separation_backward = _OPS.box_separation_backward.default
 trajectory_overlap = _OPS.trajectory_overlap.default
 top1_modes = _OPS.top1_modes.default
@@ -165,7 +170,7 @@ def _(a: Tensor, b: Tensor) -> Tensor:
     return _reference.box_overlap(a, b)
 
 
-@_kernel("box_separation_backward", _ANY)
+@_kernel("box_separation_grads", _ANY)
 def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     """Per-pair input gradients of ``sum(grad * box_separation(a, b))``: 2 x (*batch, 5).
 
@@ -188,7 +193,7 @@ def _(a: Tensor, b: Tensor) -> Tensor:
     return _reference.box_overlap(a, b) if out is None else out
 
 
-@_kernel("box_separation_backward", "CPU")
+@_kernel("box_separation_grads", "CPU")
 def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     out = _cpu.box_grad(a, b, grad) if _use_kernels() else None
     return _reference.box_separation_backward(a, b, grad) if out is None else out
@@ -217,7 +222,7 @@ def _(a: Tensor, b: Tensor) -> Tensor:
     return _reference.box_overlap(a, b) if out is None else out
 
 
-@_kernel("box_separation_backward", "CUDA")
+@_kernel("box_separation_grads", "CUDA")
 def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     triton = _triton() if a.dtype in (torch.float32, torch.float64) and _use_kernels() else None
     if triton is None:
@@ -239,10 +244,24 @@ def _(a: Tensor, b: Tensor) -> Tensor:
     return a.new_empty(_batch(a, b), dtype=torch.bool)
 
 
-@_fake("box_separation_backward")
+@_fake("box_separation_grads")
 def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     shape = (*_batch(a, b), 5)
     return a.new_empty(shape), a.new_empty(shape)
+
+
+@_kernel("box_separation_backward", _ANY)
+def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+    """The previous release's gradient op: ``box_separation_grads`` stacked, (2, *batch, 5).
+
+    Kept for the compiled graphs that call it from a warm cache (see the schema note).
+    """
+    return torch.stack(box_separation_grads(a, b, grad))
+
+
+@_fake("box_separation_backward")
+def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+    return a.new_empty((2, *_batch(a, b), 5))
 
 
 def _setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:
@@ -251,7 +270,7 @@ def _setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> N
 
 def _backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
     a, b = ctx.saved_tensors
-    ga, gb = box_separation_backward(a, b, grad)
+    ga, gb = box_separation_grads(a, b, grad)
     need_a, need_b = ctx.needs_input_grad
     grad_a = ga.sum_to_size(a.shape) if need_a else None
     grad_b = gb.sum_to_size(b.shape) if need_b else None
@@ -287,12 +306,12 @@ def _pair_vmap(op: Any) -> Any:
         if len(args) == 3:  # the backward's grad: logical shape broadcast(a, b)
             moved.append(_front(args[2], in_dims[2], lead, 0))
         out = op(*moved)
-        return out, (0, 0) if len(args) == 3 else 0  # the backward's: two (V, ..., 5)
+        return out, (0, 0) if len(args) == 3 else 0  # the gradients: two (V, ..., 5)
 
     return rule
 
 
-for _op in (box_separation, box_overlap, box_separation_backward):
+for _op in (box_separation, box_overlap, box_separation_grads):
     torch.library.register_vmap(_op.name(), _pair_vmap(_op), lib=_LIB)
 
 
