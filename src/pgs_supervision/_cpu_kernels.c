@@ -35,6 +35,11 @@
 /* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
 #define PGS_ABI_VERSION 8
 
+/* The per-tile helpers of the hot loops: always inlined, so they take the caller's
+ * target_clones variant (a helper GCC chose not to inline ran its baseline x86-64 code
+ * inside the AVX-512 loop: box_overlap at 0.45x, measured). */
+#define HOT static inline __attribute__((always_inline))
+
 #define TILE 64
 /* Tiles ahead whose boxes load_tile prefetches: contiguous operands of more than
  * PREFETCH_MIN_BYTES (two boxes: 40 bytes per pair), which come from memory, not the
@@ -81,7 +86,7 @@ typedef float rows_t[5][TILE];
 /* (cos h, sin h) up to a common sign (every formula below is even in the sign of a
  * box's axis: a box is unchanged by a half turn): k = rint(2 h / pi) quarter turns, odd
  * k swaps. Valid for |h| <= PGS_POLY_MAX_HEADING; NaN for non-finite h. */
-static inline void axis_poly(float h, float *c, float *s) {
+HOT void axis_poly(float h, float *c, float *s) {
     float k = __builtin_rintf(h * TWO_OVER_PI);
     float r = h - k * PIO2_A - k * PIO2_B - k * PIO2_C;
     float r2 = r * r;
@@ -94,7 +99,7 @@ static inline void axis_poly(float h, float *c, float *s) {
 }
 
 /* The axis of any heading: the polynomial, or libm beyond its range. */
-static inline void axis_any(float h, float *c, float *s) {
+HOT void axis_any(float h, float *c, float *s) {
     if (__builtin_fabsf(h) > PGS_POLY_MAX_HEADING) {
         *c = cosf(h);
         *s = sinf(h);
@@ -105,7 +110,7 @@ static inline void axis_any(float h, float *c, float *s) {
 
 /* Axes of a tile's headings: one vectorised polynomial pass, then libm for the (rare)
  * headings beyond the polynomial's range. */
-static inline void tile_axes(const float *h, float *c, float *s) {
+HOT void tile_axes(const float *h, float *c, float *s) {
 #pragma omp simd
     for (int t = 0; t < TILE; t++) axis_poly(h[t], &c[t], &s[t]);
     for (int t = 0; t < TILE; t++)
@@ -117,7 +122,7 @@ static inline void tile_axes(const float *h, float *c, float *s) {
 
 /* Signed separation of box a (unit axis ca, sa) and box b (cb, sb), centre offset
  * dx, dy = b - a, over the four box axes; NaN if any gap is NaN. */
-static inline float box_sep_dirs(float dx, float dy, float la, float wa, float ca, float sa,
+HOT float box_sep_dirs(float dx, float dy, float la, float wa, float ca, float sa,
                                  float lb, float wb, float cb, float sb) {
     float c = __builtin_fabsf(ca * cb + sa * sb);
     float s = __builtin_fabsf(ca * sb - sa * cb);
@@ -138,7 +143,7 @@ static inline float box_sep_dirs(float dx, float dy, float la, float wa, float c
 /* w * sign(x) (sign: 1, -1, or 0 at 0 and NaN) without the multiply: w with x's sign bit
  * flipped in, or 0 (fewer vector instructions than the two compares, two blends and a
  * multiply of the product; the same value, up to the sign of a zero). */
-static inline float times_sign(float w, float x) {
+HOT float times_sign(float w, float x) {
     uint32_t uw, ux;
     memcpy(&uw, &w, sizeof uw);
     memcpy(&ux, &x, sizeof ux);
@@ -150,7 +155,7 @@ static inline float times_sign(float w, float x) {
 /* Gradient of g * box_sep_dirs with respect to both boxes' five fields. The gradient
  * flows through the first axis attaining the maximum gap (g1 before g2, g3, g4), and
  * d|x|/dx = sign(x) (0 at 0), as torch's autograd of the reference. */
-static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
+HOT void box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
                                  float lb_, float wb_, float cb, float sb, float g, rows_t ga,
                                  rows_t gb, int t) {
     float cs = ca * cb + sa * sb, ss = ca * sb - sa * cb;
@@ -268,7 +273,7 @@ typedef struct {
     int64_t offset; /* floats from the operand's start */
 } cursor_t;
 
-static inline void cursor_start(cursor_t *c, int64_t i, int32_t ndim, const int64_t *shape,
+HOT void cursor_start(cursor_t *c, int64_t i, int32_t ndim, const int64_t *shape,
                                 const int64_t *stride) {
     c->offset = 0;
     for (int32_t d = ndim - 1; d >= 0; d--) {
@@ -278,7 +283,7 @@ static inline void cursor_start(cursor_t *c, int64_t i, int32_t ndim, const int6
     }
 }
 
-static inline void cursor_next(cursor_t *c, int32_t ndim, const int64_t *shape,
+HOT void cursor_next(cursor_t *c, int32_t ndim, const int64_t *shape,
                                const int64_t *stride) {
     for (int32_t d = ndim - 1; d >= 0; d--) {
         c->offset += stride[d];
@@ -289,7 +294,7 @@ static inline void cursor_next(cursor_t *c, int32_t ndim, const int64_t *shape,
 }
 
 /* Fields [0, nf) of the `count` grid elements from flat index i on, as rows; zeros after. */
-static inline void gather(const float *p, int64_t i, int64_t count, int32_t ndim,
+HOT void gather(const float *p, int64_t i, int64_t count, int32_t ndim,
                           const int64_t *shape, const int64_t *stride, int nf, rows_t rows) {
     cursor_t c;
     cursor_start(&c, i, ndim, shape, stride);
@@ -304,7 +309,7 @@ static inline void gather(const float *p, int64_t i, int64_t count, int32_t ndim
 #if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
 typedef float v16 __attribute__((vector_size(64)));
 
-static inline v16 load16(const float *p) {
+HOT v16 load16(const float *p) {
     v16 v;
     memcpy(&v, p, sizeof v);
     return v;
@@ -327,7 +332,7 @@ static inline v16 load16(const float *p) {
     } while (0)
 
 /* Rows of TILE consecutive interleaved boxes, 16 at a time in vector registers. */
-static inline void transpose(const float *p, rows_t rows) {
+HOT void transpose(const float *p, rows_t rows) {
     for (int t = 0; t < TILE; t += 16) {
         const float *q = p + 5 * t;
         v16 v0 = load16(q), v1 = load16(q + 16), v2 = load16(q + 32);
@@ -379,7 +384,7 @@ typedef float v4f __attribute__((vector_size(16)));
  * it; the write-combining buffers join the four into whole lines). A gradient is written
  * once and not read back by the kernel, so its lines need not be read for ownership nor
  * take cache space (into resident pages only: see resident()). */
-static inline void stream16(float *p, v16 w) {
+HOT void stream16(float *p, v16 w) {
     __builtin_ia32_movntps(p, __builtin_shufflevector(w, w, 0, 1, 2, 3));
     __builtin_ia32_movntps(p + 4, __builtin_shufflevector(w, w, 4, 5, 6, 7));
     __builtin_ia32_movntps(p + 8, __builtin_shufflevector(w, w, 8, 9, 10, 11));
@@ -401,7 +406,7 @@ __attribute__((target("avx512f"))) static void untranspose_stream512(const rows_
 #endif
 #else
 #define PGS_STREAM 0
-static inline void stream16(float *p, v16 w) { memcpy(p, &w, sizeof w); }
+HOT void stream16(float *p, v16 w) { memcpy(p, &w, sizeof w); }
 #endif
 #ifndef PGS_STREAM512
 #define PGS_STREAM512 0
@@ -409,7 +414,7 @@ static inline void stream16(float *p, v16 w) { memcpy(p, &w, sizeof w); }
 
 /* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes); stream 1:
  * with SSE non-temporal stores (p 16-byte aligned), 2: AVX-512 ones (64-byte aligned). */
-static inline void untranspose(const rows_t rows, float *p, int stream) {
+HOT void untranspose(const rows_t rows, float *p, int stream) {
 #if PGS_STREAM512
     if (stream == 2) {
         untranspose_stream512(rows, p);
@@ -423,13 +428,13 @@ static inline void untranspose(const rows_t rows, float *p, int stream) {
     }
 }
 #else
-static inline void transpose(const float *p, rows_t rows) {
+HOT void transpose(const float *p, rows_t rows) {
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) rows[f][t] = p[5 * t + f];
 }
 
 #define PGS_STREAM 0
-static inline void untranspose(const rows_t rows, float *p, int stream) {
+HOT void untranspose(const rows_t rows, float *p, int stream) {
     (void)stream;
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) p[5 * t + f] = rows[f][t];
@@ -437,7 +442,7 @@ static inline void untranspose(const rows_t rows, float *p, int stream) {
 #endif
 
 /* Rows of `count` boxes to interleaved boxes at p (streamed: see untranspose). */
-static inline void store_boxes(const rows_t rows, float *p, int64_t count, int stream) {
+HOT void store_boxes(const rows_t rows, float *p, int64_t count, int stream) {
     if (count == TILE) {
         untranspose(rows, p, stream);
         return;
@@ -463,13 +468,13 @@ static int32_t wants_prefetch(int32_t ndim, int64_t n) {
 }
 
 
-static inline void prefetch_boxes(const float *p) {
+HOT void prefetch_boxes(const float *p) {
     const char *c = (const char *)p;
     for (int k = 0; k < 5 * TILE * (int)sizeof(float); k += 64) __builtin_prefetch(c + k);
 }
 
 /* Rows of both operands of tile q (its first pair index i, `count` pairs). */
-static inline void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
+HOT void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
                              rows_t rb) {
     if (p->prefetch && i + (PREFETCH_TILES + 1) * TILE <= p->n) {
         if (p->sa[0] == 5) prefetch_boxes(p->a + 5 * (i + PREFETCH_TILES * TILE));
@@ -486,10 +491,10 @@ static inline void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t 
 }
 
 /* 1 if the heading needs libm (beyond the polynomial's range; NaN does not). */
-static inline int big_heading(float h) { return __builtin_fabsf(h) > PGS_POLY_MAX_HEADING; }
+HOT int big_heading(float h) { return __builtin_fabsf(h) > PGS_POLY_MAX_HEADING; }
 
 /* Separation of pair t of a tile with exact (libm) axes: the rare large headings. */
-static inline float tile_sep_exact(const rows_t ra, const rows_t rb, int t) {
+HOT float tile_sep_exact(const rows_t ra, const rows_t rb, int t) {
     float ca, sa, cb, sb;
     axis_any(ra[4][t], &ca, &sa);
     axis_any(rb[4][t], &cb, &sb);
@@ -1563,7 +1568,7 @@ typedef struct {
 
 /* Vertices of `count` polygons (nv vertices, 2 nv contiguous floats each) from flat grid
  * index i on, as x[v][t], y[v][t]; zeros after them. Returns 1 if all are finite. */
-static int gather_polys(const float *p, int64_t i, int64_t count, int32_t ndim,
+HOT int gather_polys(const float *p, int64_t i, int64_t count, int32_t ndim,
                         const int64_t *shape, const int64_t *stride, int64_t nv,
                         float x[MAX_VERTS][TILE], float y[MAX_VERTS][TILE]) {
     cursor_t c;
@@ -1584,7 +1589,7 @@ static int gather_polys(const float *p, int64_t i, int64_t count, int32_t ndim,
 
 /* Mean, unit edge normals (valid: squared length > tiny) and degeneracy (zero area) of a
  * tile's polygons, from their own vertices only (as sat._poly_sep_core). */
-static inline void poly_frame(int64_t nv, float x[MAX_VERTS][TILE], float y[MAX_VERTS][TILE],
+HOT void poly_frame(int64_t nv, float x[MAX_VERTS][TILE], float y[MAX_VERTS][TILE],
                               float mx[TILE], float my[TILE], float nx[MAX_VERTS][TILE],
                               float ny[MAX_VERTS][TILE], uint8_t ok[MAX_VERTS][TILE],
                               uint8_t degenerate[TILE]) {
@@ -1625,7 +1630,7 @@ static inline void poly_frame(int64_t nv, float x[MAX_VERTS][TILE], float y[MAX_
 
 /* The largest gap of a tile's pairs over one axis per pair (ux, uy), vertices centred on
  * a's mean (ox, oy); where `valid` is 0 the axis is skipped. */
-static inline void poly_axis(int64_t na, int64_t nb, float ax[MAX_VERTS][TILE],
+HOT void poly_axis(int64_t na, int64_t nb, float ax[MAX_VERTS][TILE],
                              float ay[MAX_VERTS][TILE], float bx[MAX_VERTS][TILE],
                              float by[MAX_VERTS][TILE], const float *ox, const float *oy,
                              const float *ux, const float *uy, const uint8_t *valid,
