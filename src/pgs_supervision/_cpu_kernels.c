@@ -35,7 +35,7 @@
 /* Version of the calling convention below; pgs_supervision._cpu refuses other values. */
 #define PGS_ABI_VERSION 8
 
-/* The per-tile helpers of the hot loops: always inlined, so they take the caller's
+/* The tile loaders and storers of the hot loops: always inlined, so they take the caller's
  * target_clones variant (a helper GCC chose not to inline ran its baseline x86-64 code
  * inside the AVX-512 loop: box_overlap at 0.45x, measured). */
 #define HOT static inline __attribute__((always_inline))
@@ -86,7 +86,7 @@ typedef float rows_t[5][TILE];
 /* (cos h, sin h) up to a common sign (every formula below is even in the sign of a
  * box's axis: a box is unchanged by a half turn): k = rint(2 h / pi) quarter turns, odd
  * k swaps. Valid for |h| <= PGS_POLY_MAX_HEADING; NaN for non-finite h. */
-HOT void axis_poly(float h, float *c, float *s) {
+static inline void axis_poly(float h, float *c, float *s) {
     float k = __builtin_rintf(h * TWO_OVER_PI);
     float r = h - k * PIO2_A - k * PIO2_B - k * PIO2_C;
     float r2 = r * r;
@@ -99,7 +99,7 @@ HOT void axis_poly(float h, float *c, float *s) {
 }
 
 /* The axis of any heading: the polynomial, or libm beyond its range. */
-HOT void axis_any(float h, float *c, float *s) {
+static inline void axis_any(float h, float *c, float *s) {
     if (__builtin_fabsf(h) > PGS_POLY_MAX_HEADING) {
         *c = cosf(h);
         *s = sinf(h);
@@ -110,7 +110,7 @@ HOT void axis_any(float h, float *c, float *s) {
 
 /* Axes of a tile's headings: one vectorised polynomial pass, then libm for the (rare)
  * headings beyond the polynomial's range. */
-HOT void tile_axes(const float *h, float *c, float *s) {
+static inline void tile_axes(const float *h, float *c, float *s) {
 #pragma omp simd
     for (int t = 0; t < TILE; t++) axis_poly(h[t], &c[t], &s[t]);
     for (int t = 0; t < TILE; t++)
@@ -122,7 +122,7 @@ HOT void tile_axes(const float *h, float *c, float *s) {
 
 /* Signed separation of box a (unit axis ca, sa) and box b (cb, sb), centre offset
  * dx, dy = b - a, over the four box axes; NaN if any gap is NaN. */
-HOT float box_sep_dirs(float dx, float dy, float la, float wa, float ca, float sa,
+static inline float box_sep_dirs(float dx, float dy, float la, float wa, float ca, float sa,
                                  float lb, float wb, float cb, float sb) {
     float c = __builtin_fabsf(ca * cb + sa * sb);
     float s = __builtin_fabsf(ca * sb - sa * cb);
@@ -143,7 +143,7 @@ HOT float box_sep_dirs(float dx, float dy, float la, float wa, float ca, float s
 /* w * sign(x) (sign: 1, -1, or 0 at 0 and NaN) without the multiply: w with x's sign bit
  * flipped in, or 0 (fewer vector instructions than the two compares, two blends and a
  * multiply of the product; the same value, up to the sign of a zero). */
-HOT float times_sign(float w, float x) {
+static inline float times_sign(float w, float x) {
     uint32_t uw, ux;
     memcpy(&uw, &w, sizeof uw);
     memcpy(&ux, &x, sizeof ux);
@@ -155,7 +155,7 @@ HOT float times_sign(float w, float x) {
 /* Gradient of g * box_sep_dirs with respect to both boxes' five fields. The gradient
  * flows through the first axis attaining the maximum gap (g1 before g2, g3, g4), and
  * d|x|/dx = sign(x) (0 at 0), as torch's autograd of the reference. */
-HOT void box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
+static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
                                  float lb_, float wb_, float cb, float sb, float g, rows_t ga,
                                  rows_t gb, int t) {
     float cs = ca * cb + sa * sb, ss = ca * sb - sa * cb;
@@ -468,7 +468,7 @@ static int32_t wants_prefetch(int32_t ndim, int64_t n) {
 }
 
 
-HOT void prefetch_boxes(const float *p) {
+static inline void prefetch_boxes(const float *p) {
     const char *c = (const char *)p;
     for (int k = 0; k < 5 * TILE * (int)sizeof(float); k += 64) __builtin_prefetch(c + k);
 }
@@ -491,10 +491,10 @@ HOT void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
 }
 
 /* 1 if the heading needs libm (beyond the polynomial's range; NaN does not). */
-HOT int big_heading(float h) { return __builtin_fabsf(h) > PGS_POLY_MAX_HEADING; }
+static inline int big_heading(float h) { return __builtin_fabsf(h) > PGS_POLY_MAX_HEADING; }
 
 /* Separation of pair t of a tile with exact (libm) axes: the rare large headings. */
-HOT float tile_sep_exact(const rows_t ra, const rows_t rb, int t) {
+static inline float tile_sep_exact(const rows_t ra, const rows_t rb, int t) {
     float ca, sa, cb, sb;
     axis_any(ra[4][t], &ca, &sa);
     axis_any(rb[4][t], &cb, &sb);
