@@ -9,6 +9,7 @@ from __future__ import annotations
 import itertools
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -834,6 +835,23 @@ RELEASED_SCHEMAS = {
         "(Tensor ego, Tensor agents, Tensor? ego_mask, Tensor? agent_mask) -> (Tensor, Tensor)"
     ),
 }
+
+
+@pytest.mark.skipif(shutil.which("nm") is None, reason="needs nm (binutils)")
+def test_the_tile_helpers_are_inlined_into_the_cpu_variants() -> None:
+    """A tile loader compiled out of line runs baseline x86-64 code inside the AVX-512 loop.
+
+    GCC once chose not to inline ``load_tile`` after other kernels joined the file: its
+    one out-of-line copy had no AVX-512, and ``box_overlap`` ran at 0.45x.
+    """
+    path = _cpu._find()
+    if path is None:
+        pytest.skip("the C kernels are not installed")
+    out = subprocess.run(["nm", str(path)], capture_output=True, text=True, check=True).stdout
+    local = {line.split()[-1] for line in out.splitlines() if " t " in line}
+    helpers = {"load_tile", "gather", "transpose", "untranspose", "store_boxes", "gather_polys"}
+    helpers |= {"poly_frame", "poly_axis", "cursor_start", "cursor_next", "load16"}
+    assert not helpers & local, sorted(helpers & local)
 
 
 def test_released_op_schemas_are_unchanged() -> None:
