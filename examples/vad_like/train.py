@@ -35,9 +35,17 @@ Controls (they tell perception-guided supervision from class rebalancing):
 
 Training runs for at most ``epochs`` epochs and stops early when the validation loss
 (the variant's own training loss on the validation set) has not improved for
-``patience`` epochs; the best epoch's weights are kept (one rule for every variant).
+``patience`` epochs (an improvement is a drop by more than ``min_delta`` times the best
+loss so far); the best epoch's weights are kept (one rule for every variant).
 ``oversample`` repeats the decision frames (``sample["decision"]``: a lane change or a
-lane-id change within the horizon) that many times per epoch.
+lane-id change within the horizon) that many times per epoch. ``balance`` (``> 0``) makes
+the epoch a class-balanced draw instead (:func:`balanced_indices`): as many samples as the
+epoch above, drawn with replacement, each with probability ``(1 - balance) / n +
+balance / (3 n_c)`` where ``n_c`` is the number of training samples of its target-lane
+class (CURRENT / LEFT / RIGHT, the MTPS label; samples without a label count as CURRENT),
+redrawn every epoch. It is a data rule, the same for every variant: it does not change
+any loss, and the MTPS class weights are still the inverse frequencies of the training
+set's labels.
 
 STPS and MTPS use the model's perceived centerlines (the relevant lanes of its forward
 pass); NTPS the model's own agent predictions, detached by the loss. Class weights of
@@ -83,6 +91,7 @@ __all__ = [
     "VARIANTS",
     "TrainConfig",
     "Variant",
+    "balanced_indices",
     "build_loss",
     "compute_losses",
     "count_lane_classes",
@@ -90,6 +99,7 @@ __all__ = [
     "load_data",
     "main",
     "make_loader",
+    "sample_lane_labels",
     "simulate_split",
     "train",
 ]
@@ -155,6 +165,8 @@ class TrainConfig:
     max_steps: int | None = None
     patience: int | None = None
     oversample: int = 1
+    balance: float = 0.0
+    min_delta: float = 0.0
     out: str = "outputs/runs"
     run_name: str | None = None
     progress: bool = True
@@ -274,6 +286,60 @@ def oversampled_indices(data: Mapping[str, Tensor], factor: int) -> list[int]:
         return list(range(n))
     decision = torch.nonzero(data["decision"].bool()).flatten().tolist()
     return list(range(n)) + decision * (factor - 1)
+
+
+def balanced_indices(
+    base: Sequence[int], labels: Tensor, balance: float, generator: torch.Generator
+) -> list[int]:
+    """One epoch of a class-balanced draw (with replacement) over ``base``'s samples.
+
+    Args:
+        base: the epoch's sample indices (repeats allowed, e.g. :func:`oversampled_indices`);
+            as many are drawn.
+        labels: (N,) target-lane label of every sample (0 CURRENT, 1 LEFT, 2 RIGHT,
+            negative: no label, counted as CURRENT).
+        balance: mix of the balanced part, in [0, 1] (0: each entry of ``base`` alike, 1:
+            every present class a third of the epoch).
+        generator: the draw's random generator (seed it per run and epoch).
+
+    Returns:
+        ``len(base)`` sample indices in random order.
+    """
+    if not 0.0 <= balance <= 1.0:
+        raise ValueError(f"`balance` must be in [0, 1], got {balance}")
+    idx = torch.as_tensor(list(base), dtype=torch.long)
+    if len(idx) == 0:
+        return []
+    cls = labels.long()[idx].clamp(min=0)
+    counts = torch.bincount(cls, minlength=3).to(torch.float64)
+    present = int((counts > 0).sum())
+    p = (1.0 - balance) / len(idx) + balance / (present * counts[cls])
+    draw = torch.multinomial(p, len(idx), replacement=True, generator=generator)
+    return idx[draw].tolist()
+
+
+@torch.no_grad()
+def sample_lane_labels(
+    data: Mapping[str, Tensor], *, default_lane_width: float = 3.5, batch_size: int = 512
+) -> Tensor:
+    """(N,) target-lane label of every sample, as the loss computes it (IGNORE: -100)."""
+    out = []
+    n = dataset_size(data)
+    for start in range(0, n, batch_size):
+        batch = {k: v[start : start + batch_size] for k, v in data.items()}
+        lanes = relevant_lanes(
+            batch["centerlines"],
+            batch["lane_mask"],
+            batch["point_mask"],
+            batch["ego_state"],
+            default_lane_width=default_lane_width,
+        )
+        out.append(
+            label_target_lane(
+                lanes, batch["ego_future"], gt_mask=batch["ego_future_mask"], horizon=LABEL_HORIZON
+            )
+        )
+    return torch.cat(out) if out else torch.zeros(0, dtype=torch.long)
 
 
 def load_data(path: str | os.PathLike[str]) -> dict[str, Tensor]:
@@ -542,14 +608,28 @@ def train(
     if distributed:
         net = nn.parallel.DistributedDataParallel(model)
 
-    loader = make_loader(
-        train_data,
-        cfg.batch_size,
-        shuffle=True,
-        seed=cfg.seed,
-        distributed=distributed,
-        indices=oversampled_indices(train_data, cfg.oversample),
-    )
+    base_indices = oversampled_indices(train_data, cfg.oversample)
+    labels: Tensor | None = None
+    if cfg.balance > 0:
+        if distributed:
+            raise ValueError("`balance` > 0 is not supported under DDP")
+        labels = sample_lane_labels(train_data, default_lane_width=planner_cfg.default_lane_width)
+
+    def epoch_loader(epoch: int) -> DataLoader[int]:
+        if labels is None:
+            return make_loader(
+                train_data,
+                cfg.batch_size,
+                shuffle=True,
+                seed=cfg.seed,
+                distributed=distributed,
+                indices=base_indices,
+            )
+        gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
+        draw = balanced_indices(base_indices, labels, cfg.balance, gen)
+        return make_loader(train_data, cfg.batch_size, shuffle=False, indices=draw)
+
+    loader = epoch_loader(0)
     # Counting pass: each rank counts a disjoint stride of the samples (no padding
     # duplicates as a DistributedSampler would add), then the counts are all-reduced.
     count_loader = DataLoader(
@@ -588,6 +668,8 @@ def train(
     best: tuple[float, int, dict[str, Tensor]] | None = None
     for epoch in range(cfg.epochs):
         net.train()
+        if epoch > 0 and labels is not None:
+            loader = epoch_loader(epoch)
         if isinstance(loader.sampler, DistributedSampler):
             loader.sampler.set_epoch(epoch)
         sums: dict[str, float] = {}
@@ -632,7 +714,9 @@ def train(
                 sample_weights=weights,
                 w_agent=cfg.w_agent,
             )
-            if best is None or record["val_loss"] < best[0] - 1e-6:
+            if best is None or record["val_loss"] < best[0] - max(
+                1e-6, cfg.min_delta * abs(best[0])
+            ):
                 best = (record["val_loss"], epoch + 1, copy.deepcopy(model.state_dict()))
         history.append(record)
         if rank == 0:

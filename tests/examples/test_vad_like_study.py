@@ -363,6 +363,55 @@ def test_oversampled_indices() -> None:
 
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_balanced_indices_share_the_epoch_between_the_classes() -> None:
+    from examples.vad_like.train import balanced_indices
+
+    # 90 CURRENT (10 of them unlabelled), 8 LEFT, 2 RIGHT
+    labels = torch.tensor([0] * 80 + [-100] * 10 + [1] * 8 + [2] * 2)
+    base = list(range(100))
+    gen = torch.Generator().manual_seed(0)
+    draws = torch.tensor([balanced_indices(base, labels, 1.0, gen) for _ in range(200)])
+    assert draws.shape == (200, 100)
+    share = torch.bincount(labels.clamp(min=0)[draws].flatten(), minlength=3) / draws.numel()
+    assert torch.allclose(share, torch.full((3,), 1 / 3), atol=0.02)
+    share = torch.bincount(
+        labels.clamp(min=0)[torch.tensor(balanced_indices(base, labels, 0.5, gen) * 50)],
+        minlength=3,
+    )
+    assert share[2] > 0  # the rare class is drawn
+    # balance 0: the uniform part alone, each sample alike
+    draws0 = torch.tensor([balanced_indices(base, labels, 0.0, gen) for _ in range(100)])
+    share0 = torch.bincount(labels.clamp(min=0)[draws0].flatten(), minlength=3) / draws0.numel()
+    assert torch.allclose(share0, torch.tensor([0.9, 0.08, 0.02]), atol=0.01)
+    a = balanced_indices(base, labels, 0.75, torch.Generator().manual_seed(3))
+    b = balanced_indices(base, labels, 0.75, torch.Generator().manual_seed(3))
+    assert a == b  # seeded
+    with pytest.raises(ValueError, match="balance"):
+        balanced_indices(base, labels, 1.5, gen)
+
+
+def test_training_with_the_balanced_sampler(tmp_path) -> None:
+    from examples.vad_like.model import synthetic_batch
+    from examples.vad_like.train import TrainConfig, sample_lane_labels, train
+
+    data = synthetic_batch(32, seed=0)
+    labels = sample_lane_labels(data, batch_size=7)
+    assert labels.shape == (32,)
+    cfg = TrainConfig(
+        variant="base",
+        epochs=2,
+        balance=0.75,
+        min_delta=0.01,
+        patience=5,
+        batch_size=16,
+        out=str(tmp_path),
+        progress=False,
+        model={"d_model": 16},
+    )
+    summary = train(cfg, data, synthetic_batch(8, seed=1))
+    assert len(summary["history"]) == 2
+
+
 def test_static_objects_are_perceived_and_sensed_in_range() -> None:
     pytest.importorskip("highway_env")
     warnings.filterwarnings("ignore", category=DeprecationWarning)
