@@ -85,6 +85,8 @@ class RunSpec:
         tier: priority (lower runs first).
         seeds: how many training seeds (0 .. seeds-1).
         sweep: also evaluated on the noise sweep's extra scenarios.
+        train: training-rule overrides (``{"balance": 0.0, "oversample": 3}``: the
+            previous study's sampler, for the ``base_unbal`` control).
     """
 
     name: str
@@ -94,6 +96,7 @@ class RunSpec:
     tier: int = 1
     seeds: int = 5
     sweep: bool = False
+    train: dict[str, Any] = field(default_factory=dict)
 
     @property
     def key(self) -> str:
@@ -112,9 +115,11 @@ RUNS: tuple[RunSpec, ...] = (
     RunSpec("stps_mtps_unw", "stps_mtps_unw", tier=2, seeds=5),
     RunSpec("topo_imit", "topo_imit", tier=2, seeds=5),
     RunSpec("base_w", "base_w", tier=2, seeds=5),
-    # the ego-state shortcut ablation: Base with the yaw rate and acceleration inputs
-    RunSpec("base_ego", "base", {"mask_ego_dynamics": False}, tier=2, seeds=3),
-    # tier 3: the other Table 3 rows
+    # tier 3: the sampler control (Base with the previous study's sampler: every sample
+    # once, decision frames x3, no class balance), the ego-state shortcut ablation (Base
+    # with the yaw rate and acceleration inputs) and the other Table 3 rows
+    RunSpec("base_unbal", "base", tier=3, seeds=3, train={"balance": 0.0, "oversample": 3}),
+    RunSpec("base_ego", "base", {"mask_ego_dynamics": False}, tier=3, seeds=3),
     RunSpec("stps", "stps", tier=3, seeds=3),
     RunSpec("ntps", "ntps", tier=3, seeds=3),
     RunSpec("self", "self", tier=3, seeds=3),
@@ -136,6 +141,7 @@ PAPER_NAMES = {
     "topo_imit": "control: topology head, imitation only",
     "base_w": "control: Base, inverse-frequency sample weights",
     "base_ego": "ablation: Base with yaw rate + acceleration inputs",
+    "base_unbal": "control: Base, previous sampler (no class balance)",
 }
 PAPER_TABLE3 = {  # Avg. L2, Merging, Overtaking, Mean (Bench2Drive, the paper's Table 3)
     "base": (0.87, 16.46, 13.33, 14.89),
@@ -172,7 +178,10 @@ class StudyConfig:
         duration: closed-loop episode length, s.
         controller: trajectory follower (``pure_pursuit`` or ``pid``).
         epochs: the most epochs; patience: early-stopping patience (validation loss);
+        min_delta: the relative drop of the validation loss that counts as an improvement;
         oversample: repeats of the decision frames per epoch.
+        balance: the class-balanced sampler's mix (:func:`examples.vad_like.train.
+            balanced_indices`), the common data rule of every run but ``base_unbal``.
         batch_size, lr, d_model, num_modes, max_steps: training budget, equal for all.
         mask_ego_dynamics: drop the yaw rate and acceleration inputs (the shortcut); the
             ``base_ego`` run overrides it.
@@ -183,18 +192,20 @@ class StudyConfig:
 
     train_episodes: tuple[tuple[str, int], ...] = (
         ("highway", 20),
-        ("overtake", 60),
-        ("merge", 60),
+        ("overtake", 100),
+        ("merge", 100),
         ("roundabout", 30),
     )
     val_episodes: int = 10
     test_episodes: tuple[tuple[str, int], ...] = (("highway", 20), ("merge", 40), ("overtake", 40))
-    sweep_episodes: tuple[tuple[str, int], ...] = (("roundabout", 40),)
-    duration: float = 25.0
+    sweep_episodes: tuple[tuple[str, int], ...] = (("roundabout", 20),)
+    duration: float = 20.0
     controller: str = "pure_pursuit"
-    epochs: int = 6
-    patience: int = 2
-    oversample: int = 3
+    epochs: int = 16
+    patience: int = 3
+    min_delta: float = 0.005
+    oversample: int = 1
+    balance: float = 0.75
     batch_size: int = 128
     lr: float = 1e-3
     d_model: int = 64
@@ -222,7 +233,7 @@ QUICK = StudyConfig(
     patience=1,
     max_steps=8,
     d_model=32,
-    runs=tuple(r for r in RUNS if r.tier in (1, 2) or r.name == "base_ego"),
+    runs=tuple(r for r in RUNS if r.tier in (1, 2) or r.name in ("base_ego", "base_unbal")),
     seeds=2,
     bootstrap=500,
 )
@@ -375,7 +386,9 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
             variant=spec.variant,
             epochs=cfg.epochs,
             patience=cfg.patience,
-            oversample=cfg.oversample,
+            min_delta=cfg.min_delta,
+            oversample=int(spec.train.get("oversample", cfg.oversample)),
+            balance=float(spec.train.get("balance", cfg.balance)),
             batch_size=cfg.batch_size,
             lr=cfg.lr,
             seed=seed,
@@ -407,8 +420,10 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
             "best_epoch": summary["best_epoch"],
             "best_val_loss": summary["best_val_loss"],
             "val_loss_curve": [h.get("val_loss") for h in summary["history"]],
-            "train_samples_per_epoch": len(oversampled_indices(train_data, cfg.oversample)),
-            "samples_per_s": round(_throughput(summary, train_data, cfg), 1),
+            "train_samples_per_epoch": len(
+                oversampled_indices(train_data, int(spec.train.get("oversample", cfg.oversample)))
+            ),
+            "samples_per_s": round(_throughput(summary, train_data, cfg, spec), 1),
             "class_counts": summary["class_counts"],
             "val": val,
             "val_decision": val_dec,
@@ -438,11 +453,14 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
     return info
 
 
-def _throughput(summary: dict[str, Any], train_data: dict[str, Any], cfg: StudyConfig) -> float:
+def _throughput(
+    summary: dict[str, Any], train_data: dict[str, Any], cfg: StudyConfig, spec: RunSpec
+) -> float:
     hist = summary["history"]
     if not hist:
         return 0.0
-    n = len(train_data["frame"]) + (cfg.oversample - 1) * int(train_data["decision"].sum())
+    factor = int(spec.train.get("oversample", cfg.oversample))
+    n = len(train_data["frame"]) + (factor - 1) * int(train_data["decision"].sum())
     if cfg.max_steps is not None:
         n = min(n, cfg.max_steps * cfg.batch_size)
     return n * len(hist) / max(float(hist[-1]["time_s"]), 1e-9)
@@ -495,7 +513,17 @@ def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
         raise SystemExit(f"{out} holds a study with another configuration; use another --out")
     _write_json(cfg_path, cfg.to_dict())
     timer = _Timer(out / "timings.json")
+    mark = [time.perf_counter()]
+
+    def lap(stage: str) -> None:
+        # Wall time since the last lap to ``stage`` and to the total (kept when stopped).
+        now = time.perf_counter()
+        timer.add(stage, now - mark[0])
+        timer.add("study_wall_s", now - mark[0])
+        mark[0] = now
+
     refs = _references(cfg, out, workers, timer)
+    lap("setup_wall_s")
     refs_flat = {f"{k[0]}|{k[1]}": v for k, v in refs.items()}
     todo = jobs(cfg)
     # Data per noise level, generated when the first run that needs it comes up.
@@ -508,17 +536,18 @@ def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
             {s.noise for s, k in pending if not (_run_dir(out, s, k) / "checkpoint.pt").exists()}
         )
         _ensure_data(cfg, out, need, workers, timer)
-        t0 = time.perf_counter()
+        lap("setup_wall_s")
         args = [(cfg, str(out), s, k, refs_flat) for s, k in pending]
         _log(f"tier {tier}: {len(args)} runs: {[f'{s.key}/s{k}' for s, k in pending]}")
         if workers > 1 and len(args) > 1:
             with mp.get_context("fork").Pool(min(workers, len(args)), maxtasksperchild=1) as pool:
-                for info in pool.imap(_job, args):
+                for info in pool.imap_unordered(_job, args):
                     _done(info, timer)
+                    lap(f"tier{tier}_wall_s")
         else:
             for a in args:
                 _done(_job(a), timer)
-        timer.add(f"tier{tier}_wall_s", time.perf_counter() - t0)
+                lap(f"tier{tier}_wall_s")
 
 
 def _done(info: dict[str, Any], timer: _Timer) -> None:
@@ -717,6 +746,7 @@ def analyse(bundle: dict[str, Any]) -> dict[str, Any]:
         ("topo_imit@moderate", "base@moderate", "control: topology head alone - Base"),
         ("base_w@moderate", "base@moderate", "control: sample weights in Base"),
         ("stps_mtps@moderate", "base_w@moderate", "control: MTPS vs reweighted Base"),
+        ("base_unbal@moderate", "base@moderate", "control: previous sampler - Base"),
         ("base_ego@moderate", "base@moderate", "ablation: ego dynamics inputs"),
     ]
     for a, b, label in pairs:
@@ -816,7 +846,7 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         "| model | seeds | highway | merge | overtake | per-seed (highway; merge; overtake) |",
         "|---|---|---|---|---|---|",
     ]
-    for key in ("base@clean", "base@moderate", "base_ego@moderate"):
+    for key in ("base@clean", "base@moderate", "base_unbal@moderate", "base_ego@moderate"):
         c = cells.get(key)
         if not c:
             continue
@@ -904,9 +934,12 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         "",
         "### Training runs (mean over seeds)",
         "",
-        "| model | seeds | epochs run | best epoch | train s | samples/s | val L2 2 s "
-        "| val L2 decision frames | closed-loop s |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"Epochs run and best epoch per seed; 'stopped' counts the runs that early stopping "
+        f"ended before the {cfg['epochs']}-epoch cap.",
+        "",
+        "| model | seeds | epochs run (per seed) | best epoch (per seed) | stopped | train s "
+        "| samples/s | val L2 2 s | val L2 decision frames | closed-loop s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, runs in bundle["runs"].items():
         vals = [v for v in runs.values() if v.get("train_s") is not None]
@@ -918,9 +951,14 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
             xs = [x for x in xs if x is not None]
             return f"{np.mean(xs):.3g}" if xs else "-"
 
+        def each(f: Any, vals: list[dict[str, Any]] = vals) -> str:
+            return " / ".join(str(f(v)) for v in vals)
+
+        stopped = sum(1 for v in vals if (v.get("epochs_run") or 0) < cfg["epochs"])
         lines.append(
-            f"| {_label(key)} | {len(vals)} | {m(lambda v: v['epochs_run'])} "
-            f"| {m(lambda v: v['best_epoch'])} | {m(lambda v: v['train_s'])} "
+            f"| {_label(key)} | {len(vals)} | {each(lambda v: v['epochs_run'])} "
+            f"| {each(lambda v: v['best_epoch'])} | {stopped}/{len(vals)} "
+            f"| {m(lambda v: v['train_s'])} "
             f"| {m(lambda v: v['samples_per_s'])} | {m(lambda v: v['val']['l2_avg_2s'])} "
             f"| {m(lambda v: v['val_decision'].get('l2_avg_2s'))} "
             f"| {m(lambda v: v.get('eval_s'))} |"
@@ -968,11 +1006,23 @@ def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Pa
         "x0.85-1.1) so the data holds recovery manoeuvres (a DART-style alternative to "
         "DAgger: no model in the loop, the expert's own corrections are the labels).",
         f"- Training: the same rule for every model: at most {cfg_d['epochs']} epochs, early "
-        f"stopping on the validation loss with patience {cfg_d['patience']} (best epoch "
-        f"kept), decision frames x{cfg_d['oversample']}, batch {cfg_d['batch_size']}, lr "
+        f"stopping on the validation loss with patience {cfg_d['patience']} (an improvement is "
+        f"a drop by more than {100 * cfg_d.get('min_delta', 0.0):.1f} % of the best loss; best "
+        "epoch kept), "
+        + (
+            f"a class-balanced sampler (each epoch redraws as many samples, with replacement, "
+            f"{100 * cfg_d['balance']:.0f} % of the probability mass split equally over the "
+            "target-lane classes CURRENT / LEFT / RIGHT of the MTPS label, the rest uniform; "
+            "a data rule shared by every variant, the losses unchanged), "
+            if cfg_d.get("balance", 0.0) > 0
+            else ""
+        )
+        + f"decision frames x{cfg_d['oversample']}, batch {cfg_d['batch_size']}, lr "
         f"{cfg_d['lr']}, d_model {cfg_d['d_model']}, {cfg_d['num_modes']} agent modes; yaw "
         "rate and acceleration masked from the ego state "
-        f"({cfg_d['mask_ego_dynamics']}) except in `base_ego`.",
+        f"({cfg_d['mask_ego_dynamics']}) except in `base_ego`; `base_unbal` alone trains with "
+        "the previous study's sampler (every sample once, decision frames x3, no class "
+        "balance).",
         "- Closed loop: `test` seeds from 101000, "
         + ", ".join(f"{s} {n}" for s, n in cfg_d["test_episodes"])
         + " (+ "
@@ -999,7 +1049,9 @@ def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Pa
     lines += [
         "",
         "`*_cpu_s` sum the per-process times of the runs (two processes side by side); "
-        "`tier*_wall_s`, `data_s` and `references_s` are wall times.",
+        "`tier*_wall_s`, `data_s` and `references_s` are wall times; `setup_wall_s` is the wall "
+        "time of references + data (with loading), `study_wall_s` the study's total wall time "
+        "(summed over resumed runs).",
         "",
         "## Discussion",
         "",
