@@ -16,9 +16,10 @@ interrupted study resumes where it stopped; ``timings.json`` sums each stage's w
 2. references: the clean expert and the lane-keeping baseline (pure pursuit) on every
    test episode;
 3. runs, in the priority order of :data:`RUNS` (the primary contrast's models first, then
-   the controls, then the rest), two at a time: train (early stopping on the validation
-   loss, the same rule for all), open-loop metrics on ``val``, then the closed loop on the
-   held-out ``test`` episodes (``runs/<noise>/<name>_seed<k>/``, ``eval/<noise>/...``);
+   the controls, then the rest), two at a time: train (the same rule for all: the
+   class-balanced sampler of :func:`examples.vad_like.train.balanced_indices`, early
+   stopping on the validation loss), open-loop metrics on ``val``, then the closed loop on
+   the held-out ``test`` episodes (``runs/<noise>/<name>_seed<k>/``, ``eval/<noise>/...``);
 4. report: per-seed values, t-intervals over seed means, crossed bootstrap intervals (the
    same episodes across seeds and variants), contrasts to Base, the controls, the noise
    sweep; ``results.json``, ``tables.md`` and, for the full study,
@@ -139,7 +140,7 @@ PAPER_NAMES = {
     "self": "PGS_self",
     "stps_mtps_unw": "control: +STPS+MTPS, unweighted CE",
     "topo_imit": "control: topology head, imitation only",
-    "base_w": "control: Base, inverse-frequency sample weights",
+    "base_w": "control: Base + inverse-frequency sample weights",
     "base_ego": "ablation: Base with yaw rate + acceleration inputs",
     "base_unbal": "control: Base, previous sampler (no class balance)",
 }

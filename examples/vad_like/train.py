@@ -32,6 +32,9 @@ Controls (they tell perception-guided supervision from class rebalancing):
   scores, MultiPath-style);
 * ``base_w``: ``base`` with every sample's imitation loss weighted by the inverse
   frequency of its target-lane class (the MTPS class weights, used as sample weights).
+  With the class-balanced sampler (``balance``, the study's common rule) the classes are
+  already balanced in the epoch, so this control then tests the *extra* weighting that
+  MTPS's weighted cross-entropy carries on top of the sampler, without a PGS term.
 
 Training runs for at most ``epochs`` epochs and stops early when the validation loss
 (the variant's own training loss on the validation set) has not improved for
