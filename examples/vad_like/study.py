@@ -109,25 +109,27 @@ RUNS: tuple[RunSpec, ...] = (
     # tier 1: the primary contrast
     RunSpec("base", "base", tier=1, seeds=5, sweep=True),
     RunSpec("all", "all", tier=1, seeds=5, sweep=True),
-    # tier 2: the competence check (Base on clean data), the topology variant and the
-    # three controls of the mechanism
+    # tier 2: the competence check (Base on clean labels), the topology variant, the
+    # reweighting control (Base + inverse-frequency sample weights, on the common
+    # sampler) and the sampler control (Base with the previous study's sampler: every
+    # sample once, decision frames x3, no class balance)
     RunSpec("base", "base", noise="clean", tier=2, seeds=3, sweep=True),
     RunSpec("stps_mtps", "stps_mtps", tier=2, seeds=5),
-    RunSpec("stps_mtps_unw", "stps_mtps_unw", tier=2, seeds=5),
-    RunSpec("topo_imit", "topo_imit", tier=2, seeds=5),
     RunSpec("base_w", "base_w", tier=2, seeds=5),
-    # tier 3: the sampler control (Base with the previous study's sampler: every sample
-    # once, decision frames x3, no class balance), the ego-state shortcut ablation (Base
-    # with the yaw rate and acceleration inputs) and the other Table 3 rows
-    RunSpec("base_unbal", "base", tier=3, seeds=3, train={"balance": 0.0, "oversample": 3}),
+    RunSpec("base_unbal", "base", tier=2, seeds=3, train={"balance": 0.0, "oversample": 3}),
+    # tier 3: the two MTPS controls and the ego-state shortcut ablation (Base with the yaw
+    # rate and acceleration inputs)
+    RunSpec("stps_mtps_unw", "stps_mtps_unw", tier=3, seeds=5),
+    RunSpec("topo_imit", "topo_imit", tier=3, seeds=5),
     RunSpec("base_ego", "base", {"mask_ego_dynamics": False}, tier=3, seeds=3),
-    RunSpec("stps", "stps", tier=3, seeds=3),
-    RunSpec("ntps", "ntps", tier=3, seeds=3),
-    RunSpec("self", "self", tier=3, seeds=3),
-    # tier 4: the noise sweep (moderate is shared with tier 1)
-    RunSpec("all", "all", noise="clean", tier=4, seeds=3, sweep=True),
-    RunSpec("base", "base", noise="strong", tier=4, seeds=3, sweep=True),
-    RunSpec("all", "all", noise="strong", tier=4, seeds=3, sweep=True),
+    # tier 4: the other Table 3 rows
+    RunSpec("stps", "stps", tier=4, seeds=3),
+    RunSpec("ntps", "ntps", tier=4, seeds=3),
+    RunSpec("self", "self", tier=4, seeds=3),
+    # tier 5: the noise sweep (moderate is shared with tier 1)
+    RunSpec("all", "all", noise="clean", tier=5, seeds=3, sweep=True),
+    RunSpec("base", "base", noise="strong", tier=5, seeds=3, sweep=True),
+    RunSpec("all", "all", noise="strong", tier=5, seeds=3, sweep=True),
 )
 """Every model of the full study, in priority order."""
 
@@ -234,7 +236,7 @@ QUICK = StudyConfig(
     patience=1,
     max_steps=8,
     d_model=32,
-    runs=tuple(r for r in RUNS if r.tier in (1, 2) or r.name in ("base_ego", "base_unbal")),
+    runs=tuple(r for r in RUNS if r.tier <= 3),
     seeds=2,
     bootstrap=500,
 )
@@ -506,11 +508,28 @@ def _references(
     return refs
 
 
+def _result_fields(cfg: dict[str, Any]) -> dict[str, Any]:
+    """What a finished (run, seed) depends on: the configuration less the schedule.
+
+    A resumed study may reorder the runs (``tier``), change their seed counts or the
+    bootstrap, but not the data, the training rule, the evaluation or what a run name
+    trains (its variant, model, noise, training overrides, sweep).
+    """
+    d = {k: v for k, v in cfg.items() if k not in ("runs", "seeds", "bootstrap")}
+    d["runs"] = sorted(
+        json.dumps({k: v for k, v in r.items() if k not in ("tier", "seeds")}, sort_keys=True)
+        for r in cfg["runs"]
+    )
+    return d
+
+
 def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
     """Run (or resume) every stage of the study (see the module docstring)."""
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
-    if cfg_path.exists() and json.loads(cfg_path.read_text()) != cfg.to_dict():
+    if cfg_path.exists() and _result_fields(json.loads(cfg_path.read_text())) != _result_fields(
+        cfg.to_dict()
+    ):
         raise SystemExit(f"{out} holds a study with another configuration; use another --out")
     _write_json(cfg_path, cfg.to_dict())
     timer = _Timer(out / "timings.json")

@@ -115,6 +115,23 @@ def test_jobs_run_the_primary_contrast_first() -> None:
     assert tiers == sorted(tiers)
 
 
+def test_a_resume_may_reschedule_but_not_change_what_a_run_trains() -> None:
+    import dataclasses
+
+    from examples.vad_like.study import FULL, _result_fields
+
+    d = FULL.to_dict()
+    same = FULL.to_dict()
+    same["runs"] = list(reversed(same["runs"]))
+    same["runs"][0] = {**same["runs"][0], "tier": 9, "seeds": 7}
+    same["seeds"] = 2
+    assert _result_fields(d) == _result_fields(same)
+    other = FULL.to_dict()
+    other["runs"][0] = {**other["runs"][0], "variant": "all"}
+    assert _result_fields(d) != _result_fields(other)
+    assert _result_fields(d) != _result_fields(dataclasses.replace(FULL, epochs=3).to_dict())
+
+
 def _fake_out(tmp_path, cfg) -> None:
     """An output folder with closed-loop rows of base and all (2 seeds each).
 
