@@ -626,6 +626,7 @@ def collect(cfg: StudyConfig, out: Path) -> dict[str, Any]:
                         "samples_per_s",
                         "train_samples_per_epoch",
                         "class_counts",
+                        "val_loss_curve",
                     )
                 }
                 keep["val"] = {
@@ -955,11 +956,14 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         "### Training runs (mean over seeds)",
         "",
         f"Epochs run and best epoch per seed; 'stopped' counts the runs that early stopping "
-        f"ended before the {cfg['epochs']}-epoch cap.",
+        f"ended before the {cfg['epochs']}-epoch cap; 'last-3 drop' is the validation loss's "
+        "relative drop from 3 epochs before the best to the best, per seed (%): how much the "
+        "last epochs still gained.",
         "",
-        "| model | seeds | epochs run (per seed) | best epoch (per seed) | stopped | train s "
-        "| samples/s | val L2 2 s | val L2 decision frames | closed-loop s |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| model | seeds | epochs run (per seed) | best epoch (per seed) | stopped "
+        "| last-3 drop % | train s | samples/s | val L2 2 s | val L2 decision frames "
+        "| closed-loop s |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, runs in bundle["runs"].items():
         vals = [v for v in runs.values() if v.get("train_s") is not None]
@@ -978,12 +982,23 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         lines.append(
             f"| {_label(key)} | {len(vals)} | {each(lambda v: v['epochs_run'])} "
             f"| {each(lambda v: v['best_epoch'])} | {stopped}/{len(vals)} "
+            f"| {each(_last_drop)} "
             f"| {m(lambda v: v['train_s'])} "
             f"| {m(lambda v: v['samples_per_s'])} | {m(lambda v: v['val']['l2_avg_2s'])} "
             f"| {m(lambda v: v['val_decision'].get('l2_avg_2s'))} "
             f"| {m(lambda v: v.get('eval_s'))} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _last_drop(run: dict[str, Any], back: int = 3) -> str:
+    """Relative drop (%) of the validation loss over the ``back`` epochs before the best."""
+    curve = run.get("val_loss_curve") or []
+    best = run.get("best_epoch")
+    if not curve or not best or best - 1 - back < 0 or curve[best - 1 - back] in (None, 0):
+        return "-"
+    a, b = curve[best - 1 - back], curve[best - 1]
+    return f"{100 * (a - b) / abs(a):.1f}"
 
 
 def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Path) -> None:
