@@ -1085,8 +1085,10 @@ def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Pa
         "",
         "`*_cpu_s` sum the per-process times of the runs (two processes side by side); "
         "`tier*_wall_s`, `data_s` and `references_s` are wall times; `setup_wall_s` is the wall "
-        "time of references + data (with loading), `study_wall_s` the study's total wall time "
-        "(summed over resumed runs).",
+        "time of references + data (with loading), `study_wall_s` the study process's total wall "
+        "time (summed over resumed runs); `data_gen_s` (when present) is data generated with "
+        "`study._data` in a separate process before the study started (found cached by it, "
+        "so not in `study_wall_s`).",
         "",
         "## Discussion",
         "",
