@@ -842,6 +842,39 @@ typedef struct {
 #pragma GCC push_options
 #pragma GCC optimize("fp-contract=off")
 #endif
+/* Points per block of the nearest-point search: the squared distances of a block are
+ * computed in one vectorisable loop, then scanned for the first minimum. */
+#define NEAREST_BLOCK 64
+
+/* The smallest squared distance from (ex, ey) to a valid point of one lane's `points`
+ * points q (+inf if none) and, in *near, its index (the first minimum, as torch.min; 0 if
+ * none). A point is valid where its squared distance is finite, lane_ok holds and pm (or
+ * NULL) does; `valid` (or NULL) receives that per point. */
+HOT float nearest_point(const float *q, const uint8_t *pm, int64_t points, int lane_ok,
+                        float ex, float ey, uint8_t *valid, int64_t *near) {
+#if defined(__clang__)
+#pragma clang fp contract(off)
+#endif
+    float best = INFINITY, v[NEAREST_BLOCK];
+    *near = 0;
+    for (int64_t i0 = 0; i0 < points; i0 += NEAREST_BLOCK) {
+        int64_t n = points - i0 < NEAREST_BLOCK ? points - i0 : NEAREST_BLOCK;
+        for (int64_t i = 0; i < n; i++) {
+            float rx = q[2 * (i0 + i)] - ex, ry = q[2 * (i0 + i) + 1] - ey;
+            float d2 = rx * rx + ry * ry;
+            int ok = is_finite(d2) & lane_ok & (pm ? pm[i0 + i] != 0 : 1);
+            v[i] = ok ? d2 : INFINITY;
+            if (valid) valid[i0 + i] = (uint8_t)ok;
+        }
+        for (int64_t i = 0; i < n; i++)
+            if (v[i] < best) { /* the first minimum, as torch.min */
+                best = v[i];
+                *near = i0 + i;
+            }
+    }
+    return best;
+}
+
 CLONES static void lane_range(const void *ctx, int64_t r0, int64_t r1) {
 #if defined(__clang__)
 #pragma clang fp contract(off)
@@ -849,25 +882,13 @@ CLONES static void lane_range(const void *ctx, int64_t r0, int64_t r1) {
     const lanes_t *p = (const lanes_t *)ctx;
     int64_t plane = p->batch * p->lanes;
     for (int64_t r = r0; r < r1; r++) { /* r = b * L + l */
-        int64_t b = r / p->lanes;
+        int64_t b = r / p->lanes, arg;
         float ex = p->ego[2 * b], ey = p->ego[2 * b + 1];
         const float *q = p->pts + r * p->points * 2;
         const uint8_t *pm = p->point_mask ? p->point_mask + r * p->points : NULL;
         int lane_ok = p->lane_mask ? p->lane_mask[r] != 0 : 1;
-        uint8_t *v = p->valid + r * p->points;
-        float best = INFINITY;
-        int64_t arg = 0;
-        for (int64_t i = 0; i < p->points; i++) {
-            float rx = q[2 * i] - ex, ry = q[2 * i + 1] - ey;
-            float d2 = rx * rx + ry * ry;
-            int ok = is_finite(d2) & lane_ok & (pm ? pm[i] != 0 : 1);
-            v[i] = (uint8_t)ok;
-            if (ok && d2 < best) { /* the first minimum, as torch.min */
-                best = d2;
-                arg = i;
-            }
-        }
-        p->d2[r] = best;
+        p->d2[r] = nearest_point(q, pm, p->points, lane_ok, ex, ey, p->valid + r * p->points,
+                                 &arg);
         p->arg[r] = arg;
         p->near[r] = p->points ? q[2 * arg] - ex : 0.0f;
         p->near[plane + r] = p->points ? q[2 * arg + 1] - ey : 0.0f;
@@ -914,45 +935,12 @@ static inline int slot_point_ok(const slots_t *p, int64_t r, int64_t i, float ex
            (p->point_mask ? p->point_mask[r * p->points + i] != 0 : 1);
 }
 
-/* Points per block of the nearest-point search: the squared distances of a block are
- * computed in one vectorisable loop, then scanned for the first minimum. */
-#define SLOT_BLOCK 64
-
 /* Bit-equal to the reference's separate multiplies and adds (no contraction): the slot
  * thresholds and the nearest-lane choice between equally near lanes agree too. */
 #if !defined(__clang__)
 #pragma GCC push_options
 #pragma GCC optimize("fp-contract=off")
 #endif
-/* The smallest squared distance from (ex, ey) to a valid point of lane r (+inf if none)
- * and, in *near, its index (the first minimum, as torch.min). The lane mask is the
- * caller's. */
-CLONES static float slot_nearest(const slots_t *p, int64_t r, float ex, float ey,
-                                 int64_t *near) {
-#if defined(__clang__)
-#pragma clang fp contract(off)
-#endif
-    const float *q = p->pts + r * p->points * 2;
-    const uint8_t *pm = p->point_mask ? p->point_mask + r * p->points : NULL;
-    float best = INFINITY, v[SLOT_BLOCK];
-    *near = 0;
-    for (int64_t i0 = 0; i0 < p->points; i0 += SLOT_BLOCK) {
-        int64_t n = p->points - i0 < SLOT_BLOCK ? p->points - i0 : SLOT_BLOCK;
-        for (int64_t i = 0; i < n; i++) {
-            float rx = q[2 * (i0 + i)] - ex, ry = q[2 * (i0 + i) + 1] - ey;
-            float d2 = rx * rx + ry * ry;
-            int ok = is_finite(d2) & (pm ? pm[i0 + i] != 0 : 1);
-            v[i] = ok ? d2 : INFINITY;
-        }
-        for (int64_t i = 0; i < n; i++)
-            if (v[i] < best) { /* the first minimum, as torch.min */
-                best = v[i];
-                *near = i0 + i;
-            }
-    }
-    return best;
-}
-
 CLONES static void slots_range(const void *ctx, int64_t b0, int64_t b1) {
 #if defined(__clang__)
 #pragma clang fp contract(off)
@@ -970,7 +958,9 @@ CLONES static void slots_range(const void *ctx, int64_t b0, int64_t b1) {
             int64_t r = b * p->lanes + l;
             if ((p->lane_mask && !p->lane_mask[r]) || (p->candidate && !p->candidate[r]))
                 continue;
-            float d2 = slot_nearest(p, r, ex, ey, &near);
+            float d2 = nearest_point(p->pts + r * points * 2,
+                                     p->point_mask ? p->point_mask + r * points : NULL,
+                                     points, 1, ex, ey, NULL, &near);
             if (!is_finite(d2)) continue;
             const float *q = p->pts + (r * points + near) * 2;
             float phi = (q[0] - ex) * p->sin_h[b] - (q[1] - ey) * p->cos_h[b];
