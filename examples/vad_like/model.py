@@ -178,6 +178,37 @@ def _masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
     return torch.where(any_valid, pooled, torch.zeros_like(pooled))
 
 
+def _attention(mha: nn.MultiheadAttention, x: Tensor, kv: Tensor, pad: Tensor) -> Tensor:
+    """``mha(x, kv, kv, key_padding_mask=pad)`` for the planner's short sequences.
+
+    The same parameters and result as :class:`torch.nn.MultiheadAttention` (batch first,
+    no bias on keys, ``need_weights=False``), written as two batched matrix products:
+    PyTorch's CPU attention kernel costs about 20 us per (sample, head) whatever the
+    length, which made attention over 7-31 tokens the largest part of a training step.
+    ``pad`` is True for padding; every row keeps at least one key.
+
+    Shape:
+        - x: (B, Q, D); kv: (B, K, D); pad: (B, K) bool
+        - output: (B, Q, D)
+    """
+    b, q, d = x.shape
+    k, h = kv.shape[1], mha.num_heads
+    dh = d // h
+    w, bias = mha.in_proj_weight, mha.in_proj_bias
+    if kv is x:
+        qh, kh, vh = F.linear(x, w, bias).view(b, q, 3, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
+    else:
+        qh = F.linear(x, w[:d], bias[:d]).view(b, q, h, dh).transpose(1, 2)
+        kh, vh = F.linear(kv, w[d:], bias[d:]).view(b, k, 2, h, dh).permute(2, 0, 3, 1, 4).unbind(0)
+    scores = torch.matmul(qh * (1.0 / math.sqrt(dh)), kh.transpose(-1, -2))  # (B, H, Q, K)
+    scores = scores.masked_fill(pad[:, None, None, :], float("-inf"))
+    attn = scores.softmax(dim=-1)
+    if mha.training and mha.dropout > 0:
+        attn = F.dropout(attn, p=mha.dropout)
+    out = torch.matmul(attn, vh).transpose(1, 2).reshape(b, q, d)
+    return mha.out_proj(out)
+
+
 class _Block(nn.Module):
     """Pre-norm transformer block: self-attention, optional cross-attention, MLP."""
 
@@ -205,11 +236,11 @@ class _Block(nn.Module):
         # ``pad`` / ``memory_pad``: True = padding (PyTorch's key_padding_mask convention).
         # Every call site keeps at least one unpadded key per row, so no softmax is empty.
         h = self.norm_sa(x)
-        x = x + self.self_attn(h, h, h, key_padding_mask=pad, need_weights=False)[0]
+        x = x + _attention(self.self_attn, h, h, pad)
         if self.cross and memory is not None:
             kv = self.norm_kv(memory)
             h = self.norm_ca(x)
-            x = x + self.cross_attn(h, kv, kv, key_padding_mask=memory_pad, need_weights=False)[0]
+            x = x + _attention(self.cross_attn, h, kv, memory_pad)
         return x + self.ff(self.norm_ff(x))
 
 
@@ -219,14 +250,54 @@ class PolylineEncoder(nn.Module):
     Point features are the normalised position and the direction to the next valid point.
     Masked or non-finite points are ignored; a lane without a valid point encodes to
     zeros and is reported invalid.
+
+    On CPU (eager) only the lanes with a valid point are encoded: a batch is padded to
+    its widest sample, and in the study's data about a quarter of the padded lanes are
+    real, so encoding them all was most of a training step. Elsewhere (CUDA, or under
+    ``torch.compile``) every lane slot is encoded, which needs no host synchronisation;
+    the two give the same features (``tests/examples`` checks it).
+
+    Args:
+        d: feature width.
+        coord_scale: metres per unit of the normalised coordinates.
+        pack: ``"auto"`` (pack valid lanes on CPU in eager mode), ``True`` or ``False``.
     """
 
-    def __init__(self, d: int, coord_scale: float) -> None:
+    def __init__(self, d: int, coord_scale: float, pack: bool | str = "auto") -> None:
         super().__init__()
+        if pack not in ("auto", True, False):
+            raise ValueError(f"`pack` must be 'auto', True or False, got {pack!r}")
         self.coord_scale = coord_scale
+        self.pack = pack
         self.point_mlp = _mlp(4, d, d)
         self.point_mlp2 = _mlp(2 * d, d, d)
         self.out = _mlp(d, d, d)
+
+    def _packs(self, x: Tensor) -> bool:
+        if self.pack == "auto":
+            return x.device.type == "cpu" and not torch.compiler.is_compiling()
+        return bool(self.pack)
+
+    def _encode(self, pts: Tensor, valid: Tensor) -> Tensor:
+        """Features of polylines ``pts`` (N, P, 2) with valid points ``valid`` (N, P)."""
+        pts = torch.where(valid.unsqueeze(-1), pts, torch.zeros_like(pts)) / self.coord_scale
+        nxt = torch.cat([pts[:, 1:], pts[:, -1:]], dim=1)
+        nxt_valid = torch.cat([valid[:, 1:], valid[:, -1:]], dim=1)
+        prev = torch.cat([pts[:, :1], pts[:, :-1]], dim=1)
+        direction = torch.where(
+            (nxt_valid & valid).unsqueeze(-1), nxt - pts, pts - prev
+        ) * valid.unsqueeze(-1)
+        h = self.point_mlp(torch.cat([pts, direction * 10.0], dim=-1))  # (N, P, D)
+        pooled = _masked_max(h, valid, dim=1)  # (N, D)
+        # point_mlp2 on (h (+) pooled), its first layer split so that the pooled half is
+        # computed once per lane instead of once per point.
+        first = self.point_mlp2[0]
+        d = h.shape[-1]
+        h = F.linear(h, first.weight[:, :d], first.bias) + F.linear(
+            pooled, first.weight[:, d:]
+        ).unsqueeze(1)
+        h = self.point_mlp2[3](self.point_mlp2[2](self.point_mlp2[1](h)))
+        return self.out(_masked_max(h, valid, dim=1))
 
     def forward(
         self, centerlines: Tensor, lane_mask: Tensor, point_mask: Tensor
@@ -237,21 +308,18 @@ class PolylineEncoder(nn.Module):
             - centerlines: (B, L, P, 2); lane_mask: (B, L); point_mask: (B, L, P)
             - output: features (B, L, D), lane validity (B, L)
         """
+        b, num_lanes, p, _ = centerlines.shape
         pts, finite = _finite(centerlines)
         valid = point_mask & finite & lane_mask.unsqueeze(-1)
-        pts = torch.where(valid.unsqueeze(-1), pts, torch.zeros_like(pts)) / self.coord_scale
-        nxt = torch.cat([pts[:, :, 1:], pts[:, :, -1:]], dim=2)
-        nxt_valid = torch.cat([valid[:, :, 1:], valid[:, :, -1:]], dim=2)
-        prev = torch.cat([pts[:, :, :1], pts[:, :, :-1]], dim=2)
-        direction = torch.where(
-            (nxt_valid & valid).unsqueeze(-1), nxt - pts, pts - prev
-        ) * valid.unsqueeze(-1)
-        h = self.point_mlp(torch.cat([pts, direction * 10.0], dim=-1))  # (B, L, P, D)
-        pooled = _masked_max(h, valid, dim=2)  # (B, L, D)
-        h = self.point_mlp2(torch.cat([h, pooled.unsqueeze(2).expand_as(h)], dim=-1))
         lane_valid = valid.any(-1)
-        feats = self.out(_masked_max(h, valid, dim=2))
-        return feats * lane_valid.unsqueeze(-1), lane_valid
+        d = self.out[-1].out_features
+        if self._packs(centerlines):
+            rows, cols = lane_valid.nonzero(as_tuple=True)
+            packed = self._encode(pts[rows, cols], valid[rows, cols])
+            feats = packed.new_zeros(b, num_lanes, d).index_put((rows, cols), packed)
+            return feats, lane_valid
+        feats = self._encode(pts.reshape(b * num_lanes, p, 2), valid.reshape(b * num_lanes, p))
+        return feats.reshape(b, num_lanes, d) * lane_valid.unsqueeze(-1), lane_valid
 
 
 class VADLikePlanner(nn.Module):

@@ -152,6 +152,25 @@ def _base_config(scenario: Scenario, for_control: bool) -> dict[str, Any]:
     return config
 
 
+class _NoObservation:
+    """An observation type that observes nothing.
+
+    Every ``env.unwrapped.step`` asks the observation type for an observation; the
+    planner's inputs come from :func:`observe` instead, and highway-env's ``Kinematics``
+    observation (a pandas frame per step) was about 40 % of a closed-loop episode's time.
+    It only reads the road, so leaving it out changes no episode (``tests/examples``
+    checks an episode against the ``Kinematics`` one).
+    """
+
+    _EMPTY = np.zeros(0, dtype=np.float32)
+
+    def space(self) -> gym.spaces.Box:
+        return gym.spaces.Box(-np.inf, np.inf, shape=(0,), dtype=np.float32)
+
+    def observe(self) -> np.ndarray:
+        return self._EMPTY
+
+
 def _seeded_choices(scenario: Scenario, seed: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), 0xE60])
 
@@ -165,6 +184,7 @@ def make_env(
     noise: ExpertNoise | None = None,
     perturb: StartPerturbation | None = None,
     sensing_range: float | None = EXPERT_RANGE,
+    env_observation: bool = False,
 ) -> gym.Env:
     """Builds and resets the environment of ``scenario`` for episode ``seed``.
 
@@ -189,6 +209,9 @@ def make_env(
         sensing_range: the expert sees other vehicles and objects only within this
             distance (metres, default :data:`EXPERT_RANGE` = the perception's agent range);
             None: unlimited (highway-env's own IDM/MOBIL).
+        env_observation: keep highway-env's own ``Kinematics`` observation, computed on
+            every step (default False: nothing reads it; the planner's inputs come from
+            :func:`observe`).
     """
     restore_idm_defaults()
     cfg = _base_config(scenario, for_control)
@@ -207,6 +230,8 @@ def make_env(
     )
     env.reset(seed=int(seed))
     u: Any = env.unwrapped
+    if not env_observation:
+        u.observation_type = _NoObservation()
     road = u.road
     old = u.vehicle
 

@@ -546,28 +546,29 @@ def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
     lap("setup_wall_s")
     refs_flat = {f"{k[0]}|{k[1]}": v for k, v in refs.items()}
     todo = jobs(cfg)
-    # Data per noise level, generated when the first run that needs it comes up.
-    for tier in sorted({s.tier for s, _ in todo}):
-        batch = [(s, k) for s, k in todo if s.tier == tier]
-        pending = [(s, k) for s, k in batch if not (_eval_path(out, s, k).exists())]
-        if not pending:
-            continue
-        need = sorted(
-            {s.noise for s, k in pending if not (_run_dir(out, s, k) / "checkpoint.pt").exists()}
-        )
-        _ensure_data(cfg, out, need, workers, timer)
-        lap("setup_wall_s")
-        args = [(cfg, str(out), s, k, refs_flat) for s, k in pending]
-        _log(f"tier {tier}: {len(args)} runs: {[f'{s.key}/s{k}' for s, k in pending]}")
-        if workers > 1 and len(args) > 1:
-            with mp.get_context("fork").Pool(min(workers, len(args)), maxtasksperchild=1) as pool:
-                for info in pool.imap_unordered(_job, args):
-                    _done(info, timer)
-                    lap(f"tier{tier}_wall_s")
-        else:
-            for a in args:
-                _done(_job(a), timer)
-                lap(f"tier{tier}_wall_s")
+    pending = [(s, k) for s, k in todo if not _eval_path(out, s, k).exists()]
+    if not pending:
+        return
+    # Every noise level's data first (forked workers share it), then one pool over all
+    # pending runs in priority order: no core idles at a tier's end.
+    need = sorted(
+        {s.noise for s, k in pending if not (_run_dir(out, s, k) / "checkpoint.pt").exists()}
+    )
+    _ensure_data(cfg, out, need, workers, timer)
+    lap("setup_wall_s")
+    args = [(cfg, str(out), s, k, refs_flat) for s, k in pending]
+    for tier in sorted({s.tier for s, _ in pending}):
+        names = [f"{s.key}/s{k}" for s, k in pending if s.tier == tier]
+        _log(f"tier {tier}: {len(names)} runs: {names}")
+    if workers > 1 and len(args) > 1:
+        with mp.get_context("fork").Pool(min(workers, len(args)), maxtasksperchild=1) as pool:
+            for info in pool.imap_unordered(_job, args):
+                _done(info, timer)
+                lap("runs_wall_s")
+    else:
+        for a in args:
+            _done(_job(a), timer)
+            lap("runs_wall_s")
 
 
 def _done(info: dict[str, Any], timer: _Timer) -> None:
@@ -1083,12 +1084,11 @@ def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Pa
         lines.append(f"| {k} | {v} |")
     lines += [
         "",
-        "`*_cpu_s` sum the per-process times of the runs (two processes side by side); "
-        "`tier*_wall_s`, `data_s` and `references_s` are wall times; `setup_wall_s` is the wall "
-        "time of references + data (with loading), `study_wall_s` the study process's total wall "
-        "time (summed over resumed runs); `data_gen_s` (when present) is data generated with "
-        "`study._data` in a separate process before the study started (found cached by it, "
-        "so not in `study_wall_s`).",
+        "`*_cpu_s` sum the per-process wall times of the runs' training and closed-loop "
+        "stages (two processes side by side); `runs_wall_s` (the runs, all tiers in one "
+        "pool), `data_s` and `references_s` are wall times; `setup_wall_s` is the wall time "
+        "of references + data (with loading), `study_wall_s` the study process's total wall "
+        "time (summed over resumed runs).",
         "",
         "## Discussion",
         "",

@@ -80,6 +80,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
 
 from pgs_supervision import LaneClassCounter, PGSLoss, label_target_lane
 
+from .evaluate import EvalResult, predicted_lane
 from .model import (
     PlannerConfig,
     PlannerOutput,
@@ -600,8 +601,6 @@ def train(
 
     Runs DDP when launched by ``torchrun`` (``WORLD_SIZE > 1``); only rank 0 writes.
     """
-    from .evaluate import evaluate_model
-
     variant = cfg.variant_spec()
     distributed, rank, world = _dist_info()
     _seed_everything(cfg.seed)
@@ -708,7 +707,7 @@ def train(
             "train": _all_reduce_mean(sums, count, distributed),
         }
         if val_data is not None and rank == 0:
-            record["val"] = evaluate_model(model, val_data, batch_size=256).summary()
+            metrics = EvalResult()
             record["val_loss"] = validation_loss(
                 model,
                 val_data,
@@ -716,7 +715,9 @@ def train(
                 variant=variant,
                 sample_weights=weights,
                 w_agent=cfg.w_agent,
+                metrics=metrics,
             )
+            record["val"] = metrics.summary()
             if best is None or record["val_loss"] < best[0] - max(
                 1e-6, cfg.min_delta * abs(best[0])
             ):
@@ -771,8 +772,13 @@ def validation_loss(
     sample_weights: Tensor | None = None,
     w_agent: float = 1.0,
     batch_size: int = 256,
+    metrics: EvalResult | None = None,
 ) -> float:
-    """The training loss of ``model`` on ``data`` (sample-weighted mean over batches)."""
+    """The training loss of ``model`` on ``data`` (sample-weighted mean over batches).
+
+    ``metrics``: also add every batch's open-loop metrics to it (the outputs of the same
+    forward pass; what :func:`examples.vad_like.evaluate.evaluate_model` computes).
+    """
     was_training = model.training
     model.eval()
     total, count = 0.0, 0
@@ -783,6 +789,8 @@ def validation_loss(
         loss, _ = compute_losses(
             out, batch, loss_fn, w_agent=w_agent, variant=variant, sample_weights=sample_weights
         )
+        if metrics is not None:
+            metrics.add(out.ego_traj, batch, out.lanes, predicted_lane(out))
         b = int(batch["centerlines"].shape[0])
         total += float(loss) * b
         count += b

@@ -246,6 +246,29 @@ def test_control_env_matches_expert_start(name: str) -> None:
     assert np.isfinite(obs["goal"]).all()
 
 
+@pytest.mark.parametrize("for_control", [False, True])
+def test_dropping_the_env_observation_changes_no_episode(for_control: bool) -> None:
+    # The default env computes no Kinematics observation; every vehicle must still move
+    # exactly as in an env that computes it (the observation only reads the road).
+    scenario = scenario_by_name("merge")
+    envs = [
+        sim.make_env(scenario, 3, for_control=for_control, env_observation=keep)
+        for keep in (True, False)
+    ]
+    assert envs[0].unwrapped.observation_type.observe().size > 0
+    assert envs[1].unwrapped.observation_type.observe().size == 0
+    action = np.array([0.3, 0.05], dtype=np.float32) if for_control else None
+    for _ in range(12):
+        for env in envs:
+            env.unwrapped.step(action)
+        a, b = (e.unwrapped.road.vehicles for e in envs)
+        assert len(a) == len(b)
+        for va, vb in zip(a, b, strict=True):
+            assert np.array_equal(va.position, vb.position)
+            assert va.heading == vb.heading and va.speed == vb.speed
+            assert va.crashed == vb.crashed
+
+
 def test_to_tensors_keeps_scalar_shapes() -> None:
     from examples.vad_like.dataset import to_tensors
 

@@ -13,6 +13,7 @@ import torch
 from examples.vad_like.evaluate import EvalResult, collisions_with_agents, format_table
 from examples.vad_like.model import (
     PlannerConfig,
+    PolylineEncoder,
     VADLikePlanner,
     agent_motion_loss,
     model_inputs,
@@ -30,6 +31,81 @@ SMALL = {"d_model": 32, "num_heads": 2, "num_layers": 1}
 def _model(head: str, **kw: object) -> VADLikePlanner:
     torch.manual_seed(0)
     return VADLikePlanner(PlannerConfig(head=head, **{**SMALL, **kw}))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("cross", [False, True])
+def test_attention_matches_multihead_attention(cross: bool) -> None:
+    from examples.vad_like.model import _attention
+
+    torch.manual_seed(0)
+    mha = torch.nn.MultiheadAttention(16, 4, batch_first=True).double()
+    x = torch.randn(5, 7, 16, dtype=torch.float64, requires_grad=True)
+    kv = torch.randn(5, 3, 16, dtype=torch.float64, requires_grad=True) if cross else x
+    pad = torch.rand(5, kv.shape[1]) < 0.5
+    pad[:, 1] = False  # one key per row stays
+    ref = mha(x, kv, kv, key_padding_mask=pad, need_weights=False)[0]
+    out = _attention(mha, x, kv, pad)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    g = torch.randn_like(ref)
+    inputs = [x, kv, mha.in_proj_weight, mha.out_proj.weight] if cross else [x, mha.in_proj_weight]
+    g_ref = torch.autograd.grad(ref, inputs, g)
+    g_out = torch.autograd.grad(out, inputs, g)
+    for a, b in zip(g_out, g_ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_polyline_encoder_split_layer_matches_concatenation() -> None:
+    # point_mlp2's first layer is applied as two halves; the oracle concatenates.
+    from examples.vad_like.model import _masked_max
+
+    torch.manual_seed(0)
+    enc = PolylineEncoder(16, 20.0).double()
+    batch = synthetic_batch(4, num_agents=2, num_lanes=5, num_points=7)
+    cl = batch["centerlines"].double()
+    feats, valid = enc(cl, batch["lane_mask"], batch["point_mask"])
+
+    def oracle() -> torch.Tensor:
+        ok = batch["point_mask"] & batch["lane_mask"].unsqueeze(-1) & torch.isfinite(cl).all(-1)
+        pts = torch.where(ok.unsqueeze(-1), cl.nan_to_num(), 0.0) / 20.0
+        nxt = torch.cat([pts[:, :, 1:], pts[:, :, -1:]], dim=2)
+        nxt_ok = torch.cat([ok[:, :, 1:], ok[:, :, -1:]], dim=2)
+        prev = torch.cat([pts[:, :, :1], pts[:, :, :-1]], dim=2)
+        direction = torch.where((nxt_ok & ok).unsqueeze(-1), nxt - pts, pts - prev)
+        h = enc.point_mlp(torch.cat([pts, direction * ok.unsqueeze(-1) * 10.0], dim=-1))
+        pooled = _masked_max(h, ok, dim=2)
+        h = enc.point_mlp2(torch.cat([h, pooled.unsqueeze(2).expand_as(h)], dim=-1))
+        return enc.out(_masked_max(h, ok, dim=2)) * ok.any(-1).unsqueeze(-1)
+
+    torch.testing.assert_close(feats, oracle(), rtol=1e-12, atol=1e-12)
+    assert valid.any() and not valid.all()
+
+
+def test_polyline_encoder_packed_lanes_match_dense() -> None:
+    # On CPU only the lanes with a valid point are encoded; every slot dense must agree,
+    # in the features, the validity and the parameter gradients.
+    torch.manual_seed(0)
+    enc = PolylineEncoder(16, 20.0).double()
+    batch = synthetic_batch(5, num_agents=2, num_lanes=6, num_points=7, seed=1)
+    cl = batch["centerlines"].double()
+    cl[0, 1, 2] = float("nan")  # a non-finite point
+    batch["lane_mask"][2] = False  # a sample without lanes
+    outs = []
+    for pack in (True, False):
+        enc.pack = pack
+        enc.zero_grad()
+        feats, valid = enc(cl, batch["lane_mask"], batch["point_mask"])
+        (feats * torch.linspace(-1, 1, feats.numel()).view_as(feats).double()).sum().backward()
+        outs.append((feats, valid, [p.grad.clone() for p in enc.parameters()]))
+    (fa, va, ga), (fb, vb, gb) = outs
+    assert torch.equal(va, vb) and not va[2].any()
+    torch.testing.assert_close(fa, fb, rtol=1e-12, atol=1e-12)
+    assert (fa[~va] == 0).all()
+    for a, b in zip(ga, gb, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    enc.pack = "auto"
+    assert enc._packs(cl)
+    with pytest.raises(ValueError, match="pack"):
+        PolylineEncoder(8, 20.0, pack="yes")
 
 
 @pytest.mark.parametrize("head", ["single", "topology"])
@@ -184,6 +260,26 @@ def test_training_steps_reduce_loss(variant: str) -> None:
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.5 * losses[0], losses
+
+
+def test_validation_pass_metrics_match_evaluate_model() -> None:
+    # train() takes the epoch's open-loop metrics from the validation-loss pass (trimmed
+    # batches, one forward) instead of a second pass over the data.
+    from examples.vad_like.evaluate import evaluate_model
+    from examples.vad_like.train import validation_loss
+
+    batch = synthetic_batch(9, num_agents=5, num_lanes=6, num_points=8, seed=3)
+    batch["agent_mask"][:, 3:] = False  # padding slots that the trim drops
+    model = _model("topology")
+    spec = VARIANTS["all"]
+    loss_fn = build_loss(spec, TrainConfig(), torch.tensor([1.0, 4.0, 6.0]))
+    metrics = EvalResult()
+    loss = validation_loss(model, batch, loss_fn, variant=spec, batch_size=4, metrics=metrics)
+    assert loss == validation_loss(model, batch, loss_fn, variant=spec, batch_size=4)
+    got, ref = metrics.summary(), evaluate_model(model, batch, batch_size=4).summary()
+    assert got.keys() == ref.keys()
+    for key, value in ref.items():
+        assert got[key] == pytest.approx(value, rel=1e-5, abs=1e-6, nan_ok=True), key
 
 
 def test_eval_metrics_on_known_plans() -> None:
