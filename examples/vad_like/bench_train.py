@@ -3,13 +3,20 @@
 ::
 
     python -m examples.vad_like.bench_train --data outputs/study/data/<cache>.pt ... --steps 20
+    python -m examples.vad_like.bench_train --study outputs/study --steps 40
+
+(``--study``: the full study's ``moderate`` training data from that study directory's
+cache, the data the study's runs train on.)
 
 Trains ``--steps`` optimizer steps (after 2 warm-up steps) of ``base`` and ``all`` on real
 samples in each setting, one torch thread, the settings interleaved round by round so
 that a shared machine's load hits them alike, and prints samples/s per setting:
 
 * ``old``: 6 agent modes, every batch padded to 16 agents / 16 lanes (the previous study);
-* ``new``: 3 agent modes and :func:`~examples.vad_like.train.trim_padding` per batch.
+* ``dense``: 3 agent modes and :func:`~examples.vad_like.train.trim_padding` per batch, the
+  map encoder run on every lane slot (as on CUDA);
+* ``new``: as ``dense``, the map encoder run on the lanes with a valid point only (the
+  CPU default, :class:`~examples.vad_like.model.PolylineEncoder`).
 """
 
 from __future__ import annotations
@@ -23,13 +30,18 @@ import torch
 from .model import PlannerConfig, VADLikePlanner, model_inputs
 from .train import VARIANTS, TrainConfig, build_loss, compute_losses, load_data, make_loader
 
-SETTINGS = {"old": {"num_modes": 6, "trim": False}, "new": {"num_modes": 3, "trim": True}}
+SETTINGS = {
+    "old": {"num_modes": 6, "trim": False, "pack": False},
+    "dense": {"num_modes": 3, "trim": True, "pack": False},
+    "new": {"num_modes": 3, "trim": True, "pack": "auto"},
+}
 
 
 def _rate(data: dict, variant: str, setting: dict, steps: int, batch: int) -> float:
     spec = VARIANTS[variant]
     torch.manual_seed(0)
     model = VADLikePlanner(PlannerConfig(head=spec.head, num_modes=setting["num_modes"]))
+    model.map_encoder.pack = setting["pack"]
     loss_fn = build_loss(spec, TrainConfig(), None)
     opt = torch.optim.AdamW(model.parameters(), 1e-3)
     loader = make_loader(data, batch, shuffle=True, seed=0, trim=setting["trim"])
@@ -51,16 +63,23 @@ def _rate(data: dict, variant: str, setting: dict, steps: int, batch: int) -> fl
 def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     """Command-line entry point; returns samples/s per ``variant/setting``."""
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
-    p.add_argument(
-        "--data", required=True, nargs="+", help="dataset dicts saved with torch.save (joined)"
-    )
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", nargs="+", help="dataset dicts saved with torch.save (joined)")
+    src.add_argument("--study", help="a study directory: its moderate training data")
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--batch-size", type=int, default=128)
     p.add_argument("--rounds", type=int, default=2)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    parts = [load_data(path) for path in args.data]
-    data = {k: torch.cat([d[k] for d in parts]) for k in parts[0]}
+    if args.study:
+        from pathlib import Path
+
+        from .study import FULL, _data
+
+        data = _data(FULL, Path(args.study), "moderate", "train", workers=1)
+    else:
+        parts = [load_data(path) for path in args.data]
+        data = {k: torch.cat([d[k] for d in parts]) for k in parts[0]}
     rates: dict[str, list[float]] = {}
     for _ in range(args.rounds):
         for variant in ("base", "all"):

@@ -399,3 +399,15 @@ def test_train_checkpoint_roundtrip_and_figures(tmp_path: Path) -> None:
     assert len(paths) == 2
     for path in paths:
         assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_bench_train_runs_every_setting(tmp_path: Path) -> None:
+    from examples.vad_like import bench_train
+
+    path = tmp_path / "data.pt"
+    torch.save(synthetic_batch(8, seed=2), path)
+    rates = bench_train.main(
+        ["--data", str(path), "--steps", "1", "--batch-size", "2", "--rounds", "1"]
+    )
+    assert set(rates) == {f"{v}/{s}" for v in ("base", "all") for s in bench_train.SETTINGS}
+    assert all(r > 0 for r in rates.values())
