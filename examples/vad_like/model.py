@@ -181,10 +181,11 @@ def _masked_max(x: Tensor, mask: Tensor, dim: int) -> Tensor:
 def _attention(mha: nn.MultiheadAttention, x: Tensor, kv: Tensor, pad: Tensor) -> Tensor:
     """``mha(x, kv, kv, key_padding_mask=pad)`` for the planner's short sequences.
 
-    The same parameters and result as :class:`torch.nn.MultiheadAttention` (batch first,
-    no bias on keys, ``need_weights=False``), written as two batched matrix products:
-    PyTorch's CPU attention kernel costs about 20 us per (sample, head) whatever the
-    length, which made attention over 7-31 tokens the largest part of a training step.
+    The same parameters and result as a default :class:`torch.nn.MultiheadAttention`
+    (batch first, in-projection bias, no ``add_bias_kv``, ``need_weights=False``), written
+    as two batched matrix products. PyTorch's fused CPU kernel has a fixed cost per
+    (sample, head) that dominates at 7-31 tokens: at the study's shapes (batch 128, 31
+    queries, 4 heads) this form takes about a quarter less time forward + backward.
     ``pad`` is True for padding; every row keeps at least one key.
 
     Shape:
