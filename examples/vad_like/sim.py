@@ -157,7 +157,8 @@ class _NoObservation:
 
     Every ``env.unwrapped.step`` asks the observation type for an observation; the
     planner's inputs come from :func:`observe` instead, and highway-env's ``Kinematics``
-    observation (a pandas frame per step) was about 40 % of a closed-loop episode's time.
+    observation (a pandas frame per step) cost about 15 % of a model's closed-loop
+    episode and a quarter of data generation.
     It only reads the road, so leaving it out changes no episode (``tests/examples``
     checks an episode against the ``Kinematics`` one).
     """

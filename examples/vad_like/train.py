@@ -331,19 +331,26 @@ def sample_lane_labels(
     n = dataset_size(data)
     for start in range(0, n, batch_size):
         batch = {k: v[start : start + batch_size] for k, v in data.items()}
-        lanes = relevant_lanes(
-            batch["centerlines"],
-            batch["lane_mask"],
-            batch["point_mask"],
-            batch["ego_state"],
-            default_lane_width=default_lane_width,
-        )
-        out.append(
-            label_target_lane(
-                lanes, batch["ego_future"], gt_mask=batch["ego_future_mask"], horizon=LABEL_HORIZON
-            )
-        )
+        out.append(_batch_lane_labels(batch, default_lane_width))
     return torch.cat(out) if out else torch.zeros(0, dtype=torch.long)
+
+
+def _batch_lane_labels(batch: Mapping[str, Tensor], default_lane_width: float) -> Tensor:
+    """(B,) target-lane labels of a batch, computed as the loss computes them.
+
+    Relevant lanes of the perceived centerlines; the slot nearest the end of the first
+    2 s of the expert trajectory.
+    """
+    lanes = relevant_lanes(
+        batch["centerlines"],
+        batch["lane_mask"],
+        batch["point_mask"],
+        batch["ego_state"],
+        default_lane_width=default_lane_width,
+    )
+    return label_target_lane(
+        lanes, batch["ego_future"], gt_mask=batch["ego_future_mask"], horizon=LABEL_HORIZON
+    )
 
 
 def load_data(path: str | os.PathLike[str]) -> dict[str, Tensor]:
@@ -525,21 +532,7 @@ def count_lane_classes(
     """
     counter = LaneClassCounter()
     for batch in loader:
-        lanes = relevant_lanes(
-            batch["centerlines"],
-            batch["lane_mask"],
-            batch["point_mask"],
-            batch["ego_state"],
-            default_lane_width=default_lane_width,
-        )
-        counter.update(
-            label_target_lane(
-                lanes,
-                batch["ego_future"],
-                gt_mask=batch["ego_future_mask"],
-                horizon=LABEL_HORIZON,
-            )
-        )
+        counter.update(_batch_lane_labels(batch, default_lane_width))
     return counter.all_reduce()
 
 
