@@ -74,6 +74,10 @@ PRIMARY = ("all", "base", ("merge", "overtake"), "moderate")
 """The primary contrast: (variant, reference, scenarios averaged, noise)."""
 
 
+TRAIN_OVERRIDES = ("balance", "epochs", "label", "oversample")
+"""The training-rule fields a :class:`RunSpec` may override (``RunSpec.train``)."""
+
+
 @dataclass(frozen=True)
 class RunSpec:
     """One model of the study.
@@ -86,8 +90,14 @@ class RunSpec:
         tier: priority (lower runs first).
         seeds: how many training seeds (0 .. seeds-1).
         sweep: also evaluated on the noise sweep's extra scenarios.
-        train: training-rule overrides (``{"balance": 0.0, "oversample": 3}``: the
-            previous study's sampler, for the ``base_unbal`` control).
+        train: training-rule overrides, keys of :data:`TRAIN_OVERRIDES`
+            (``{"balance": 0.0, "oversample": 3}``: the previous study's sampler, for the
+            ``base_unbal`` control; ``{"label": "ego_future_clean"}``: clean labels on the
+            noisy expert's states, ``base_dart``; ``{"epochs": 32}``: twice the budget,
+            ``base_e32``).
+
+    Raises:
+        ValueError: ``train`` has a key outside :data:`TRAIN_OVERRIDES`.
     """
 
     name: str
@@ -99,6 +109,14 @@ class RunSpec:
     sweep: bool = False
     train: dict[str, Any] = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        unknown = sorted(set(self.train) - set(TRAIN_OVERRIDES))
+        if unknown:
+            raise ValueError(
+                f"`train` of run {self.name!r} has unknown keys {unknown}; "
+                f"allowed: {TRAIN_OVERRIDES}"
+            )
+
     @property
     def key(self) -> str:
         """``name@noise``."""
@@ -109,11 +127,13 @@ RUNS: tuple[RunSpec, ...] = (
     # tier 1: the primary contrast
     RunSpec("base", "base", tier=1, seeds=5, sweep=True),
     RunSpec("all", "all", tier=1, seeds=5, sweep=True),
-    # tier 2: the competence check (Base on clean labels), the topology variant, the
-    # reweighting control (Base + inverse-frequency sample weights, on the common
-    # sampler) and the sampler control (Base with the previous study's sampler: every
-    # sample once, decision frames x3, no class balance)
+    # tier 2: the competence checks (Base on clean labels: of the clean expert's data, and
+    # of the moderate data's states, DART), the topology variant, the reweighting control
+    # (Base + inverse-frequency sample weights, on the common sampler) and the sampler
+    # control (Base with the previous study's sampler: every sample once, decision frames
+    # x3, no class balance)
     RunSpec("base", "base", noise="clean", tier=2, seeds=3, sweep=True),
+    RunSpec("base_dart", "base", tier=2, seeds=5, train={"label": "ego_future_clean"}),
     RunSpec("stps_mtps", "stps_mtps", tier=2, seeds=5),
     RunSpec("base_w", "base_w", tier=2, seeds=5),
     RunSpec("base_unbal", "base", tier=2, seeds=3, train={"balance": 0.0, "oversample": 3}),
@@ -130,6 +150,8 @@ RUNS: tuple[RunSpec, ...] = (
     RunSpec("all", "all", noise="clean", tier=5, seeds=3, sweep=True),
     RunSpec("base", "base", noise="strong", tier=5, seeds=3, sweep=True),
     RunSpec("all", "all", noise="strong", tier=5, seeds=3, sweep=True),
+    # tier 6: the convergence check (Base with twice the epoch budget, the same rule)
+    RunSpec("base_e32", "base", tier=6, seeds=3, train={"epochs": 32}),
 )
 """Every model of the full study, in priority order."""
 
@@ -145,6 +167,8 @@ PAPER_NAMES = {
     "base_w": "control: Base + inverse-frequency sample weights",
     "base_ego": "ablation: Base with yaw rate + acceleration inputs",
     "base_unbal": "control: Base, previous sampler (no class balance)",
+    "base_dart": "competence: Base, clean labels on the moderate data's states (DART)",
+    "base_e32": "convergence: Base, 32-epoch budget",
 }
 PAPER_TABLE3 = {  # Avg. L2, Merging, Overtaking, Mean (Bench2Drive, the paper's Table 3)
     "base": (0.87, 16.46, 13.33, 14.89),
@@ -387,7 +411,7 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
         }
         tcfg = TrainConfig(
             variant=spec.variant,
-            epochs=cfg.epochs,
+            epochs=int(spec.train.get("epochs", cfg.epochs)),
             patience=cfg.patience,
             min_delta=cfg.min_delta,
             oversample=int(spec.train.get("oversample", cfg.oversample)),
@@ -396,6 +420,7 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
             lr=cfg.lr,
             seed=seed,
             max_steps=cfg.max_steps,
+            label=str(spec.train.get("label", "ego_future")),
             out=str(run_dir.parent),
             run_name=run_dir.name,
             progress=False,
@@ -508,29 +533,50 @@ def _references(
     return refs
 
 
-def _result_fields(cfg: dict[str, Any]) -> dict[str, Any]:
-    """What a finished (run, seed) depends on: the configuration less the schedule.
+def _result_fields(cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]:
+    """What a finished (run, seed) depends on: the shared configuration, and each run's.
+
+    Returns ``(shared, runs)``: the configuration less the runs and the schedule, and per
+    run key (``name@noise``) what that run trains (its variant, model, training overrides,
+    sweep), less its ``tier`` and ``seeds``.
+    """
+    shared = {k: v for k, v in cfg.items() if k not in ("runs", "seeds", "bootstrap")}
+    runs = {
+        f"{r['name']}@{r['noise']}": json.dumps(
+            {k: v for k, v in r.items() if k not in ("tier", "seeds")}, sort_keys=True
+        )
+        for r in cfg["runs"]
+    }
+    return shared, runs
+
+
+def _compatible(old: dict[str, Any], new: dict[str, Any]) -> str | None:
+    """Why a study written with ``old`` cannot resume under ``new`` (None: it can).
 
     A resumed study may reorder the runs (``tier``), change their seed counts or the
-    bootstrap, but not the data, the training rule, the evaluation or what a run name
-    trains (its variant, model, noise, training overrides, sweep).
+    bootstrap, add runs and leave runs out, but not change the data, the training rule,
+    the evaluation or what a run key trains: those would mix results of two studies.
     """
-    d = {k: v for k, v in cfg.items() if k not in ("runs", "seeds", "bootstrap")}
-    d["runs"] = sorted(
-        json.dumps({k: v for k, v in r.items() if k not in ("tier", "seeds")}, sort_keys=True)
-        for r in cfg["runs"]
+    (shared_a, runs_a), (shared_b, runs_b) = _result_fields(old), _result_fields(new)
+    changed = sorted(
+        k for k in shared_a.keys() | shared_b.keys() if shared_a.get(k) != shared_b.get(k)
     )
-    return d
+    if changed:
+        return f"its configuration differs in {changed}"
+    redefined = sorted(k for k in runs_a.keys() & runs_b.keys() if runs_a[k] != runs_b[k])
+    if redefined:
+        return f"runs {redefined} train something else there"
+    return None
 
 
 def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
     """Run (or resume) every stage of the study (see the module docstring)."""
     out.mkdir(parents=True, exist_ok=True)
     cfg_path = out / "config.json"
-    if cfg_path.exists() and _result_fields(json.loads(cfg_path.read_text())) != _result_fields(
-        cfg.to_dict()
-    ):
-        raise SystemExit(f"{out} holds a study with another configuration; use another --out")
+    if cfg_path.exists():
+        why = _compatible(json.loads(cfg_path.read_text()), cfg.to_dict())
+        if why is not None:
+            raise SystemExit(f"{out} holds another study ({why}); use another --out")
     _write_json(cfg_path, cfg.to_dict())
     timer = _Timer(out / "timings.json")
     mark = [time.perf_counter()]
@@ -775,6 +821,8 @@ def analyse(bundle: dict[str, Any]) -> dict[str, Any]:
         ("stps_mtps@moderate", "base_w@moderate", "control: MTPS vs reweighted Base"),
         ("base_unbal@moderate", "base@moderate", "control: previous sampler - Base"),
         ("base_ego@moderate", "base@moderate", "ablation: ego dynamics inputs"),
+        ("base_dart@moderate", "base@moderate", "label noise: clean - noisy labels, same states"),
+        ("base_e32@moderate", "base@moderate", "convergence: 32 - 16 epoch budget"),
     ]
     for a, b, label in pairs:
         c = _contrast(bundle, a, b, ability, n_boot)
@@ -873,7 +921,8 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         "| model | seeds | highway | merge | overtake | per-seed (highway; merge; overtake) |",
         "|---|---|---|---|---|---|",
     ]
-    for key in ("base@clean", "base@moderate", "base_unbal@moderate", "base_ego@moderate"):
+    competence = ("base@clean", "base_dart@moderate", "base@moderate", "base_unbal@moderate")
+    for key in (*competence, "base_ego@moderate", "base_e32@moderate"):
         c = cells.get(key)
         if not c:
             continue
@@ -962,15 +1011,19 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         "### Training runs (mean over seeds)",
         "",
         f"Epochs run and best epoch per seed; 'stopped' counts the runs that early stopping "
-        f"ended before the {cfg['epochs']}-epoch cap; 'last-3 drop' is the validation loss's "
-        "relative drop from 3 epochs before the best to the best, per seed (%): how much the "
-        "last epochs still gained.",
+        f"ended before the epoch cap ({cfg['epochs']}, or the run's own); 'last-3 drop' is "
+        "the validation loss's relative drop from 3 epochs before the best to the best, per "
+        "seed (%): how much the last epochs still gained.",
         "",
         "| model | seeds | epochs run (per seed) | best epoch (per seed) | stopped "
         "| last-3 drop % | train s | samples/s | val L2 2 s | val L2 decision frames "
         "| closed-loop s |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    caps = {
+        f"{r['name']}@{r['noise']}": int((r.get("train") or {}).get("epochs", cfg["epochs"]))
+        for r in cfg["runs"]
+    }
     for key, runs in bundle["runs"].items():
         vals = [v for v in runs.values() if v.get("train_s") is not None]
         if not vals:
@@ -984,7 +1037,8 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         def each(f: Any, vals: list[dict[str, Any]] = vals) -> str:
             return " / ".join(str(f(v)) for v in vals)
 
-        stopped = sum(1 for v in vals if (v.get("epochs_run") or 0) < cfg["epochs"])
+        cap = caps.get(key, cfg["epochs"])
+        stopped = sum(1 for v in vals if (v.get("epochs_run") or 0) < cap)
         lines.append(
             f"| {_label(key)} | {len(vals)} | {each(lambda v: v['epochs_run'])} "
             f"| {each(lambda v: v['best_epoch'])} | {stopped}/{len(vals)} "

@@ -40,6 +40,11 @@ Training runs for at most ``epochs`` epochs and stops early when the validation 
 (the variant's own training loss on the validation set) has not improved for
 ``patience`` epochs (an improvement is a drop by more than ``min_delta`` times the best
 loss so far); the best epoch's weights are kept (one rule for every variant).
+``label`` names the expert future every loss and the validation loss train on:
+``ego_future`` (the logged, noisy expert, the default) or ``ego_future_clean`` (the same
+states with the executed noise taken out of the label: DART-style clean labels on states
+that hold the noisy expert's deviations); the target-lane labels of the sampler and of MTPS
+come from the same trajectory.
 ``oversample`` repeats the decision frames (``sample["decision"]``: a lane change or a
 lane-id change within the horizon) that many times per epoch. ``balance`` (``> 0``) makes
 the epoch a class-balanced draw instead (:func:`balanced_indices`): as many samples as the
@@ -92,6 +97,7 @@ from .model import (
 )
 
 __all__ = [
+    "LABELS",
     "VARIANTS",
     "TrainConfig",
     "Variant",
@@ -106,6 +112,7 @@ __all__ = [
     "sample_lane_labels",
     "simulate_split",
     "train",
+    "with_label",
 ]
 
 #: Steps of the first 2 s of the expert trajectory at 2 Hz: the paper's label horizon.
@@ -171,6 +178,7 @@ class TrainConfig:
     oversample: int = 1
     balance: float = 0.0
     min_delta: float = 0.0
+    label: str = "ego_future"
     out: str = "outputs/runs"
     run_name: str | None = None
     progress: bool = True
@@ -188,6 +196,37 @@ class TrainConfig:
 
 
 # --------------------------------------------------------------------------- data
+
+#: The expert futures a run can train on (:attr:`TrainConfig.label`).
+LABELS = ("ego_future", "ego_future_clean")
+
+
+def with_label(data: Mapping[str, Tensor], label: str) -> Mapping[str, Tensor]:
+    """``data`` with ``label``'s trajectories as ``ego_future`` (what the losses read).
+
+    Args:
+        data: stacked samples (:mod:`examples.vad_like.dataset` keys).
+        label: one of :data:`LABELS`.
+
+    Returns:
+        ``data`` itself for ``"ego_future"``, else a shallow copy whose ``ego_future`` is
+        ``data[label]`` (the tensors are shared, nothing is copied).
+
+    Raises:
+        ValueError: ``label`` is not one of :data:`LABELS`, or ``data`` lacks it.
+    """
+    if label not in LABELS:
+        raise ValueError(f"`label` must be one of {LABELS}, got {label!r}")
+    if label == "ego_future":
+        return data
+    if label not in data:
+        raise ValueError(f"`label` is {label!r} but the data has no such key: {sorted(data)}")
+    if data[label].shape != data["ego_future"].shape:
+        raise ValueError(
+            f"`label` {label!r} has shape {tuple(data[label].shape)}, `ego_future` "
+            f"{tuple(data['ego_future'].shape)}"
+        )
+    return {**data, "ego_future": data[label]}
 
 
 class _IndexDataset(Dataset[int]):
@@ -595,6 +634,9 @@ def train(
     Runs DDP when launched by ``torchrun`` (``WORLD_SIZE > 1``); only rank 0 writes.
     """
     variant = cfg.variant_spec()
+    train_data = with_label(train_data, cfg.label)
+    if val_data is not None:
+        val_data = with_label(val_data, cfg.label)
     distributed, rank, world = _dist_info()
     _seed_everything(cfg.seed)
     planner_cfg = cfg.planner_config()
@@ -821,6 +863,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--d-model", type=int, default=64)
     p.add_argument("--max-steps", type=int, default=None, help="cap on steps per epoch")
+    p.add_argument("--label", choices=LABELS, default="ego_future", help="expert future to fit")
     p.add_argument("--out", default="outputs/runs")
     p.add_argument("--run-name", default=None)
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
@@ -869,6 +912,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         weight_decay=args.weight_decay,
         seed=args.seed,
         max_steps=args.max_steps,
+        label=args.label,
         out=args.out,
         run_name=args.run_name,
         progress=not args.no_progress,

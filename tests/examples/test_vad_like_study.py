@@ -115,21 +115,53 @@ def test_jobs_run_the_primary_contrast_first() -> None:
     assert tiers == sorted(tiers)
 
 
-def test_a_resume_may_reschedule_but_not_change_what_a_run_trains() -> None:
+def test_a_resume_may_reschedule_and_add_runs_but_not_change_what_a_run_trains() -> None:
     import dataclasses
 
-    from examples.vad_like.study import FULL, _result_fields
+    from examples.vad_like.study import FULL, _compatible
 
     d = FULL.to_dict()
     same = FULL.to_dict()
     same["runs"] = list(reversed(same["runs"]))
     same["runs"][0] = {**same["runs"][0], "tier": 9, "seeds": 7}
     same["seeds"] = 2
-    assert _result_fields(d) == _result_fields(same)
+    assert _compatible(d, same) is None
+    # Adding a run, or leaving one out, keeps every finished result valid.
+    fewer = FULL.to_dict()
+    fewer["runs"] = fewer["runs"][:-1]
+    assert _compatible(fewer, d) is None
+    assert _compatible(d, fewer) is None
+    # Redefining a run key (same name@noise, another variant) or the shared rule is refused.
     other = FULL.to_dict()
     other["runs"][0] = {**other["runs"][0], "variant": "all"}
-    assert _result_fields(d) != _result_fields(other)
-    assert _result_fields(d) != _result_fields(dataclasses.replace(FULL, epochs=3).to_dict())
+    why = _compatible(d, other)
+    assert why is not None and "base@moderate" in why
+    why = _compatible(d, dataclasses.replace(FULL, epochs=3).to_dict())
+    assert why is not None and "epochs" in why
+    retrained = FULL.to_dict()
+    retrained["runs"][0] = {**retrained["runs"][0], "train": {"label": "ego_future_clean"}}
+    assert _compatible(d, retrained) is not None
+
+
+def test_run_spec_refuses_unknown_training_overrides() -> None:
+    from examples.vad_like.study import TRAIN_OVERRIDES, RunSpec
+
+    assert RunSpec("x", "base", train={k: 1 for k in ("epochs", "oversample")}).train
+    with pytest.raises(ValueError, match=r"unknown keys \['lr'\]"):
+        RunSpec("x", "base", train={"lr": 1e-3})
+    assert "label" in TRAIN_OVERRIDES
+
+
+def test_the_competence_and_convergence_checks_are_in_the_full_study() -> None:
+    from examples.vad_like.study import RUNS
+
+    by_key = {r.key: r for r in RUNS}
+    dart = by_key["base_dart@moderate"]
+    assert dart.variant == "base" and dart.train == {"label": "ego_future_clean"}
+    assert dart.seeds >= 5
+    e32 = by_key["base_e32@moderate"]
+    assert e32.variant == "base" and e32.train == {"epochs": 32} and e32.seeds >= 3
+    assert e32.tier == max(r.tier for r in RUNS)  # the last to run
 
 
 def _fake_out(tmp_path, cfg) -> None:
@@ -365,6 +397,54 @@ def test_early_stopping_stops_on_a_flat_validation_loss(tmp_path) -> None:
     assert len(summary["history"]) == 3  # epoch 1 + patience epochs without improvement
     cfg2 = TrainConfig(**{**cfg.__dict__, "patience": None})
     assert len(train(cfg2, data, val)["history"]) == 6
+
+
+def test_the_label_option_trains_on_the_named_expert_future(tmp_path) -> None:
+    from examples.vad_like.model import synthetic_batch
+    from examples.vad_like.train import TrainConfig, train
+
+    data = synthetic_batch(32, seed=0)
+    val = synthetic_batch(16, seed=1)
+    # Labels that differ a lot: the noisy future is shifted 2 m to the left.
+    for d in (data, val):
+        d["ego_future"] = d["ego_future_clean"] + torch.tensor([0.0, 2.0])
+    cfg = TrainConfig(
+        variant="stps_mtps",  # the lane labels, STPS and MTPS read the label too
+        epochs=2,
+        batch_size=16,
+        balance=0.5,
+        out=str(tmp_path),
+        progress=False,
+        model={"d_model": 16},
+    )
+    clean = train(TrainConfig(**{**cfg.__dict__, "label": "ego_future_clean"}), data, val)
+    # The same run on data whose ego_future *is* the clean future: identical in every step.
+    swapped = {d: {**x, "ego_future": x["ego_future_clean"]} for d, x in (("t", data), ("v", val))}
+    ref = train(TrainConfig(**{**cfg.__dict__, "run_name": "ref"}), swapped["t"], swapped["v"])
+    noisy = train(TrainConfig(**{**cfg.__dict__, "run_name": "noisy"}), data, val)
+    for key in ("val_loss", "train"):
+        assert [h[key] for h in clean["history"]] == [h[key] for h in ref["history"]]
+    assert clean["history"][0]["val_loss"] != noisy["history"][0]["val_loss"]
+    assert clean["class_counts"] == ref["class_counts"]
+    assert torch.equal(data["ego_future"], data["ego_future_clean"] + torch.tensor([0.0, 2.0]))
+
+
+def test_with_label_names_the_argument_on_bad_input() -> None:
+    from examples.vad_like.model import synthetic_batch
+    from examples.vad_like.train import with_label
+
+    data = synthetic_batch(4, seed=0)
+    assert with_label(data, "ego_future") is data
+    out = with_label(data, "ego_future_clean")
+    assert out["ego_future"] is data["ego_future_clean"] and out is not data
+    with pytest.raises(ValueError, match="`label` must be one of"):
+        with_label(data, "future")
+    missing = {k: v for k, v in data.items() if k != "ego_future_clean"}
+    with pytest.raises(ValueError, match="has no such key"):
+        with_label(missing, "ego_future_clean")
+    bad = {**data, "ego_future_clean": data["ego_future_clean"][:, :3]}
+    with pytest.raises(ValueError, match=r"shape \(4, 3, 2\)"):
+        with_label(bad, "ego_future_clean")
 
 
 def test_oversampled_indices() -> None:
