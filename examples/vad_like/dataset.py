@@ -27,7 +27,11 @@ key                       shape                  meaning
 ``agent_future_mask``     (MAX_AGENTS, T) bool    future step known (the vehicle still exists)
 ``ego_future``            (T, 2)                  expert future WITH the configured
                                                   :class:`~examples.vad_like.scenarios.ExpertNoise`
-``ego_future_clean``      (T, 2)                  expert future as simulated
+``ego_future_clean``      (T, 2)                  the logged future with the commanded noise
+                                                  offset taken out at every step
+``ego_future_expert``     (T, 2)                  only with ``relabel=True``: the *clean*
+                                                  expert's future from this frame's state (a
+                                                  branch rollout, see below)
 ``ego_future_mask``       (T,) bool               future step valid
 ``ego_state``             (4,)                    (speed m/s, yaw rate rad/s counter-clockwise,
                                                   acceleration m/s^2, current lane width m)
@@ -42,6 +46,14 @@ key                       shape                  meaning
 ``frame``                 () long                 frame index in the episode (2 Hz)
 ========================  =====================  ===============================================
 
+``relabel=True`` (:func:`generate_episode`, :func:`generate`) adds DART-style labels: at
+every sample frame the simulator is copied (``copy.deepcopy`` of the environment, its random
+state included), the copy's expert has its noise switched off, and the copy runs ``T``
+steps; the clean expert's positions are ``ego_future_expert``. Other vehicles react to
+the branch as they would have. The noisy expert's states then carry the labels of the
+expert the data is meant to teach. Frames whose branch crashes are dropped (the clean
+expert could not recover from them). A branch costs about six simulator steps.
+
 Constants: ``T = 6`` future steps of ``DT = 0.5`` s, ``MAX_LANES = 16``, ``POINTS = 20``,
 ``MAX_AGENTS = 16``, ``COMMANDS = ("follow", "left", "right", "straight")``.
 
@@ -53,6 +65,7 @@ configuration. :class:`DrivingDataset` wraps the stacked dict for a ``DataLoader
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -90,6 +103,7 @@ __all__ = [
     "collate",
     "generate",
     "generate_episode",
+    "keys",
     "to_tensors",
 ]
 
@@ -137,6 +151,7 @@ def generate_episode(
     noise: ExpertNoise = DEFAULT_NOISE,
     perception: Any = None,
     perturb: Any = None,
+    relabel: bool = False,
 ) -> dict[str, np.ndarray]:
     """Simulates one episode and returns its samples stacked along a first axis (numpy).
 
@@ -146,9 +161,11 @@ def generate_episode(
         noise: expert noise, executed by the expert in the simulator.
         perception: a :class:`~examples.vad_like.sim.Perception` (default: mild errors).
         perturb: a :class:`~examples.vad_like.sim.StartPerturbation` (recovery data) or None.
+        relabel: add ``ego_future_expert``, the clean expert's future from every sample
+            frame's state (a branch rollout per frame; see the module docstring).
 
     Returns:
-        dict over :data:`KEYS` of arrays with a leading frame axis N (N may be 0).
+        dict over :func:`keys` of arrays with a leading frame axis N (N may be 0).
     """
     from . import sim
 
@@ -166,6 +183,8 @@ def generate_episode(
     offset = np.zeros(n_frames)
     lane_id = np.zeros(n_frames, dtype=np.int64)
     changing = np.zeros(n_frames, dtype=bool)
+    branch_xy = np.zeros((n_samples, T, 2))
+    branch_crashed = np.zeros(n_samples, dtype=bool)
     world: list[dict[int, np.ndarray]] = []
     for k in range(n_frames):
         ego = u.vehicle
@@ -179,17 +198,22 @@ def generate_episode(
             sample, ids, _ = sim._observe(env, perception, rng)
             obs.append(sample)
             agent_ids.append(ids)
+            if relabel:
+                branch_xy[k], branch_crashed[k] = _clean_branch(u)
         if k < n_frames - 1:
             u.step(None)
     env.close()
 
     crash_frames = np.flatnonzero(crashed)
     first_crash = int(crash_frames[0]) if len(crash_frames) else n_frames
-    out: dict[str, list[np.ndarray]] = {key: [] for key in KEYS}
+    names = keys(relabel)
+    out: dict[str, list[np.ndarray]] = {key: [] for key in names}
     sid = scenario_index(scenario)
     for k in range(n_samples):
         if k + T >= first_crash:
             break
+        if relabel and branch_crashed[k]:
+            continue
         sample = obs[k]
         fut = np.arange(k + 1, k + 1 + T)
         clean = sim.world_to_ego(ego_xy[fut], ego_xy[k], ego_h[k]).astype(np.float32)
@@ -217,15 +241,45 @@ def generate_episode(
             "agent_future_mask": a_mask,
             "ego_future": noisy,
             "ego_future_clean": clean,
+            "ego_future_expert": (
+                sim.world_to_ego(branch_xy[k], ego_xy[k], ego_h[k]).astype(np.float32)
+                if relabel
+                else None
+            ),
             "ego_future_mask": np.ones((T,), dtype=bool),
             "decision": np.array(decision),
             "scenario": np.array(sid, dtype=np.int64),
             "seed": np.array(seed, dtype=np.int64),
             "frame": np.array(k, dtype=np.int64),
         }
-        for key in KEYS:
+        for key in names:
             out[key].append(full[key])
     return {key: _stack(key, vals) for key, vals in out.items()}
+
+
+def keys(relabel: bool = False) -> tuple[str, ...]:
+    """The sample keys: :data:`KEYS`, plus ``ego_future_expert`` with ``relabel``."""
+    return (*KEYS, "ego_future_expert") if relabel else KEYS
+
+
+def _clean_branch(env: Any) -> tuple[np.ndarray, bool]:
+    """The clean expert's next ``T`` steps from ``env``'s state, ``env`` left untouched.
+
+    Returns:
+        (T, 2) world positions of the branch's ego, and whether it crashed.
+    """
+    branch = copy.deepcopy(env)
+    ego = branch.vehicle
+    if hasattr(ego, "noise"):
+        ego.noise = ExpertNoise()
+    xy = np.zeros((T, 2))
+    crashed = False
+    for j in range(T):
+        branch.step(None)
+        xy[j] = branch.vehicle.position
+        crashed = crashed or bool(branch.vehicle.crashed)
+    branch.close()
+    return xy, crashed
 
 
 _SHAPES: dict[str, tuple[tuple[int, ...], Any]] = {
@@ -238,6 +292,7 @@ _SHAPES: dict[str, tuple[tuple[int, ...], Any]] = {
     "agent_future_mask": ((MAX_AGENTS, T), bool),
     "ego_future": ((T, 2), np.float32),
     "ego_future_clean": ((T, 2), np.float32),
+    "ego_future_expert": ((T, 2), np.float32),
     "ego_future_mask": ((T,), bool),
     "decision": ((), bool),
     "ego_state": ((4,), np.float32),
@@ -286,6 +341,7 @@ def _config_key(
     noise: ExpertNoise,
     perception: Any,
     perturb: Any = None,
+    relabel: bool = False,
 ) -> str:
     payload = {
         "version": VERSION,
@@ -296,6 +352,8 @@ def _config_key(
         "perturb": dataclasses.asdict(perturb) if perturb is not None else None,
         "constants": [T, DT, MAX_LANES, POINTS, MAX_AGENTS, list(COMMANDS)],
     }
+    if relabel:  # only then: the keys of data without branch labels stay as they were
+        payload["relabel"] = True
     blob = json.dumps(payload, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:20]
 
@@ -307,19 +365,24 @@ def cache_path(
     noise: ExpertNoise = DEFAULT_NOISE,
     perception: Any = None,
     perturb: Any = None,
+    relabel: bool = False,
     directory: str | os.PathLike[str] | None = None,
 ) -> Path:
     """The cache file :func:`generate` reads or writes for this configuration."""
     perception = perception if perception is not None else _perception_default()
-    key = _config_key(scenarios, seeds, noise, perception, perturb)
+    key = _config_key(scenarios, seeds, noise, perception, perturb, relabel)
     folder = Path(directory) if directory is not None else cache_dir()
     return folder / f"{VERSION}-{key}.pt"
 
 
-def _job(args: tuple[Scenario, int, ExpertNoise, Any, Any]) -> tuple[str, int, dict, float]:
-    scenario, seed, noise, perception, perturb = args
+def _job(
+    args: tuple[Scenario, int, ExpertNoise, Any, Any, bool],
+) -> tuple[str, int, dict, float]:
+    scenario, seed, noise, perception, perturb, relabel = args
     t0 = time.perf_counter()
-    data = generate_episode(scenario, seed, noise=noise, perception=perception, perturb=perturb)
+    data = generate_episode(
+        scenario, seed, noise=noise, perception=perception, perturb=perturb, relabel=relabel
+    )
     return scenario.name, seed, data, time.perf_counter() - t0
 
 
@@ -334,6 +397,7 @@ def generate(
     noise: ExpertNoise = DEFAULT_NOISE,
     perception: Any = None,
     perturb: Any = None,
+    relabel: bool = False,
     workers: int = 2,
     progress: bool = True,
     cache: bool = True,
@@ -348,6 +412,7 @@ def generate(
         noise: expert noise, executed by the expert (``ExpertNoise()`` for a clean expert).
         perception: a :class:`~examples.vad_like.sim.Perception` (default: mild errors).
         perturb: a :class:`~examples.vad_like.sim.StartPerturbation` for recovery data.
+        relabel: add the clean expert's branch labels ``ego_future_expert``.
         workers: processes; 0 or 1 generates in this process.
         progress: show a tqdm bar per scenario.
         cache: read/write the ``.pt`` cache.
@@ -356,7 +421,7 @@ def generate(
             (episode-time seconds summed over workers) when generation runs.
 
     Returns:
-        dict over :data:`KEYS` of stacked tensors with leading dimension N, ordered by
+        dict over :func:`keys` of stacked tensors with leading dimension N, ordered by
         scenario, then seed, then frame.
     """
     from tqdm.auto import tqdm
@@ -365,7 +430,13 @@ def generate(
     seeds = [int(s) for s in seeds]
     perception = perception if perception is not None else _perception_default()
     path = cache_path(
-        scenarios, seeds, noise=noise, perception=perception, perturb=perturb, directory=directory
+        scenarios,
+        seeds,
+        noise=noise,
+        perception=perception,
+        perturb=perturb,
+        relabel=relabel,
+        directory=directory,
     )
     folder = path.parent
     if cache and path.exists():
@@ -373,7 +444,9 @@ def generate(
 
     results: dict[tuple[str, int], dict[str, np.ndarray]] = {}
     timing: dict[str, Any] = {}
-    jobs_by_scenario = [[(sc, s, noise, perception, perturb) for s in seeds] for sc in scenarios]
+    jobs_by_scenario = [
+        [(sc, s, noise, perception, perturb, relabel) for s in seeds] for sc in scenarios
+    ]
     pool = mp.get_context("fork").Pool(workers, _init_worker) if workers > 1 else None
     try:
         for sc, jobs in zip(scenarios, jobs_by_scenario, strict=True):
@@ -390,7 +463,7 @@ def generate(
             pool.close()
             pool.join()
     ordered = [results[(sc.name, s)] for sc in scenarios for s in seeds]
-    stacked = {k: torch.from_numpy(np.concatenate([d[k] for d in ordered])) for k in KEYS}
+    stacked = {k: torch.from_numpy(np.concatenate([d[k] for d in ordered])) for k in keys(relabel)}
     if stats is not None:
         stats.update(timing)
     if cache:

@@ -5,6 +5,7 @@ r"""The PGS ablation study (paper Table 3) in closed loop, with controls, in one
     python -m examples.vad_like.study --quick         # smoke run, a few minutes on 2 cores
     python -m examples.vad_like.study                 # the full study (resumable)
     python -m examples.vad_like.study --report-only   # tables + RESULTS.md from what is done
+    python -m examples.vad_like.study --checks        # + the convergence checks (CHECKS)
 
 Stages (every result is a file under ``--out``; a rerun skips what is there, so an
 interrupted study resumes where it stopped; ``timings.json`` sums each stage's wall time):
@@ -50,6 +51,7 @@ import numpy as np
 from .scenarios import DEFAULT_NOISE, ExpertNoise, split_seeds
 
 __all__ = [
+    "CHECKS",
     "FULL",
     "NOISE_LEVELS",
     "PRIMARY",
@@ -92,9 +94,9 @@ class RunSpec:
         sweep: also evaluated on the noise sweep's extra scenarios.
         train: training-rule overrides, keys of :data:`TRAIN_OVERRIDES`
             (``{"balance": 0.0, "oversample": 3}``: the previous study's sampler, for the
-            ``base_unbal`` control; ``{"label": "ego_future_clean"}``: clean labels on the
-            noisy expert's states, ``base_dart``; ``{"epochs": 32}``: twice the budget,
-            ``base_e32``).
+            ``base_unbal`` control; ``{"label": "ego_future_expert"}``: the clean expert's
+            labels on the noisy expert's states (DART), ``base_dart``; ``{"epochs": 32}``:
+            twice the budget, the convergence checks).
 
     Raises:
         ValueError: ``train`` has a key outside :data:`TRAIN_OVERRIDES`.
@@ -133,7 +135,7 @@ RUNS: tuple[RunSpec, ...] = (
     # control (Base with the previous study's sampler: every sample once, decision frames
     # x3, no class balance)
     RunSpec("base", "base", noise="clean", tier=2, seeds=3, sweep=True),
-    RunSpec("base_dart", "base", tier=2, seeds=5, train={"label": "ego_future_clean"}),
+    RunSpec("base_dart", "base", tier=2, seeds=5, train={"label": "ego_future_expert"}),
     RunSpec("stps_mtps", "stps_mtps", tier=2, seeds=5),
     RunSpec("base_w", "base_w", tier=2, seeds=5),
     RunSpec("base_unbal", "base", tier=2, seeds=3, train={"balance": 0.0, "oversample": 3}),
@@ -150,10 +152,17 @@ RUNS: tuple[RunSpec, ...] = (
     RunSpec("all", "all", noise="clean", tier=5, seeds=3, sweep=True),
     RunSpec("base", "base", noise="strong", tier=5, seeds=3, sweep=True),
     RunSpec("all", "all", noise="strong", tier=5, seeds=3, sweep=True),
-    # tier 6: the convergence check (Base with twice the epoch budget, the same rule)
-    RunSpec("base_e32", "base", tier=6, seeds=3, train={"epochs": 32}),
 )
 """Every model of the full study, in priority order."""
+
+CHECKS: tuple[RunSpec, ...] = (
+    RunSpec("base_e32", "base", tier=6, seeds=3, train={"epochs": 32}),
+    RunSpec("all_e32", "all", tier=6, seeds=3, train={"epochs": 32}),
+)
+"""The convergence checks (``--checks``): the primary contrast's two models with twice the
+epoch budget under the same rule (the cosine schedule stretched to 32 epochs, the same
+early stopping). They run after :data:`RUNS`, outside the full study's two-hour budget,
+and the report includes whatever of them is finished."""
 
 PAPER_NAMES = {
     "base": "PGS_Base",
@@ -169,6 +178,7 @@ PAPER_NAMES = {
     "base_unbal": "control: Base, previous sampler (no class balance)",
     "base_dart": "competence: Base, clean labels on the moderate data's states (DART)",
     "base_e32": "convergence: Base, 32-epoch budget",
+    "all_e32": "convergence: PGS_All, 32-epoch budget",
 }
 PAPER_TABLE3 = {  # Avg. L2, Merging, Overtaking, Mean (Bench2Drive, the paper's Table 3)
     "base": (0.87, 16.46, 13.33, 14.89),
@@ -327,7 +337,18 @@ def _eval_episodes(cfg: StudyConfig, spec: RunSpec) -> list[tuple[str, int]]:
 
 
 # ----------------------------------------------------------------------------- data
-def _data(cfg: StudyConfig, out: Path, noise: str, split: str, workers: int) -> dict[str, Any]:
+def _data_key(spec: RunSpec) -> tuple[str, bool]:
+    """The data a run trains on: ``(noise level, clean-expert branch labels needed)``.
+
+    Branch labels (:func:`examples.vad_like.dataset.generate`'s ``relabel``) are needed
+    by ``label="ego_future_expert"``.
+    """
+    return spec.noise, spec.train.get("label") == "ego_future_expert"
+
+
+def _data(
+    cfg: StudyConfig, out: Path, noise: str, split: str, workers: int, relabel: bool = False
+) -> dict[str, Any]:
     """Training or validation data of ``noise``: every scenario, concatenated."""
     import torch
 
@@ -344,6 +365,7 @@ def _data(cfg: StudyConfig, out: Path, noise: str, split: str, workers: int) -> 
                 split_seeds(split, n),
                 noise=NOISE_LEVELS[noise],
                 perturb=StartPerturbation() if cfg.perturb else None,
+                relabel=relabel,
                 workers=workers,
                 progress=False,
                 directory=out / "data",
@@ -352,23 +374,31 @@ def _data(cfg: StudyConfig, out: Path, noise: str, split: str, workers: int) -> 
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
-_DATA: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {}
+_DATA: dict[tuple[str, bool], tuple[dict[str, Any], dict[str, Any]]] = {}
 
 
-def _ensure_data(cfg: StudyConfig, out: Path, noises: Sequence[str], workers: int, timer: _Timer):
-    for noise in noises:
-        if noise in _DATA:
+def _ensure_data(
+    cfg: StudyConfig,
+    out: Path,
+    keys: Sequence[tuple[str, bool]],
+    workers: int,
+    timer: _Timer,
+) -> None:
+    for key in keys:
+        if key in _DATA:
             continue
+        noise, relabel = key
         t0 = time.perf_counter()
-        _DATA[noise] = (
-            _data(cfg, out, noise, "train", workers),
-            _data(cfg, out, noise, "val", workers),
+        _DATA[key] = (
+            _data(cfg, out, noise, "train", workers, relabel),
+            _data(cfg, out, noise, "val", workers, relabel),
         )
         dt = time.perf_counter() - t0
         timer.add("data_s", dt)
-        tr = _DATA[noise][0]
+        tr = _DATA[key][0]
         _log(
-            f"data {noise}: {len(tr['frame'])} training samples "
+            f"data {noise}{' + clean-expert branch labels' if relabel else ''}: "
+            f"{len(tr['frame'])} training samples "
             f"({int(tr['decision'].sum())} decision frames), {dt:.0f} s"
         )
 
@@ -402,7 +432,7 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
     if summary_path.exists() and (run_dir / "checkpoint.pt").exists():
         info = json.loads(summary_path.read_text())
     else:
-        train_data, val_data = _DATA[spec.noise]
+        train_data, val_data = _DATA[_data_key(spec)]
         model_cfg = {
             "d_model": cfg.d_model,
             "num_modes": cfg.num_modes,
@@ -598,8 +628,9 @@ def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
     # Every noise level's data first (forked workers share it), then one pool over all
     # pending runs in priority order: no core idles at a tier's end.
     need = sorted(
-        {s.noise for s, k in pending if not (_run_dir(out, s, k) / "checkpoint.pt").exists()}
+        {_data_key(s) for s, k in pending if not (_run_dir(out, s, k) / "checkpoint.pt").exists()}
     )
+    _DATA.clear()  # data of this study only (another call may have held another's)
     _ensure_data(cfg, out, need, workers, timer)
     lap("setup_wall_s")
     args = [(cfg, str(out), s, k, refs_flat) for s, k in pending]
@@ -610,11 +641,18 @@ def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
         with mp.get_context("fork").Pool(min(workers, len(args)), maxtasksperchild=1) as pool:
             for info in pool.imap_unordered(_job, args):
                 _done(info, timer)
-                lap("runs_wall_s")
+                lap(_wall_key(info))
     else:
         for a in args:
-            _done(_job(a), timer)
-            lap("runs_wall_s")
+            info = _job(a)
+            _done(info, timer)
+            lap(_wall_key(info))
+
+
+def _wall_key(info: dict[str, Any]) -> str:
+    """The timing key a finished run's lap goes to: the checks' apart from the study's."""
+    is_check = any(c.name == info["name"] and c.noise == info["noise"] for c in CHECKS)
+    return "checks_wall_s" if is_check else "runs_wall_s"
 
 
 def _done(info: dict[str, Any], timer: _Timer) -> None:
@@ -657,7 +695,13 @@ def collect(cfg: StudyConfig, out: Path) -> dict[str, Any]:
         if p.exists():
             rows = json.loads(p.read_text())["rows"]
             bundle["episodes"][name] = [[r.get(k) for k in _ROW_KEYS] for r in rows]
-    for spec in cfg.runs:
+    known = {r.key for r in cfg.runs}
+    extra = [
+        c for c in CHECKS if c.key not in known and (_run_dir(out, c, 0) / "summary.json").exists()
+    ]
+    if extra:  # checks run earlier with --checks: reported (and counted) with the rest
+        bundle["config"]["runs"] += [dataclasses.asdict(c) for c in extra]
+    for spec in (*cfg.runs, *extra):
         for seed in range(min(spec.seeds, cfg.seeds or spec.seeds)):
             p = _eval_path(out, spec, seed)
             s = _run_dir(out, spec, seed) / "summary.json"
@@ -822,7 +866,9 @@ def analyse(bundle: dict[str, Any]) -> dict[str, Any]:
         ("base_unbal@moderate", "base@moderate", "control: previous sampler - Base"),
         ("base_ego@moderate", "base@moderate", "ablation: ego dynamics inputs"),
         ("base_dart@moderate", "base@moderate", "label noise: clean - noisy labels, same states"),
-        ("base_e32@moderate", "base@moderate", "convergence: 32 - 16 epoch budget"),
+        ("base_e32@moderate", "base@moderate", "convergence: Base, 32 - 16 epoch budget"),
+        ("all_e32@moderate", "all@moderate", "convergence: All, 32 - 16 epoch budget"),
+        ("all_e32@moderate", "base_e32@moderate", "primary contrast at 32 epochs"),
     ]
     for a, b, label in pairs:
         c = _contrast(bundle, a, b, ability, n_boot)
@@ -1207,6 +1253,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     p.add_argument("--workers", type=int, default=2, help="processes for runs and episodes")
     p.add_argument("--report-only", action="store_true", help="aggregate what is finished")
     p.add_argument(
+        "--checks",
+        action="store_true",
+        help="also run the convergence checks (CHECKS: Base and All with 32 epochs)",
+    )
+    p.add_argument(
         "--results-md",
         default=None,
         help="RESULTS.md to regenerate (default: examples/vad_like/RESULTS.md for the full "
@@ -1217,6 +1268,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
 
     torch.set_num_threads(1)
     cfg = QUICK if args.quick else FULL
+    if args.checks:
+        cfg = dataclasses.replace(cfg, runs=(*cfg.runs, *CHECKS))
     out = Path(args.out or ("outputs/study_quick" if args.quick else "outputs/study"))
     results_md = (
         Path(args.results_md)

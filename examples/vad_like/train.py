@@ -41,10 +41,11 @@ Training runs for at most ``epochs`` epochs and stops early when the validation 
 ``patience`` epochs (an improvement is a drop by more than ``min_delta`` times the best
 loss so far); the best epoch's weights are kept (one rule for every variant).
 ``label`` names the expert future every loss and the validation loss train on:
-``ego_future`` (the logged, noisy expert, the default) or ``ego_future_clean`` (the same
-states with the executed noise taken out of the label: DART-style clean labels on states
-that hold the noisy expert's deviations); the target-lane labels of the sampler and of MTPS
-come from the same trajectory.
+``ego_future`` (the logged, noisy expert, the default), ``ego_future_clean`` (the logged
+future with the commanded noise offset subtracted) or ``ego_future_expert`` (the clean
+expert's own future from each state, a branch rollout of the simulator: DART, clean labels
+on states that hold the noisy expert's deviations; data generated with ``relabel=True``);
+the target-lane labels of the sampler and of MTPS come from the same trajectory.
 ``oversample`` repeats the decision frames (``sample["decision"]``: a lane change or a
 lane-id change within the horizon) that many times per epoch. ``balance`` (``> 0``) makes
 the epoch a class-balanced draw instead (:func:`balanced_indices`): as many samples as the
@@ -198,7 +199,7 @@ class TrainConfig:
 # --------------------------------------------------------------------------- data
 
 #: The expert futures a run can train on (:attr:`TrainConfig.label`).
-LABELS = ("ego_future", "ego_future_clean")
+LABELS = ("ego_future", "ego_future_clean", "ego_future_expert")
 
 
 def with_label(data: Mapping[str, Tensor], label: str) -> Mapping[str, Tensor]:

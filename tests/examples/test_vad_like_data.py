@@ -197,6 +197,48 @@ def test_noisy_labels_deterministic_and_clean_reference() -> None:
     assert np.abs(a["ego_future"][:, :, 1] - clean["ego_future"][:, :, 1]).max() > 0.05
 
 
+@pytest.mark.slow
+def test_clean_branch_labels_reproduce_the_clean_experts_logged_future() -> None:
+    """A branch copies the whole world: the clean expert's branches drive its logged future.
+
+    Every frame's branch of the clean expert drives exactly the future it logged.
+    """
+    scenario = short("overtake", 6.0)
+    plain = dataset.generate_episode(scenario, 4, noise=ExpertNoise())
+    data = dataset.generate_episode(scenario, 4, noise=ExpertNoise(), relabel=True)
+    assert set(data) == set(dataset.keys(relabel=True)) == {*dataset.KEYS, "ego_future_expert"}
+    assert set(plain) == set(dataset.KEYS)
+    assert len(data["frame"]) == len(plain["frame"]) > 0
+    np.testing.assert_array_equal(data["ego_future_expert"], data["ego_future"])
+
+
+@pytest.mark.slow
+def test_branch_labels_leave_the_episode_alone_and_recover_from_the_noise() -> None:
+    scenario = short("merge", 8.0)
+    noise = ExpertNoise(amplitude=1.0, period=4.0, turn_drift=2.5)
+    plain = dataset.generate_episode(scenario, 3, noise=noise)
+    data = dataset.generate_episode(scenario, 3, noise=noise, relabel=True)
+    # The branches do not touch the simulated episode (no frame's branch crashed here).
+    assert len(data["frame"]) == len(plain["frame"]) > 0
+    for key in dataset.KEYS:
+        np.testing.assert_array_equal(data[key], plain[key], err_msg=key)
+    expert, noisy, centre = data["ego_future_expert"], data["ego_future"], data["ego_future_clean"]
+    assert np.abs(expert - noisy).max() > 0.1  # the clean expert drives another future
+    # From the same state, the clean expert's future is continuous with the present (no
+    # jump to the lane centre at the first step, as the offset-subtracted label has) and
+    # ends nearer the lane centre than the noisy expert's.
+    assert np.abs(expert[:, 0, 1]).mean() < np.abs(centre[:, 0, 1]).mean()
+    end = slice(-2, None)
+    assert np.abs(expert - centre)[:, end, 1].mean() < np.abs(noisy - centre)[:, end, 1].mean()
+
+
+def test_branch_labels_have_their_own_cache_file(tmp_path) -> None:
+    scenario = short("merge", 1.0)
+    plain = dataset.cache_path([scenario], [0, 1], directory=tmp_path)
+    assert dataset.cache_path([scenario], [0, 1], relabel=False, directory=tmp_path) == plain
+    assert dataset.cache_path([scenario], [0, 1], relabel=True, directory=tmp_path) != plain
+
+
 # ------------------------------------------------------------------------------ cache
 @pytest.mark.slow
 def test_cache_round_trip(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:

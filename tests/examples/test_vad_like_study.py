@@ -153,15 +153,17 @@ def test_run_spec_refuses_unknown_training_overrides() -> None:
 
 
 def test_the_competence_and_convergence_checks_are_in_the_full_study() -> None:
-    from examples.vad_like.study import RUNS
+    from examples.vad_like.study import CHECKS, FULL, RUNS
 
-    by_key = {r.key: r for r in RUNS}
+    by_key = {r.key: r for r in (*RUNS, *CHECKS)}
     dart = by_key["base_dart@moderate"]
-    assert dart.variant == "base" and dart.train == {"label": "ego_future_clean"}
+    assert dart.variant == "base" and dart.train == {"label": "ego_future_expert"}
     assert dart.seeds >= 5
     e32 = by_key["base_e32@moderate"]
     assert e32.variant == "base" and e32.train == {"epochs": 32} and e32.seeds >= 3
-    assert e32.tier == max(r.tier for r in RUNS)  # the last to run
+    assert by_key["all_e32@moderate"].train == {"epochs": 32}
+    assert min(c.tier for c in CHECKS) > max(r.tier for r in RUNS)  # the last to run
+    assert not {c.key for c in CHECKS} & {r.key for r in FULL.runs}  # outside its budget
 
 
 def _fake_out(tmp_path, cfg) -> None:
@@ -241,6 +243,56 @@ def test_report_from_runs_and_from_the_bundle(tmp_path) -> None:
     part = report(cfg, out, results_md=md, bundle_path=bundle_path)
     assert not status(cfg, part["bundle"])["complete"]
     assert "PARTIAL" in md.read_text() and "all@moderate/s1" in md.read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_a_tiny_study_with_branch_labels_and_a_check_runs_resumes_and_reports(
+    tmp_path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import dataclasses
+
+    from examples.vad_like import study
+
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    dart = next(r for r in study.RUNS if r.name == "base_dart")
+    check = dataclasses.replace(study.CHECKS[0], train={"epochs": 2})
+    monkeypatch.setattr(study, "CHECKS", (check,))
+    cfg = dataclasses.replace(
+        study.QUICK,
+        train_episodes=(("merge", 1),),
+        val_episodes=1,
+        test_episodes=(("merge", 1),),
+        sweep_episodes=(),
+        duration=3.0,
+        epochs=1,
+        max_steps=2,
+        d_model=16,
+        runs=(dart, check),
+        seeds=1,
+    )
+    out = tmp_path / "out"
+    study.run_study(cfg, out, workers=1)
+    info = json.loads((study._run_dir(out, dart, 0) / "summary.json").read_text())
+    assert info["epochs_run"] == 1 and info["val"]["samples"] > 0
+    assert (
+        json.loads((study._run_dir(out, check, 0) / "summary.json").read_text())["epochs_run"] == 2
+    )  # the check's own epoch budget
+    # The run trained on branch-labelled data: the cache holds a relabelled file.
+    cached = [torch.load(p, weights_only=True) for p in (out / "data").glob("*.pt")]
+    assert any("ego_future_expert" in d for d in cached)
+    timings = json.loads((out / "timings.json").read_text())
+    assert timings["checks_wall_s"] > 0 and timings["runs_wall_s"] > 0
+    # A resume finds everything done and trains nothing.
+    mtime = (study._run_dir(out, dart, 0) / "checkpoint.pt").stat().st_mtime_ns
+    study.run_study(cfg, out, workers=1)
+    assert (study._run_dir(out, dart, 0) / "checkpoint.pt").stat().st_mtime_ns == mtime
+    # Reported without --checks, the finished check is still in the bundle.
+    plain = dataclasses.replace(cfg, runs=(dart,))
+    res = study.report(plain, out)
+    assert {"base_dart@moderate", "base_e32@moderate"} <= set(res["bundle"]["runs"])
+    assert "competence: Base, clean labels" in res["tables"]
+    assert study.status(plain, res["bundle"])["complete"]
 
 
 def test_verdict_needs_both_intervals() -> None:
