@@ -1107,6 +1107,23 @@ def _last_drop(run: dict[str, Any], back: int = 3) -> str:
     return f"{100 * (a - b) / abs(a):.1f}"
 
 
+def _tier_seconds(bundle: dict[str, Any]) -> dict[int, tuple[int, float, float]]:
+    """Per tier: (run, seed) pairs with a training time, their train s and closed-loop s."""
+    tier_of = {f"{r['name']}@{r['noise']}": int(r["tier"]) for r in bundle["config"]["runs"]}
+    out: dict[int, tuple[int, float, float]] = {}
+    for key, runs in bundle["runs"].items():
+        for v in runs.values():
+            if v.get("train_s") is None:
+                continue
+            n, tr, ev = out.get(tier_of.get(key, 0), (0, 0.0, 0.0))
+            out[tier_of.get(key, 0)] = (
+                n + 1,
+                tr + float(v["train_s"]),
+                ev + float(v.get("eval_s") or 0.0),
+            )
+    return out
+
+
 def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Path) -> None:
     cfg_d = bundle["config"]
     cfg = _config_from_dict(cfg_d)
@@ -1145,7 +1162,10 @@ def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Pa
         "*executes* its noise (lateral oscillation + drift to the outside of curves), and "
         "starts from a seeded perturbation (lateral +-1 m, heading +-0.08 rad, speed "
         "x0.85-1.1) so the data holds recovery manoeuvres (a DART-style alternative to "
-        "DAgger: no model in the loop, the expert's own corrections are the labels).",
+        "DAgger: no model in the loop, the expert's own corrections are the labels). "
+        "`base_dart` trains Base on the moderate data's states with the *clean* expert's "
+        "labels (DART proper): at every sample frame the simulator is copied, the copy's "
+        "expert drives 3 s with its noise off, and that future is the label.",
         f"- Training: the same rule for every model: at most {cfg_d['epochs']} epochs, early "
         f"stopping on the validation loss with patience {cfg_d['patience']} (an improvement is "
         f"a drop by more than {100 * cfg_d.get('min_delta', 0.0):.1f} % of the best loss; best "
@@ -1163,7 +1183,8 @@ def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Pa
         "rate and acceleration masked from the ego state "
         f"({cfg_d['mask_ego_dynamics']}) except in `base_ego`; `base_unbal` alone trains with "
         "the previous study's sampler (every sample once, decision frames x3, no class "
-        "balance).",
+        "balance). The convergence checks (`*_e32`, `--checks`, outside the two-hour "
+        "budget) train with 32 epochs under the same rule (the cosine schedule stretched).",
         "- Closed loop: `test` seeds from 101000, "
         + ", ".join(f"{s} {n}" for s, n in cfg_d["test_episodes"])
         + " (+ "
@@ -1193,7 +1214,17 @@ def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Pa
         "stages (two processes side by side); `runs_wall_s` (the runs, all tiers in one "
         "pool), `data_s` and `references_s` are wall times; `setup_wall_s` is the wall time "
         "of references + data (with loading), `study_wall_s` the study process's total wall "
-        "time (summed over resumed runs).",
+        "time (summed over resumed runs); `checks_wall_s` the part of the runs' wall time "
+        "that went to the convergence checks.",
+        "",
+        "Per tier, from the per-run times in the bundle (seconds of one process each):",
+        "",
+        "| tier | (run, seed) pairs | train s | closed-loop s |",
+        "|---|---|---|---|",
+    ]
+    for tier, (n, tr, ev) in sorted(_tier_seconds(bundle).items()):
+        lines.append(f"| {tier} | {n} | {tr:.0f} | {ev:.0f} |")
+    lines += [
         "",
         "## Discussion",
         "",

@@ -235,6 +235,7 @@ def test_report_from_runs_and_from_the_bundle(tmp_path) -> None:
     assert cell["per_seed"] == [0.5, 0.5]
     assert status(cfg, res["bundle"])["complete"]
     assert "Status: **complete**" in md.read_text()
+    assert "| 1 | 4 | 12 | 8 |" in md.read_text()  # tier 1: 4 pairs, 4 x 3 s train, 4 x 2 s
     # --report-only without the runs: the committed bundle gives the same analysis
     again = report(cfg, tmp_path / "empty", bundle_path=bundle_path)
     assert again["tables"] == res["tables"]
