@@ -158,11 +158,14 @@ RUNS: tuple[RunSpec, ...] = (
 CHECKS: tuple[RunSpec, ...] = (
     RunSpec("base_e32", "base", tier=6, seeds=3, train={"epochs": 32}),
     RunSpec("all_e32", "all", tier=6, seeds=3, train={"epochs": 32}),
+    RunSpec(
+        "base_dart_e32", "base", tier=6, seeds=5, train={"label": "ego_future_expert", "epochs": 32}
+    ),
 )
-"""The convergence checks (``--checks``): the primary contrast's two models with twice the
-epoch budget under the same rule (the cosine schedule stretched to 32 epochs, the same
-early stopping). They run after :data:`RUNS`, outside the full study's two-hour budget,
-and the report includes whatever of them is finished."""
+"""The convergence checks (``--checks``): the primary contrast's two models and the DART
+competence check with twice the epoch budget under the same rule (the cosine schedule
+stretched to 32 epochs, the same early stopping). They run after :data:`RUNS`, outside the
+full study's two-hour budget, and the report includes whatever of them is finished."""
 
 PAPER_NAMES = {
     "base": "PGS_Base",
@@ -179,6 +182,7 @@ PAPER_NAMES = {
     "base_dart": "competence: Base, clean labels on the moderate data's states (DART)",
     "base_e32": "convergence: Base, 32-epoch budget",
     "all_e32": "convergence: PGS_All, 32-epoch budget",
+    "base_dart_e32": "convergence: Base, DART labels, 32-epoch budget",
 }
 PAPER_TABLE3 = {  # Avg. L2, Merging, Overtaking, Mean (Bench2Drive, the paper's Table 3)
     "base": (0.87, 16.46, 13.33, 14.89),
@@ -869,6 +873,7 @@ def analyse(bundle: dict[str, Any]) -> dict[str, Any]:
         ("base_e32@moderate", "base@moderate", "convergence: Base, 32 - 16 epoch budget"),
         ("all_e32@moderate", "all@moderate", "convergence: All, 32 - 16 epoch budget"),
         ("all_e32@moderate", "base_e32@moderate", "primary contrast at 32 epochs"),
+        ("base_dart_e32@moderate", "base_dart@moderate", "convergence: DART, 32 - 16 epochs"),
     ]
     for a, b, label in pairs:
         c = _contrast(bundle, a, b, ability, n_boot)
@@ -968,7 +973,8 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         "|---|---|---|---|---|---|",
     ]
     competence = ("base@clean", "base_dart@moderate", "base@moderate", "base_unbal@moderate")
-    for key in (*competence, "base_ego@moderate", "base_e32@moderate"):
+    checks = ("base_e32@moderate", "base_dart_e32@moderate")
+    for key in (*competence, "base_ego@moderate", *checks):
         c = cells.get(key)
         if not c:
             continue

@@ -162,6 +162,7 @@ def test_the_competence_and_convergence_checks_are_in_the_full_study() -> None:
     e32 = by_key["base_e32@moderate"]
     assert e32.variant == "base" and e32.train == {"epochs": 32} and e32.seeds >= 3
     assert by_key["all_e32@moderate"].train == {"epochs": 32}
+    assert by_key["base_dart_e32@moderate"].train == {**dart.train, "epochs": 32}
     assert min(c.tier for c in CHECKS) > max(r.tier for r in RUNS)  # the last to run
     assert not {c.key for c in CHECKS} & {r.key for r in FULL.runs}  # outside its budget
 
