@@ -343,7 +343,7 @@ def _config_key(
     perturb: Any = None,
     relabel: bool = False,
 ) -> str:
-    payload = {
+    payload: dict[str, Any] = {
         "version": VERSION,
         "scenarios": [dataclasses.asdict(s) for s in scenarios],
         "seeds": [int(s) for s in seeds],

@@ -494,8 +494,10 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
         info = {**info, "trained_now": True}
     eval_path = _eval_path(out, spec, seed)
     if not eval_path.exists():
-        refs = {tuple(k.split("|", 1)): v for k, v in refs_flat.items()}
-        refs = {(k[0], int(k[1])): v for k, v in refs.items()}
+        refs: dict[tuple[str, int], float] = {}
+        for k, v in refs_flat.items():
+            scenario, episode_seed = k.split("|", 1)
+            refs[(scenario, int(episode_seed))] = v
         t0 = time.perf_counter()
         ckpt = str(run_dir / "checkpoint.pt")
         episodes = _eval_episodes(cfg, spec)
