@@ -76,9 +76,10 @@ def test_splits_disjoint() -> None:
 @pytest.mark.parametrize("name", [s.name for s in SCENARIOS])
 def test_episode_format(name: str) -> None:
     scenario = short(name)
-    data = dataset.generate_episode(scenario, 1)
+    data = dataset.generate_episode(scenario, 1, relabel=True)
     n = len(data["frame"])
     assert n == 4
+    assert set(data) == set(dataset.keys(relabel=True)) == set(dataset._SHAPES)
     for key, (shape, dtype) in dataset._SHAPES.items():
         assert data[key].shape == (n, *shape), key
         assert data[key].dtype == np.dtype(dtype), key
