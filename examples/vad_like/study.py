@@ -13,7 +13,9 @@ interrupted study resumes where it stopped; ``timings.json`` sums each stage's w
 1. data: highway-env episodes per scenario on the ``train`` and ``val`` seed splits, once
    per expert-noise level the runs need (the noise is *executed* by the expert, see
    :mod:`examples.vad_like.scenarios`), with seeded start perturbations (recovery data,
-   :class:`~examples.vad_like.sim.StartPerturbation`); cached under ``<out>/data``;
+   :class:`~examples.vad_like.sim.StartPerturbation`), and the moderate level once more
+   with the clean expert's branch labels for ``base_dart`` (DART,
+   :func:`examples.vad_like.dataset.generate`'s ``relabel``); cached under ``<out>/data``;
 2. references: the clean expert and the lane-keeping baseline (pure pursuit) on every
    test episode;
 3. runs, in the priority order of :data:`RUNS` (the primary contrast's models first, then
