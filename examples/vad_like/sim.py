@@ -60,6 +60,7 @@ __all__ = [
     "Perception",
     "StartPerturbation",
     "ego_vehicle",
+    "expert_branch",
     "heading_to_ego",
     "lane_chains",
     "make_env",
@@ -296,6 +297,70 @@ def make_env(
     u.pgs_command = _route_command(road.network, start_lane, route)
     u.pgs_scenario = scenario
     return env
+
+
+def expert_branch(
+    env: Any,
+    steps: int,
+    *,
+    target_speed: float,
+    sensing_range: float | None = EXPERT_RANGE,
+) -> tuple[np.ndarray, bool]:
+    """The clean expert's next ``steps`` policy steps (0.5 s each) from ``env``'s ego state.
+
+    The whole simulator is copied (``copy.deepcopy``, its random state included); in the
+    copy the ego, whatever drives it (a closed-loop controller, a noisy expert), becomes a
+    clean :class:`ExpertIDM` at the same position, heading and speed, heading for the
+    nearest lane's centre and, when the episode has a route (``pgs_route``), its
+    destination. ``env`` itself is not touched. This is the labelling step of DAgger:
+    the expert's answer in a state the model drove to. A fresh expert has no lane change
+    under way (it heads for the nearest lane); to keep a noisy expert's own intentions
+    and only switch its noise off, use the DART branch of
+    :func:`examples.vad_like.dataset.generate_episode` (``relabel=True``) instead.
+
+    Args:
+        env: a :func:`make_env` environment (either kind), at any point of its episode.
+        steps: policy steps to drive.
+        target_speed: the expert's desired speed (its episode's, m/s).
+        sensing_range: the expert's sensing range (:func:`make_env`'s).
+
+    Returns:
+        (steps, 2) world positions of the branch's ego after each step, and whether it
+        crashed.
+    """
+    import copy
+
+    branch: Any = copy.deepcopy(env.unwrapped)
+    # A closed-loop runner hooks its controller into ``road.step`` as an instance
+    # attribute, a closure over the *original* road: drop it, or the branch would drive
+    # the real episode.
+    branch.road.__dict__.pop("step", None)
+    road = branch.road
+    old = branch.vehicle
+    lane_index = road.network.get_closest_lane_index(old.position, old.heading)
+    ego = ExpertIDM(
+        road,
+        np.array(old.position, dtype=float),
+        float(old.heading),
+        float(old.speed),
+        target_lane_index=lane_index,
+        target_speed=float(target_speed),
+    )
+    ego.sensing_range = sensing_range
+    route = getattr(branch, "pgs_route", None)
+    if route:
+        path = road.network.shortest_path(lane_index[1], route[-1][1])
+        ego.route = [lane_index] + [(path[i], path[i + 1], None) for i in range(len(path) - 1)]
+    road.vehicles[road.vehicles.index(old)] = ego
+    branch.controlled_vehicles = [ego]
+    xy = np.zeros((steps, 2))
+    crashed = False
+    for j in range(steps):
+        branch.step(None)
+        xy[j] = ego.position
+        crashed = crashed or bool(ego.crashed)
+    branch.close()
+    return xy, crashed
 
 
 class _SensingRoad:

@@ -90,6 +90,50 @@ def test_policy_episode_is_deterministic_by_seed() -> None:
     np.testing.assert_array_equal(a.log.position, b.log.position)
 
 
+@pytest.mark.parametrize("scenario", ["merge", "overtake", "highway", "roundabout"])
+def test_expert_branch_from_the_control_start_is_the_experts_own_future(scenario: str) -> None:
+    from examples.vad_like.sim import expert_branch
+
+    sc = scenario_by_name(scenario)
+    expert = make_env(sc, 4).unwrapped
+    control = make_env(sc, 4, for_control=True)
+    start = control.unwrapped.vehicle.position.copy()
+    xy, crashed = expert_branch(control, 6, target_speed=expert.vehicle.target_speed)
+    logged = []
+    for _ in range(6):
+        expert.step(None)
+        logged.append(expert.vehicle.position.copy())
+    np.testing.assert_array_equal(xy, np.array(logged))
+    assert not crashed
+    np.testing.assert_array_equal(control.unwrapped.vehicle.position, start)
+
+
+def test_expert_branches_leave_a_closed_loop_episode_alone() -> None:
+    from examples.vad_like.sim import expert_branch
+
+    class Branching(LaneKeepPolicy):
+        """Lane keeping that also branches the expert at every frame (DAgger labels)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.branches: list[np.ndarray] = []
+
+        def plan(self, env: Any, frame: int) -> np.ndarray:
+            xy, _ = expert_branch(env, 3, target_speed=20.0)
+            self.branches.append(xy)
+            return super().plan(env, frame)
+
+    cfg = EpisodeConfig(duration=3.0)
+    plain = run_episode(LaneKeepPolicy(), "merge", SEED, cfg, reference_distance=30.0)
+    policy = Branching()
+    branched = run_episode(policy, "merge", SEED, cfg, reference_distance=30.0)
+    np.testing.assert_array_equal(plain.log.position, branched.log.position)
+    np.testing.assert_array_equal(plain.log.speed, branched.log.speed)
+    assert len(policy.branches) == 6
+    # every branch starts where the ego is and drives forward
+    assert all(np.isfinite(b).all() and b[-1, 0] > b[0, 0] for b in policy.branches)
+
+
 def test_left_plan_moves_the_ego_left() -> None:
     """Sign convention end to end: +y in the ego frame (left) must become a left turn."""
 
