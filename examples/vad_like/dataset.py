@@ -268,18 +268,12 @@ def _clean_branch(env: Any) -> tuple[np.ndarray, bool]:
     Returns:
         (T, 2) world positions of the branch's ego, and whether it crashed.
     """
+    from .sim import drive_copy
+
     branch = copy.deepcopy(env)
-    ego = branch.vehicle
-    if hasattr(ego, "noise"):
-        ego.noise = ExpertNoise()
-    xy = np.zeros((T, 2))
-    crashed = False
-    for j in range(T):
-        branch.step(None)
-        xy[j] = branch.vehicle.position
-        crashed = crashed or bool(branch.vehicle.crashed)
-    branch.close()
-    return xy, crashed
+    if hasattr(branch.vehicle, "noise"):
+        branch.vehicle.noise = ExpertNoise()
+    return drive_copy(branch, T)
 
 
 _SHAPES: dict[str, tuple[tuple[int, ...], Any]] = {

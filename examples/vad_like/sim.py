@@ -59,6 +59,7 @@ __all__ = [
     "PerceivedLanes",
     "Perception",
     "StartPerturbation",
+    "drive_copy",
     "ego_vehicle",
     "expert_branch",
     "heading_to_ego",
@@ -353,6 +354,16 @@ def expert_branch(
         ego.route = [lane_index] + [(path[i], path[i + 1], None) for i in range(len(path) - 1)]
     road.vehicles[road.vehicles.index(old)] = ego
     branch.controlled_vehicles = [ego]
+    return drive_copy(branch, steps)
+
+
+def drive_copy(branch: Any, steps: int) -> tuple[np.ndarray, bool]:
+    """Step a copied environment ``steps`` policy steps with no action; close it.
+
+    Returns:
+        (steps, 2) world positions of its ego after each step, and whether it crashed.
+    """
+    ego = branch.vehicle
     xy = np.zeros((steps, 2))
     crashed = False
     for j in range(steps):
