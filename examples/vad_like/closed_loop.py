@@ -554,6 +554,7 @@ def run_episode(
     *,
     reference_distance: float | None = None,
     train_seed: int | None = None,
+    on_frame: Callable[[Any, int], None] | None = None,
 ) -> EpisodeResult:
     """Run one closed-loop episode of ``policy`` and score it.
 
@@ -567,6 +568,9 @@ def run_episode(
             :func:`run_expert` first.
         train_seed: training seed of the model, stored in the log for the hierarchical
             bootstrap.
+        on_frame: called as ``on_frame(env, frame)`` at every 2 Hz frame, before the
+            policy plans (e.g. to log the state and label it, DAgger); it must leave the
+            environment as it found it (:func:`examples.vad_like.sim.expert_branch` does).
 
     Returns:
         :class:`EpisodeResult`.
@@ -608,6 +612,8 @@ def run_episode(
     lanes = _lane_polylines(u) if cfg.record else []
     frame = 0
     while tracker.stop_reason() is None:
+        if on_frame is not None:
+            on_frame(env, frame)
         plan = np.asarray(policy.plan(env, frame), dtype=np.float64)
         if plan.ndim != 2 or plan.shape[-1] != 2 or not np.isfinite(plan).all():
             plan = np.zeros((2, 2))  # a broken plan brakes

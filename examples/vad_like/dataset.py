@@ -103,6 +103,7 @@ __all__ = [
     "collate",
     "generate",
     "generate_episode",
+    "generate_policy_episode",
     "keys",
     "to_tensors",
 ]
@@ -248,6 +249,102 @@ def generate_episode(
             ),
             "ego_future_mask": np.ones((T,), dtype=bool),
             "decision": np.array(decision),
+            "scenario": np.array(sid, dtype=np.int64),
+            "seed": np.array(seed, dtype=np.int64),
+            "frame": np.array(k, dtype=np.int64),
+        }
+        for key in names:
+            out[key].append(full[key])
+    return {key: _stack(key, vals) for key, vals in out.items()}
+
+
+def generate_policy_episode(
+    policy: Any,
+    scenario: Scenario,
+    seed: int,
+    *,
+    perception: Any = None,
+    episode: Any = None,
+) -> dict[str, np.ndarray]:
+    """DAgger data: the states ``policy`` drives to in closed loop, labelled by the expert.
+
+    ``policy`` drives the episode through :func:`examples.vad_like.closed_loop.run_episode`
+    (until it ends, crashes or leaves the road). At every 2 Hz frame, before the policy
+    plans, the frame is perceived as in :func:`generate_episode` (the same perception
+    random stream) and labelled by :func:`examples.vad_like.sim.expert_branch`: the clean
+    expert's next ``T`` steps from the ego's state, with the episode's expert target
+    speed. Frames whose branch crashes are dropped.
+
+    Args:
+        policy: a closed-loop policy (``name``, ``reset(env, seed)``, ``plan(env, frame)``).
+        scenario: the scenario.
+        seed: the episode seed.
+        perception: a :class:`~examples.vad_like.sim.Perception` (default: mild errors).
+        episode: a :class:`~examples.vad_like.closed_loop.EpisodeConfig` (default: the
+            scenario's duration, pure pursuit).
+
+    Returns:
+        dict over :func:`keys` ``(relabel=True)`` of arrays with a leading frame axis;
+        ``ego_future``, ``ego_future_clean`` and ``ego_future_expert`` all hold the
+        expert's label. ``agent_future_mask`` is False for steps past the episode's end.
+    """
+    from . import sim
+    from .closed_loop import EpisodeConfig, run_episode
+
+    if perception is None:
+        perception = sim.Perception()
+    episode = episode or EpisodeConfig(duration=scenario.duration, controller="pure_pursuit")
+    target_speed = float(sim.make_env(scenario, seed).unwrapped.vehicle.target_speed)
+    frames: list[dict[str, Any]] = []
+
+    def record(env: Any, k: int) -> None:
+        u = env.unwrapped
+        ego = u.vehicle
+        rng = np.random.default_rng([int(seed), k, 0x9E7])
+        sample, ids, _ = sim._observe(env, perception, rng)
+        xy, crashed = sim.expert_branch(env, T, target_speed=target_speed)
+        lane_now = ego.lane_index
+        lane_end = u.road.network.get_closest_lane_index(xy[-1])
+        frames.append(
+            {
+                "sample": sample,
+                "ids": ids,
+                "ego_xy": np.array(ego.position, dtype=float),
+                "ego_h": float(ego.heading),
+                "world": {id(v): v.position.copy() for v in sim.perceivable(u.road, ego)},
+                "branch": xy,
+                "crashed": crashed,
+                "decision": lane_now is not None and lane_end != lane_now,
+            }
+        )
+
+    run_episode(policy, scenario, seed, episode, reference_distance=1.0, on_frame=record)
+    names = keys(relabel=True)
+    out: dict[str, list[np.ndarray]] = {key: [] for key in names}
+    sid = scenario_index(scenario)
+    for k, fr in enumerate(frames):
+        if fr["crashed"]:
+            continue
+        label = sim.world_to_ego(fr["branch"], fr["ego_xy"], fr["ego_h"]).astype(np.float32)
+        a_future = np.zeros((MAX_AGENTS, T, 2), dtype=np.float32)
+        a_mask = np.zeros((MAX_AGENTS, T), dtype=bool)
+        for slot, vid in enumerate(fr["ids"]):
+            for j in range(T):
+                if k + 1 + j >= len(frames):
+                    break
+                xy = frames[k + 1 + j]["world"].get(vid)
+                if xy is not None:
+                    a_future[slot, j] = sim.world_to_ego(xy, fr["ego_xy"], fr["ego_h"])
+                    a_mask[slot, j] = True
+        full = {
+            **fr["sample"],
+            "agent_future": a_future,
+            "agent_future_mask": a_mask,
+            "ego_future": label,
+            "ego_future_clean": label,
+            "ego_future_expert": label,
+            "ego_future_mask": np.ones((T,), dtype=bool),
+            "decision": np.array(fr["decision"]),
             "scenario": np.array(sid, dtype=np.int64),
             "seed": np.array(seed, dtype=np.int64),
             "frame": np.array(k, dtype=np.int64),

@@ -134,6 +134,22 @@ def test_expert_branches_leave_a_closed_loop_episode_alone() -> None:
     assert all(np.isfinite(b).all() and b[-1, 0] > b[0, 0] for b in policy.branches)
 
 
+def test_on_frame_sees_every_frame_before_the_plan() -> None:
+    seen: list[int] = []
+    cfg = EpisodeConfig(duration=2.0)
+    plain = run_episode(LaneKeepPolicy(), "merge", SEED, cfg, reference_distance=30.0)
+    hooked = run_episode(
+        LaneKeepPolicy(),
+        "merge",
+        SEED,
+        cfg,
+        reference_distance=30.0,
+        on_frame=lambda env, k: seen.append(k),
+    )
+    assert seen == [0, 1, 2, 3]
+    np.testing.assert_array_equal(plain.log.position, hooked.log.position)
+
+
 def test_left_plan_moves_the_ego_left() -> None:
     """Sign convention end to end: +y in the ego frame (left) must become a left turn."""
 

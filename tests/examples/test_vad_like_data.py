@@ -233,6 +233,32 @@ def test_branch_labels_leave_the_episode_alone_and_recover_from_the_noise() -> N
     assert np.abs(expert - centre)[:, end, 1].mean() < np.abs(noisy - centre)[:, end, 1].mean()
 
 
+@pytest.mark.slow
+def test_policy_episode_frame_zero_is_the_experts_and_labels_follow_the_expert() -> None:
+    """DAgger data start where the expert's do: the first sample is the clean expert's.
+
+    At the start the policy and the expert are in the same state, so perception and label
+    of frame 0 agree bit for bit.
+    """
+    from examples.vad_like.closed_loop import LaneKeepPolicy
+
+    scenario = short("merge", 5.0)
+    data = dataset.generate_policy_episode(LaneKeepPolicy(), scenario, 4)
+    expert = dataset.generate_episode(scenario, 4, noise=ExpertNoise())
+    assert set(data) == set(dataset.keys(relabel=True))
+    assert len(data["frame"]) == 10
+    np.testing.assert_array_equal(data["frame"], np.arange(10))
+    for key in dataset.KEYS:
+        if key not in ("agent_future", "agent_future_mask", "decision"):
+            np.testing.assert_array_equal(data[key][0], expert[key][0], err_msg=key)
+    np.testing.assert_array_equal(data["ego_future"], data["ego_future_expert"])
+    # the labels start at the ego and drive forward along the road
+    assert (data["ego_future"][:, 0, 0] > 0).all()
+    assert (np.diff(data["ego_future"][..., 0], axis=-1) > 0).all()
+    # the last frames' agent futures run past the episode's end: masked, never invented
+    assert not data["agent_future_mask"][-1].any()
+
+
 def test_branch_labels_have_their_own_cache_file(tmp_path) -> None:
     scenario = short("merge", 1.0)
     plain = dataset.cache_path([scenario], [0, 1], directory=tmp_path)
