@@ -78,7 +78,7 @@ PRIMARY = ("all", "base", ("merge", "overtake"), "moderate")
 """The primary contrast: (variant, reference, scenarios averaged, noise)."""
 
 
-TRAIN_OVERRIDES = ("balance", "epochs", "label", "oversample")
+TRAIN_OVERRIDES = ("balance", "dagger", "epochs", "label", "oversample")
 """The training-rule fields a :class:`RunSpec` may override (``RunSpec.train``)."""
 
 
@@ -98,7 +98,9 @@ class RunSpec:
             (``{"balance": 0.0, "oversample": 3}``: the previous study's sampler, for the
             ``base_unbal`` control; ``{"label": "ego_future_expert"}``: the clean expert's
             labels on the noisy expert's states (DART), ``base_dart``; ``{"epochs": 32}``:
-            twice the budget, the convergence checks).
+            twice the budget, the convergence checks; ``{"dagger": "base_dart"}``: add the
+            states that run's seeds drive to on the training episodes, labelled by the
+            clean expert, ``base_dagger``).
 
     Raises:
         ValueError: ``train`` has a key outside :data:`TRAIN_OVERRIDES`.
@@ -163,11 +165,26 @@ CHECKS: tuple[RunSpec, ...] = (
     RunSpec(
         "base_dart_e32", "base", tier=6, seeds=5, train={"label": "ego_future_expert", "epochs": 32}
     ),
+    RunSpec(
+        "base_dagger",
+        "base",
+        tier=6,
+        seeds=5,
+        train={"label": "ego_future_expert", "dagger": "base_dart"},
+    ),
 )
-"""The convergence checks (``--checks``): the primary contrast's two models and the DART
-competence check with twice the epoch budget under the same rule (the cosine schedule
-stretched to 32 epochs, the same early stopping). They run after :data:`RUNS`, outside the
-full study's two-hour budget, and the report includes whatever of them is finished."""
+"""The checks outside the two-hour budget (``--checks``), run after :data:`RUNS`; the
+report includes whatever of them is finished.
+
+* Convergence: the primary contrast's two models and the DART competence check with twice
+  the epoch budget under the same rule (the cosine schedule stretched to 32 epochs, the
+  same early stopping).
+* DAgger (``base_dagger``): one iteration. ``base_dart``'s seeds drive the training
+  episodes in closed loop (seed ``i % n`` drives episode ``i`` of each scenario); every
+  frame they reach is labelled by the clean expert
+  (:func:`examples.vad_like.dataset.generate_policy_episode`); Base trains on the DART
+  data plus these, and validates on the DART validation data.
+"""
 
 PAPER_NAMES = {
     "base": "PGS_Base",
@@ -185,6 +202,7 @@ PAPER_NAMES = {
     "base_e32": "convergence: Base, 32-epoch budget",
     "all_e32": "convergence: PGS_All, 32-epoch budget",
     "base_dart_e32": "convergence: Base, DART labels, 32-epoch budget",
+    "base_dagger": "competence: Base, DART + one DAgger iteration",
 }
 PAPER_TABLE3 = {  # Avg. L2, Merging, Overtaking, Mean (Bench2Drive, the paper's Table 3)
     "base": (0.87, 16.46, 13.33, 14.89),
@@ -343,13 +361,79 @@ def _eval_episodes(cfg: StudyConfig, spec: RunSpec) -> list[tuple[str, int]]:
 
 
 # ----------------------------------------------------------------------------- data
-def _data_key(spec: RunSpec) -> tuple[str, bool]:
-    """The data a run trains on: ``(noise level, clean-expert branch labels needed)``.
+def _data_key(spec: RunSpec) -> tuple[str, bool, str | None]:
+    """The data a run trains on: ``(noise level, branch labels, DAgger source run)``.
 
     Branch labels (:func:`examples.vad_like.dataset.generate`'s ``relabel``) are needed
-    by ``label="ego_future_expert"``.
+    by ``label="ego_future_expert"``; ``train["dagger"]`` names the run whose seeds drive
+    the DAgger rollouts added to the training data.
     """
-    return spec.noise, spec.train.get("label") == "ego_future_expert"
+    dagger = spec.train.get("dagger")
+    return spec.noise, spec.train.get("label") == "ego_future_expert", dagger
+
+
+def _spec(name: str, noise: str) -> RunSpec:
+    for r in (*RUNS, *CHECKS):
+        if r.name == name and r.noise == noise:
+            return r
+    raise ValueError(f"no run {name!r} at noise {noise!r}")
+
+
+_POLICIES: dict[str, Any] = {}
+
+
+def _dagger_job(args: tuple[str, str, int, int]) -> dict[str, Any]:
+    from .closed_loop import ModelPolicy
+    from .dataset import generate_policy_episode
+    from .scenarios import scenario_by_name
+    from .train import load_checkpoint
+
+    ckpt, scenario, seed, train_seed = args
+    import torch
+
+    torch.set_num_threads(1)
+    if ckpt not in _POLICIES:
+        _POLICIES[ckpt] = load_checkpoint(ckpt)[0]
+    policy = ModelPolicy(_POLICIES[ckpt], name=f"dagger_s{train_seed}")
+    return generate_policy_episode(policy, scenario_by_name(scenario), seed)
+
+
+def _dagger_data(cfg: StudyConfig, out: Path, source: RunSpec, workers: int) -> dict[str, Any]:
+    """One DAgger iteration's data: ``source``'s seeds drive the training episodes.
+
+    Cached under ``<out>/data``, keyed by the episodes and the checkpoints' bytes.
+    """
+    import hashlib
+
+    import torch
+
+    from .dataset import VERSION, keys
+
+    n = min(source.seeds, cfg.seeds or source.seeds)
+    ckpts = [str(_run_dir(out, source, k) / "checkpoint.pt") for k in range(n)]
+    digest = hashlib.sha256()
+    for c in ckpts:
+        digest.update(Path(c).read_bytes())
+    digest.update(json.dumps([VERSION, cfg.train_episodes, cfg.duration]).encode())
+    path = out / "data" / f"dagger-{source.name}-{digest.hexdigest()[:20]}.pt"
+    if path.exists():
+        return torch.load(path, weights_only=True)
+    jobs = [
+        (ckpts[i % n], name, s, i % n)
+        for name, count in cfg.train_episodes
+        for i, s in enumerate(split_seeds("train", count))
+    ]
+    if workers > 1:
+        with mp.get_context("fork").Pool(workers) as pool:
+            parts = pool.map(_dagger_job, jobs, chunksize=1)
+    else:
+        parts = [_dagger_job(j) for j in jobs]
+    data = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in keys(relabel=True)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
+    return data
 
 
 def _data(
@@ -380,30 +464,37 @@ def _data(
     return {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
 
 
-_DATA: dict[tuple[str, bool], tuple[dict[str, Any], dict[str, Any]]] = {}
+_DATA: dict[tuple[str, bool, str | None], tuple[dict[str, Any], dict[str, Any]]] = {}
 
 
 def _ensure_data(
     cfg: StudyConfig,
     out: Path,
-    keys: Sequence[tuple[str, bool]],
+    keys: Sequence[tuple[str, bool, str | None]],
     workers: int,
     timer: _Timer,
 ) -> None:
+    import torch
+
     for key in keys:
         if key in _DATA:
             continue
-        noise, relabel = key
+        noise, relabel, dagger = key
         t0 = time.perf_counter()
-        _DATA[key] = (
+        train, val = (
             _data(cfg, out, noise, "train", workers, relabel),
             _data(cfg, out, noise, "val", workers, relabel),
         )
+        if dagger is not None:
+            extra = _dagger_data(cfg, out, _spec(dagger, noise), workers)
+            train = {k: torch.cat([train[k], extra[k]]) for k in train}
+        _DATA[key] = (train, val)
         dt = time.perf_counter() - t0
         timer.add("data_s", dt)
         tr = _DATA[key][0]
         _log(
-            f"data {noise}{' + clean-expert branch labels' if relabel else ''}: "
+            f"data {noise}{' + clean-expert branch labels' if relabel else ''}"
+            f"{f' + DAgger rollouts of {dagger}' if dagger else ''}: "
             f"{len(tr['frame'])} training samples "
             f"({int(tr['decision'].sum())} decision frames), {dt:.0f} s"
         )
@@ -633,14 +724,34 @@ def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
     pending = [(s, k) for s, k in todo if not _eval_path(out, s, k).exists()]
     if not pending:
         return
+
     # Every noise level's data first (forked workers share it), then one pool over all
     # pending runs in priority order: no core idles at a tier's end.
-    need = sorted(
-        {_data_key(s) for s, k in pending if not (_run_dir(out, s, k) / "checkpoint.pt").exists()}
-    )
+    def untrained(s: RunSpec, k: int) -> bool:
+        return not (_run_dir(out, s, k) / "checkpoint.pt").exists()
+
+    # Runs on DAgger data wait for the runs that drive their rollouts: a second phase.
+    later = [(s, k) for s, k in pending if _data_key(s)[2] is not None and untrained(s, k)]
     _DATA.clear()  # data of this study only (another call may have held another's)
-    _ensure_data(cfg, out, need, workers, timer)
-    lap("setup_wall_s")
+    for phase in ([p for p in pending if p not in later], later):
+        if not phase:
+            continue
+        need = sorted({_data_key(s) for s, k in phase if untrained(s, k)}, key=str)
+        _ensure_data(cfg, out, need, workers, timer)
+        lap("setup_wall_s")
+        _run_pool(cfg, out, phase, refs_flat, workers, timer, lap)
+
+
+def _run_pool(
+    cfg: StudyConfig,
+    out: Path,
+    pending: list[tuple[RunSpec, int]],
+    refs_flat: dict[str, float],
+    workers: int,
+    timer: _Timer,
+    lap: Any,
+) -> None:
+    """Train and evaluate ``pending`` in one pool, in order (forked: workers share the data)."""
     args = [(cfg, str(out), s, k, refs_flat) for s, k in pending]
     for tier in sorted({s.tier for s, _ in pending}):
         names = [f"{s.key}/s{k}" for s, k in pending if s.tier == tier]
@@ -878,6 +989,7 @@ def analyse(bundle: dict[str, Any]) -> dict[str, Any]:
         ("all_e32@moderate", "all@moderate", "convergence: All, 32 - 16 epoch budget"),
         ("all_e32@moderate", "base_e32@moderate", "primary contrast at 32 epochs"),
         ("base_dart_e32@moderate", "base_dart@moderate", "convergence: DART, 32 - 16 epochs"),
+        ("base_dagger@moderate", "base_dart@moderate", "DAgger: one iteration over DART"),
     ]
     for a, b, label in pairs:
         c = _contrast(bundle, a, b, ability, n_boot)
@@ -976,7 +1088,13 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
         "| model | seeds | highway | merge | overtake | per-seed (highway; merge; overtake) |",
         "|---|---|---|---|---|---|",
     ]
-    competence = ("base@clean", "base_dart@moderate", "base@moderate", "base_unbal@moderate")
+    competence = (
+        "base@clean",
+        "base_dart@moderate",
+        "base_dagger@moderate",
+        "base@moderate",
+        "base_unbal@moderate",
+    )
     checks = ("base_e32@moderate", "base_dart_e32@moderate")
     for key in (*competence, "base_ego@moderate", *checks):
         c = cells.get(key)

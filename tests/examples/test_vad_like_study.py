@@ -163,6 +163,7 @@ def test_the_competence_and_convergence_checks_are_in_the_full_study() -> None:
     assert e32.variant == "base" and e32.train == {"epochs": 32} and e32.seeds >= 3
     assert by_key["all_e32@moderate"].train == {"epochs": 32}
     assert by_key["base_dart_e32@moderate"].train == {**dart.train, "epochs": 32}
+    assert by_key["base_dagger@moderate"].train == {**dart.train, "dagger": "base_dart"}
     assert min(c.tier for c in CHECKS) > max(r.tier for r in RUNS)  # the last to run
     assert not {c.key for c in CHECKS} & {r.key for r in FULL.runs}  # outside its budget
 
@@ -259,7 +260,8 @@ def test_a_tiny_study_with_branch_labels_and_a_check_runs_resumes_and_reports(
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
     dart = next(r for r in study.RUNS if r.name == "base_dart")
     check = dataclasses.replace(study.CHECKS[0], train={"epochs": 2})
-    monkeypatch.setattr(study, "CHECKS", (check,))
+    dagger = next(c for c in study.CHECKS if c.name == "base_dagger")
+    monkeypatch.setattr(study, "CHECKS", (check, dagger))
     cfg = dataclasses.replace(
         study.QUICK,
         train_episodes=(("merge", 1),),
@@ -270,7 +272,7 @@ def test_a_tiny_study_with_branch_labels_and_a_check_runs_resumes_and_reports(
         epochs=1,
         max_steps=2,
         d_model=16,
-        runs=(dart, check),
+        runs=(dart, check, dagger),
         seeds=1,
     )
     out = tmp_path / "out"
@@ -283,6 +285,10 @@ def test_a_tiny_study_with_branch_labels_and_a_check_runs_resumes_and_reports(
     # The run trained on branch-labelled data: the cache holds a relabelled file.
     cached = [torch.load(p, weights_only=True) for p in (out / "data").glob("*.pt")]
     assert any("ego_future_expert" in d for d in cached)
+    # DAgger: base_dart's seed-0 model drove the training episode; its states were added.
+    assert len(list((out / "data").glob("dagger-base_dart-*.pt"))) == 1
+    with_dagger = json.loads((study._run_dir(out, dagger, 0) / "summary.json").read_text())
+    assert with_dagger["train_samples_per_epoch"] > info["train_samples_per_epoch"]
     timings = json.loads((out / "timings.json").read_text())
     assert timings["checks_wall_s"] > 0 and timings["runs_wall_s"] > 0
     # A resume finds everything done and trains nothing.
@@ -292,7 +298,9 @@ def test_a_tiny_study_with_branch_labels_and_a_check_runs_resumes_and_reports(
     # Reported without --checks, the finished check is still in the bundle.
     plain = dataclasses.replace(cfg, runs=(dart,))
     res = study.report(plain, out)
-    assert {"base_dart@moderate", "base_e32@moderate"} <= set(res["bundle"]["runs"])
+    assert {"base_dart@moderate", "base_e32@moderate", "base_dagger@moderate"} <= set(
+        res["bundle"]["runs"]
+    )
     assert "competence: Base, clean labels" in res["tables"]
     assert study.status(plain, res["bundle"])["complete"]
 
