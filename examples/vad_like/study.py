@@ -1293,7 +1293,10 @@ def _results_md(bundle: dict[str, Any], res: dict[str, Any], text: str, path: Pa
         "DAgger: no model in the loop, the expert's own corrections are the labels). "
         "`base_dart` trains Base on the moderate data's states with the *clean* expert's "
         "labels (DART proper): at every sample frame the simulator is copied, the copy's "
-        "expert drives 3 s with its noise off, and that future is the label.",
+        "expert drives 3 s with its noise off, and that future is the label. `base_dagger` "
+        "(a check) adds one DAgger iteration: `base_dart`'s seeds drive the training "
+        "episodes in closed loop and the clean expert, put in the ego's place in a copy of "
+        "the simulator, labels every frame they reach.",
         f"- Training: the same rule for every model: at most {cfg_d['epochs']} epochs, early "
         f"stopping on the validation loss with patience {cfg_d['patience']} (an improvement is "
         f"a drop by more than {100 * cfg_d.get('min_delta', 0.0):.1f} % of the best loss; best "
