@@ -228,14 +228,9 @@ def generate_episode(
         # or the lane id changing within it (merging, exits).
         window = np.arange(k, k + T + 1)
         decision = bool(changing[window].any() or len(set(lane_id[window].tolist())) > 1)
-        a_future = np.zeros((MAX_AGENTS, T, 2), dtype=np.float32)
-        a_mask = np.zeros((MAX_AGENTS, T), dtype=bool)
-        for slot, vid in enumerate(agent_ids[k]):
-            for j, f in enumerate(fut):
-                xy = world[f].get(vid)
-                if xy is not None:
-                    a_future[slot, j] = sim.world_to_ego(xy, ego_xy[k], ego_h[k])
-                    a_mask[slot, j] = True
+        a_future, a_mask = _agent_futures(
+            agent_ids[k], [world[f] for f in fut], ego_xy[k], ego_h[k]
+        )
         full = {
             **sample,
             "agent_future": a_future,
@@ -294,7 +289,8 @@ def generate_policy_episode(
     if perception is None:
         perception = sim.Perception()
     episode = episode or EpisodeConfig(duration=scenario.duration, controller="pure_pursuit")
-    target_speed = float(sim.make_env(scenario, seed).unwrapped.vehicle.target_speed)
+    expert_env: Any = sim.make_env(scenario, seed).unwrapped
+    target_speed = float(expert_env.vehicle.target_speed)
     frames: list[dict[str, Any]] = []
 
     def record(env: Any, k: int) -> None:
@@ -326,16 +322,8 @@ def generate_policy_episode(
         if fr["crashed"]:
             continue
         label = sim.world_to_ego(fr["branch"], fr["ego_xy"], fr["ego_h"]).astype(np.float32)
-        a_future = np.zeros((MAX_AGENTS, T, 2), dtype=np.float32)
-        a_mask = np.zeros((MAX_AGENTS, T), dtype=bool)
-        for slot, vid in enumerate(fr["ids"]):
-            for j in range(T):
-                if k + 1 + j >= len(frames):
-                    break
-                xy = frames[k + 1 + j]["world"].get(vid)
-                if xy is not None:
-                    a_future[slot, j] = sim.world_to_ego(xy, fr["ego_xy"], fr["ego_h"])
-                    a_mask[slot, j] = True
+        later = [f["world"] for f in frames[k + 1 : k + 1 + T]]
+        a_future, a_mask = _agent_futures(fr["ids"], later, fr["ego_xy"], fr["ego_h"])
         full = {
             **fr["sample"],
             "agent_future": a_future,
@@ -352,6 +340,27 @@ def generate_policy_episode(
         for key in names:
             out[key].append(full[key])
     return {key: _stack(key, vals) for key, vals in out.items()}
+
+
+def _agent_futures(
+    ids: Sequence[int], worlds: Sequence[dict[int, np.ndarray]], ego_xy: Any, ego_h: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(MAX_AGENTS, T, 2) futures in the ego frame and their (MAX_AGENTS, T) mask.
+
+    ``worlds[j]`` maps a vehicle id to its world position at future step ``j``; fewer
+    than ``T`` worlds (the episode ended) leave the remaining steps masked.
+    """
+    from .sim import world_to_ego
+
+    a_future = np.zeros((MAX_AGENTS, T, 2), dtype=np.float32)
+    a_mask = np.zeros((MAX_AGENTS, T), dtype=bool)
+    for slot, vid in enumerate(ids):
+        for j, world in enumerate(worlds[:T]):
+            xy = world.get(vid)
+            if xy is not None:
+                a_future[slot, j] = world_to_ego(xy, ego_xy, ego_h)
+                a_mask[slot, j] = True
+    return a_future, a_mask
 
 
 def keys(relabel: bool = False) -> tuple[str, ...]:
