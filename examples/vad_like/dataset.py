@@ -101,10 +101,12 @@ __all__ = [
     "cache_dir",
     "cache_path",
     "collate",
+    "concat_episodes",
     "generate",
     "generate_episode",
     "generate_policy_episode",
     "keys",
+    "save_data",
     "to_tensors",
 ]
 
@@ -289,8 +291,9 @@ def generate_policy_episode(
     if perception is None:
         perception = sim.Perception()
     episode = episode or EpisodeConfig(duration=scenario.duration, controller="pure_pursuit")
-    expert_env: Any = sim.make_env(scenario, seed).unwrapped
-    target_speed = float(expert_env.vehicle.target_speed)
+    expert_env: Any = sim.make_env(scenario, seed)
+    target_speed = float(expert_env.unwrapped.vehicle.target_speed)
+    expert_env.close()
     frames: list[dict[str, Any]] = []
 
     def record(env: Any, k: int) -> None:
@@ -538,7 +541,6 @@ def generate(
         relabel=relabel,
         directory=directory,
     )
-    folder = path.parent
     if cache and path.exists():
         return torch.load(path, weights_only=True)
 
@@ -562,16 +564,32 @@ def generate(
         if pool is not None:
             pool.close()
             pool.join()
-    ordered = [results[(sc.name, s)] for sc in scenarios for s in seeds]
-    stacked = {k: torch.from_numpy(np.concatenate([d[k] for d in ordered])) for k in keys(relabel)}
+    stacked = concat_episodes([results[(sc.name, s)] for sc in scenarios for s in seeds])
     if stats is not None:
         stats.update(timing)
     if cache:
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        torch.save(stacked, tmp)
-        os.replace(tmp, path)
+        save_data(stacked, path)
     return stacked
+
+
+def concat_episodes(episodes: Sequence[dict[str, np.ndarray]]) -> dict[str, Tensor]:
+    """Episodes' samples (numpy, one dict per episode, the same keys) as one tensor dict.
+
+    Raises:
+        ValueError: ``episodes`` is empty.
+    """
+    if not episodes:
+        raise ValueError("`episodes` is empty")
+    return {k: torch.from_numpy(np.concatenate([d[k] for d in episodes])) for k in episodes[0]}
+
+
+def save_data(data: dict[str, Tensor], path: str | os.PathLike[str]) -> None:
+    """``torch.save`` to ``path`` through a temporary file, so readers never see half of it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".tmp{os.getpid()}")
+    torch.save(data, tmp)
+    os.replace(tmp, path)
 
 
 class DrivingDataset(torch.utils.data.Dataset):

@@ -28,6 +28,7 @@ two environments of different kinds in an interleaved way in one process).
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -329,8 +330,6 @@ def expert_branch(
         (steps, 2) world positions of the branch's ego after each step, and whether it
         crashed.
     """
-    import copy
-
     branch: Any = copy.deepcopy(env.unwrapped)
     # A closed-loop runner hooks its controller into ``road.step`` as an instance
     # attribute, a closure over the *original* road: drop it, or the branch would drive

@@ -383,14 +383,14 @@ _POLICIES: dict[str, Any] = {}
 
 
 def _dagger_job(args: tuple[str, str, int, int]) -> dict[str, Any]:
+    import torch
+
     from .closed_loop import ModelPolicy
     from .dataset import generate_policy_episode
     from .scenarios import scenario_by_name
     from .train import load_checkpoint
 
     ckpt, scenario, seed, train_seed = args
-    import torch
-
     torch.set_num_threads(1)
     if ckpt not in _POLICIES:
         _POLICIES[ckpt] = load_checkpoint(ckpt)[0]
@@ -407,7 +407,7 @@ def _dagger_data(cfg: StudyConfig, out: Path, source: RunSpec, workers: int) -> 
 
     import torch
 
-    from .dataset import VERSION, keys
+    from .dataset import VERSION, concat_episodes, save_data
 
     n = min(source.seeds, cfg.seeds or source.seeds)
     ckpts = [str(_run_dir(out, source, k) / "checkpoint.pt") for k in range(n)]
@@ -428,11 +428,8 @@ def _dagger_data(cfg: StudyConfig, out: Path, source: RunSpec, workers: int) -> 
             parts = pool.map(_dagger_job, jobs, chunksize=1)
     else:
         parts = [_dagger_job(j) for j in jobs]
-    data = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in keys(relabel=True)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".tmp{os.getpid()}")
-    torch.save(data, tmp)
-    os.replace(tmp, path)
+    data = concat_episodes(parts)
+    save_data(data, path)
     return data
 
 
@@ -725,8 +722,8 @@ def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
     if not pending:
         return
 
-    # Every noise level's data first (forked workers share it), then one pool over all
-    # pending runs in priority order: no core idles at a tier's end.
+    # Each phase loads its data first (forked workers share it), then runs one pool over
+    # its pending runs in priority order: no core idles at a tier's end.
     def untrained(s: RunSpec, k: int) -> bool:
         return not (_run_dir(out, s, k) / "checkpoint.pt").exists()
 
@@ -1243,12 +1240,9 @@ def _tier_seconds(bundle: dict[str, Any]) -> dict[int, tuple[int, float, float]]
         for v in runs.values():
             if v.get("train_s") is None:
                 continue
-            n, tr, ev = out.get(tier_of.get(key, 0), (0, 0.0, 0.0))
-            out[tier_of.get(key, 0)] = (
-                n + 1,
-                tr + float(v["train_s"]),
-                ev + float(v.get("eval_s") or 0.0),
-            )
+            tier = tier_of.get(key, 0)
+            n, tr, ev = out.get(tier, (0, 0.0, 0.0))
+            out[tier] = (n + 1, tr + float(v["train_s"]), ev + float(v.get("eval_s") or 0.0))
     return out
 
 
