@@ -71,6 +71,7 @@ __all__ = [
     "evaluate",
     "main",
     "run_episode",
+    "run_episodes",
     "run_expert",
 ]
 
@@ -135,6 +136,8 @@ class EpisodeResult:
             length, width), ``others`` (M, 5) and ``plan`` (T, 2), all world frame
             (highway-env's y-down coordinates).
         lanes: (when recorded) world polylines of the road's lane chains.
+        slots: (topology-head models) frames the policy chose CURRENT, LEFT, RIGHT, and
+            frames without a valid slot; None otherwise.
     """
 
     log: EpisodeLog
@@ -145,15 +148,17 @@ class EpisodeResult:
     wall_s: float
     snapshots: list[dict[str, Any]] = field(default_factory=list)
     lanes: list[np.ndarray] = field(default_factory=list)
+    slots: list[int] | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-friendly summary (metrics, b2d_success, policy, progress, wall time)."""
+        """JSON-friendly summary (metrics, b2d_success, policy, progress, wall time, slots)."""
         return {
             **self.metrics.as_dict(),
             "b2d_success": self.b2d_success,
             "policy": self.policy,
             "progress": self.progress,
             "wall_s": self.wall_s,
+            "slots": self.slots,
         }
 
 
@@ -311,6 +316,12 @@ class LaneKeepPolicy:
 class ModelPolicy:
     """A trained planner: inputs from :func:`examples.vad_like.sim.observe`, as in training.
 
+    Plans one episode (:meth:`plan`) or a batch of episodes in one forward pass
+    (:meth:`plan_batch`, used by :func:`run_episodes`). For a topology head it counts, per
+    ``(scenario name, episode seed)``, how often it chose each lane slot (``slot_counts``:
+    CURRENT, LEFT, RIGHT, and frames with no valid slot), which the study keeps with the
+    episode's results.
+
     Args:
         model: a :class:`~examples.vad_like.model.VADLikePlanner` (put in eval mode).
         name: the policy's name in results.
@@ -323,6 +334,7 @@ class ModelPolicy:
         self.name = name
         self.perception_exact = perception_exact
         self._seed = 0
+        self.slot_counts: dict[tuple[str, int], list[int]] = {}
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs: Any) -> ModelPolicy:
@@ -339,20 +351,37 @@ class ModelPolicy:
 
     def plan(self, env: Any, frame: int) -> np.ndarray:
         """(T, 2) plan in the current ego frame."""
+        return self.plan_batch([env], [self._seed], [frame])[0]
+
+    def plan_batch(
+        self, envs: Sequence[Any], seeds: Sequence[int], frames: Sequence[int]
+    ) -> list[np.ndarray]:
+        """(T, 2) plans, current ego frames, for episodes ``seeds`` at ``frames``, one batch.
+
+        Each episode's perception errors are drawn from ``(seed, frame)`` alone, so a plan
+        does not depend on the other episodes of the batch (up to the float rounding of a
+        batched forward pass).
+        """
         import torch
 
         from .model import model_inputs
         from .sim import Perception, observe
 
         perception = Perception.exact() if self.perception_exact else Perception()
-        rng = np.random.default_rng([self._seed, frame, 0xC105ED])
-        sample = observe(env, perception, rng)
-        # One-sample batch. (dataset.to_tensors goes through np.ascontiguousarray, which
-        # turns the 0-d ``command`` into shape (1,); stack the arrays directly instead.)
-        batch = {k: torch.from_numpy(np.asarray(v).copy())[None] for k, v in sample.items()}
+        samples = [
+            observe(env, perception, np.random.default_rng([int(seed), int(frame), 0xC105ED]))
+            for env, seed, frame in zip(envs, seeds, frames, strict=True)
+        ]
+        batch = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}
         with torch.no_grad():
             out = self.model(**model_inputs(batch))
-        return out.ego_traj[0].double().numpy()
+        if out.ego_modes.shape[1] == 3:
+            valid = out.lanes.valid.any(dim=1)
+            chosen = torch.where(valid, out.lane_logits.argmax(dim=1), 3).tolist()
+            for env, seed, k in zip(envs, seeds, chosen, strict=True):
+                key = (str(env.unwrapped.pgs_scenario.name), int(seed))
+                self.slot_counts.setdefault(key, [0, 0, 0, 0])[k] += 1
+        return list(out.ego_traj.double().numpy())
 
 
 # ------------------------------------------------------------------------------ episodes
@@ -546,6 +575,90 @@ def _hook_frames(u: Any, tracker: _Tracker, on_frame: Callable[[], None] | None)
     road.step = step
 
 
+class _Episode:
+    """One closed-loop episode in progress: its environment, follower and bookkeeping.
+
+    :func:`run_episodes` steps several of these in lockstep (one 2 Hz frame each per
+    round); an episode only ever touches its own environment, so the results do not
+    depend on which episodes share a round.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        seed: int,
+        cfg: EpisodeConfig,
+        reference_distance: float,
+        train_seed: int | None,
+    ) -> None:
+        from .sim import make_env
+
+        self.scenario = scenario
+        self.seed = int(seed)
+        self.cfg = cfg
+        self.reference = reference_distance
+        self.train_seed = train_seed
+        self.t0 = time.perf_counter()
+        self.env = make_env(scenario, seed, for_control=True)
+        u: Any = self.env.unwrapped
+        self.u = u
+        dt = 1.0 / scenario.sim_hz
+        self.follower: Any = (
+            TrajectoryFollower(control_dt=dt)
+            if cfg.controller == "pid"
+            else PurePursuitFollower(control_dt=dt)
+        )
+        self.follower.reset()
+        self.tracker = _Tracker(self.env, cfg, dt)
+        self.plan_world: np.ndarray | None = None
+        self.snapshots: list[dict[str, Any]] = []
+        self.lanes = _lane_polylines(u) if cfg.record else []
+        self.frame = 0
+        self.cpu_s = 0.0
+        _hook_frames(u, self.tracker, self._control)
+
+    def _control(self) -> None:
+        from .sim import world_to_ego
+
+        ego = self.u.vehicle
+        plan = world_to_ego(self.plan_world, ego.position, ego.heading)
+        ahead = plan[plan[:, 0] > 0.1]
+        plan = ahead if len(ahead) >= 2 else plan[-2:]
+        accel, steer = self.follower(plan, float(ego.speed))
+        # The follower steers counter-clockwise-positive in the right-handed ego frame;
+        # highway-env's heading (y-down world) turns the other way.
+        self.u.action_type.act(to_env_action(accel, -steer))
+
+    def done(self) -> bool:
+        return self.tracker.stop_reason() is not None
+
+    def apply(self, plan: Any) -> None:
+        """Drive the next 0.5 s along ``plan`` ((T, 2), the current ego frame)."""
+        plan = np.asarray(plan, dtype=np.float64)
+        if plan.ndim != 2 or plan.shape[-1] != 2 or not np.isfinite(plan).all():
+            plan = np.zeros((2, 2))  # a broken plan brakes
+        ego = self.u.vehicle
+        self.plan_world = ego_to_world(plan, ego.position, ego.heading)
+        if self.cfg.record:
+            self.snapshots.append(_snapshot(self.u, self.tracker.time, self.plan_world))
+        self.u.step(np.zeros(2, dtype=np.float32))  # the real actions come from `_control`
+        self.frame += 1
+
+    def finish(self, policy: str) -> EpisodeResult:
+        self.env.close()
+        return _finish(
+            self.tracker,
+            self.scenario,
+            self.seed,
+            self.reference,
+            policy,
+            self.t0,
+            self.train_seed,
+            self.snapshots,
+            self.lanes,
+        )
+
+
 def run_episode(
     policy: Any,
     scenario: Scenario | str,
@@ -575,57 +688,89 @@ def run_episode(
     Returns:
         :class:`EpisodeResult`.
     """
-    from .sim import make_env
-
     cfg = cfg or EpisodeConfig()
     sc = scenario_by_name(scenario) if isinstance(scenario, str) else scenario
     if reference_distance is None:
         reference_distance = run_expert(sc, seed, cfg).progress
-    t0 = time.perf_counter()
-    env = make_env(sc, seed, for_control=True)
-    u: Any = env.unwrapped
-    dt = 1.0 / sc.sim_hz
-    follower: Any = (
-        TrajectoryFollower(control_dt=dt)
-        if cfg.controller == "pid"
-        else PurePursuitFollower(control_dt=dt)
-    )
-    follower.reset()
-    policy.reset(env, seed)
-    tracker = _Tracker(env, cfg, dt)
-    state: dict[str, Any] = {"plan_world": None}
-    ego = u.vehicle
-
-    def control() -> None:
-        from .sim import world_to_ego
-
-        plan = world_to_ego(state["plan_world"], ego.position, ego.heading)
-        ahead = plan[plan[:, 0] > 0.1]
-        plan = ahead if len(ahead) >= 2 else plan[-2:]
-        accel, steer = follower(plan, float(ego.speed))
-        # The follower steers counter-clockwise-positive in the right-handed ego frame;
-        # highway-env's heading (y-down world) turns the other way.
-        u.action_type.act(to_env_action(accel, -steer))
-
-    _hook_frames(u, tracker, control)
-    snapshots: list[dict[str, Any]] = []
-    lanes = _lane_polylines(u) if cfg.record else []
-    frame = 0
-    while tracker.stop_reason() is None:
+    episode = _Episode(sc, seed, cfg, reference_distance, train_seed)
+    policy.reset(episode.env, seed)
+    while not episode.done():
         if on_frame is not None:
-            on_frame(env, frame)
-        plan = np.asarray(policy.plan(env, frame), dtype=np.float64)
-        if plan.ndim != 2 or plan.shape[-1] != 2 or not np.isfinite(plan).all():
-            plan = np.zeros((2, 2))  # a broken plan brakes
-        state["plan_world"] = ego_to_world(plan, ego.position, ego.heading)
-        if cfg.record:
-            snapshots.append(_snapshot(u, tracker.time, state["plan_world"]))
-        u.step(np.zeros(2, dtype=np.float32))  # the real actions come from `control`
-        frame += 1
-    env.close()
-    return _finish(
-        tracker, sc, seed, reference_distance, policy.name, t0, train_seed, snapshots, lanes
+            on_frame(episode.env, episode.frame)
+        episode.apply(policy.plan(episode.env, episode.frame))
+    return episode.finish(policy.name)
+
+
+def run_episodes(
+    policy: Any,
+    scenario: Scenario | str,
+    seeds: Sequence[int],
+    cfg: EpisodeConfig | None = None,
+    *,
+    reference_distances: Sequence[float] | None = None,
+    train_seed: int | None = None,
+) -> list[EpisodeResult]:
+    """Run several episodes of one scenario in lockstep, the policy planning for all at once.
+
+    Every round, each episode still running contributes its current frame, the policy
+    plans them in one batch (:meth:`ModelPolicy.plan_batch`: one forward pass of the
+    planner instead of one per episode), and each episode drives its plan for 0.5 s. An
+    episode reads and changes only its own environment, and its perception errors are
+    seeded by its own seed and frame, so its result is :func:`run_episode`'s up to the
+    float rounding of a batched forward pass (a batch of one is bit-identical; tested).
+    One scenario per call: highway-env's ``intersection`` environment rewrites class
+    attributes that other scenarios read (:func:`examples.vad_like.sim.make_env`).
+
+    Args:
+        policy: with ``name`` and ``plan_batch(envs, seeds, frames) -> list of (T, 2)``
+            (or, without ``plan_batch``, ``reset`` and ``plan`` as for :func:`run_episode`,
+            called per episode).
+        scenario: the scenario or its name.
+        seeds: the episode seeds.
+        cfg: the :class:`EpisodeConfig`.
+        reference_distances: the clean expert's progress per seed (None: :func:`run_expert`).
+        train_seed: training seed of the model, stored in every log.
+
+    Returns:
+        One :class:`EpisodeResult` per seed, in order.
+    """
+    cfg = cfg or EpisodeConfig()
+    sc = scenario_by_name(scenario) if isinstance(scenario, str) else scenario
+    refs = (
+        list(reference_distances)
+        if reference_distances is not None
+        else [run_expert(sc, s, cfg).progress for s in seeds]
     )
+    if len(refs) != len(seeds):
+        raise ValueError(f"`reference_distances` has {len(refs)} entries for {len(seeds)} `seeds`")
+    episodes = [_Episode(sc, s, cfg, r, train_seed) for s, r in zip(seeds, refs, strict=True)]
+    batched = hasattr(policy, "plan_batch")
+    if not batched:
+        if len(episodes) != 1:
+            raise ValueError(
+                f"policy {policy.name!r} has no `plan_batch`; run its episodes one at a time"
+            )
+        policy.reset(episodes[0].env, episodes[0].seed)
+    results: list[EpisodeResult | None] = [None] * len(episodes)
+    running = list(range(len(episodes)))
+    while running:
+        live = [episodes[i] for i in running]
+        if batched:
+            plans = policy.plan_batch(
+                [e.env for e in live], [e.seed for e in live], [e.frame for e in live]
+            )
+        else:
+            plans = [policy.plan(live[0].env, live[0].frame)]
+        for episode, plan in zip(live, plans, strict=True):
+            episode.apply(plan)
+        still = []
+        for i in running:
+            if episodes[i].done():
+                results[i] = episodes[i].finish(policy.name)
+            else:
+                still.append(i)
+        running = still
+    return [r for r in results if r is not None]
 
 
 # ------------------------------------------------------------------------------ batches
@@ -668,24 +813,36 @@ def _make_policy(spec: PolicySpec, cfg: EpisodeConfig) -> Any:
     raise ValueError(f"unknown policy kind {spec.kind!r}")
 
 
-def _episode_job(args: tuple[PolicySpec, str, int, EpisodeConfig, float | None]) -> EpisodeResult:
-    spec, scenario, seed, cfg, reference = args
+def _group_job(
+    args: tuple[PolicySpec, str, list[int], EpisodeConfig, list[float | None]],
+) -> list[EpisodeResult]:
+    spec, scenario, seeds, cfg, references = args
     if spec.kind == "expert":
-        result = run_expert(scenario, seed, cfg)
+        results = [run_expert(scenario, s, cfg) for s in seeds]
     else:
-        result = run_episode(
-            _make_policy(spec, cfg),
-            scenario,
-            seed,
-            cfg,
-            reference_distance=reference,
-            train_seed=spec.train_seed,
-        )
-    if spec.name:
-        result.policy = spec.name
-    if not cfg.record:
-        result.log = result.log  # logs are small; keep them for callers
-    return result
+        policy = _make_policy(spec, cfg)
+        refs = [
+            r if r is not None else run_expert(scenario, s, cfg).progress
+            for s, r in zip(seeds, references, strict=True)
+        ]
+        if hasattr(policy, "plan_batch"):
+            results = run_episodes(
+                policy, scenario, seeds, cfg, reference_distances=refs, train_seed=spec.train_seed
+            )
+        else:
+            results = [
+                run_episode(
+                    policy, scenario, s, cfg, reference_distance=r, train_seed=spec.train_seed
+                )
+                for s, r in zip(seeds, refs, strict=True)
+            ]
+        counts = getattr(policy, "slot_counts", {})
+        for r in results:
+            r.slots = counts.get((r.metrics.scenario, int(r.metrics.seed)))
+    for r in results:
+        if spec.name:
+            r.policy = spec.name
+    return results
 
 
 def _init_worker() -> None:
@@ -701,9 +858,15 @@ def evaluate(
     *,
     references: dict[tuple[str, int], float] | None = None,
     workers: int = 2,
+    batch: int = 16,
     progress: bool = False,
 ) -> list[EpisodeResult]:
-    """Run ``spec`` on ``(scenario name, seed)`` episodes in a process pool.
+    """Run ``spec`` on ``(scenario name, seed)`` episodes, in lockstep groups, in a pool.
+
+    Consecutive episodes of one scenario form groups of up to ``batch``, which a model
+    policy drives in lockstep with one batched forward pass per frame
+    (:func:`run_episodes`); the expert and the lane-keeping baseline run one episode at a
+    time. Groups are the pool's jobs.
 
     Args:
         spec: the policy.
@@ -711,21 +874,30 @@ def evaluate(
         cfg: the :class:`EpisodeConfig`.
         references: expert progress per episode (missing ones are computed in the job).
         workers: processes (``fork``); 0 or 1 runs in this process.
-        progress: show a tqdm bar.
+        batch: the most episodes of a lockstep group (1: one episode at a time).
+        progress: show a tqdm bar (per group).
 
     Returns:
         Results in the order of ``episodes``.
     """
+    if batch < 1:
+        raise ValueError(f"`batch` must be >= 1, got {batch}")
     cfg = cfg or EpisodeConfig()
     refs = references or {}
-    jobs = [(spec, sc, int(s), cfg, refs.get((sc, int(s)))) for sc, s in episodes]
-    if workers > 1 and len(jobs) > 1:
+    groups: list[tuple[PolicySpec, str, list[int], EpisodeConfig, list[float | None]]] = []
+    for sc, s in episodes:
+        if groups and groups[-1][1] == sc and len(groups[-1][2]) < batch:
+            groups[-1][2].append(int(s))
+            groups[-1][4].append(refs.get((sc, int(s))))
+        else:
+            groups.append((spec, sc, [int(s)], cfg, [refs.get((sc, int(s)))]))
+    if workers > 1 and len(groups) > 1:
         with mp.get_context("fork").Pool(workers, _init_worker) as pool:
-            it = pool.imap(_episode_job, jobs)
-            results = list(_bar(it, len(jobs), spec, progress))
+            it = pool.imap(_group_job, groups)
+            done = list(_bar(it, len(groups), spec, progress))
     else:
-        results = list(_bar(map(_episode_job, jobs), len(jobs), spec, progress))
-    return results
+        done = list(_bar(map(_group_job, groups), len(groups), spec, progress))
+    return [r for group in done for r in group]
 
 
 def _bar(it: Any, total: int, spec: PolicySpec, enabled: bool) -> Any:

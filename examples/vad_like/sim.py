@@ -24,6 +24,10 @@ Note: creating ``intersection-v0`` rewrites class attributes of ``IDMVehicle`` f
 whole process; :func:`make_env` restores the defaults before building any environment, so
 environments made one after another behave as if each had its own process (do not step
 two environments of different kinds in an interleaved way in one process).
+
+:func:`make_env` also installs :mod:`examples.vad_like.fast_highway` (exact, faster copies
+of highway-env's hottest small-vector functions: the same episodes, bit for bit, in about
+half the time).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from . import fast_highway
 from .dataset import COMMANDS, MAX_AGENTS, MAX_LANES, POINTS
 from .scenarios import ExpertNoise, Scenario, executed_offset, noise_phase
 
@@ -217,6 +222,7 @@ def make_env(
             every step (default False: nothing reads it; the planner's inputs come from
             :func:`observe`).
     """
+    fast_highway.install()
     restore_idm_defaults()
     cfg = _base_config(scenario, for_control)
     rng = _seeded_choices(scenario, seed)
