@@ -74,9 +74,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     if args.study:
         from pathlib import Path
 
-        from .study import FULL, _data
+        from .study import FULL
+        from .study.runner import load_data as load_study_data
 
-        data = _data(FULL, Path(args.study), "moderate", "train", workers=1)
+        data = load_study_data(FULL, Path(args.study))[0]
     else:
         parts = [load_data(path) for path in args.data]
         data = {k: torch.cat([d[k] for d in parts]) for k in parts[0]}

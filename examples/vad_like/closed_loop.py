@@ -138,6 +138,8 @@ class EpisodeResult:
         lanes: (when recorded) world polylines of the road's lane chains.
         slots: (topology-head models) frames the policy chose CURRENT, LEFT, RIGHT, and
             frames without a valid slot; None otherwise.
+        crash_with: what the first collision was with (``"vehicle"`` or ``"obstacle"``);
+            None without a collision.
     """
 
     log: EpisodeLog
@@ -149,9 +151,10 @@ class EpisodeResult:
     snapshots: list[dict[str, Any]] = field(default_factory=list)
     lanes: list[np.ndarray] = field(default_factory=list)
     slots: list[int] | None = None
+    crash_with: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-friendly summary (metrics, b2d_success, policy, progress, wall time, slots)."""
+        """JSON-friendly summary: metrics, b2d_success, policy, progress, wall time, slots."""
         return {
             **self.metrics.as_dict(),
             "b2d_success": self.b2d_success,
@@ -159,6 +162,7 @@ class EpisodeResult:
             "progress": self.progress,
             "wall_s": self.wall_s,
             "slots": self.slots,
+            "crash_with": self.crash_with,
         }
 
 
@@ -399,6 +403,7 @@ class _Tracker:
         self.prev_xy = np.array(u.vehicle.position, dtype=float)
         self.offroad_time = 0.0
         self.crash_time: float | None = None
+        self.crash_with: str | None = None
         self.route_done = False
         self.time = 0.0
         self.record()
@@ -443,6 +448,7 @@ class _Tracker:
         self.offroad_time = 0.0 if on_road else self.offroad_time + self.dt
         if ego.crashed and self.crash_time is None:
             self.crash_time = self.time
+            self.crash_with = _crash_partner(self.u)
         last = self.candidates[-1] if self.candidates else None
         if last is not None:
             end_lane = self.u.road.network.get_lane(last)
@@ -469,6 +475,22 @@ class _Tracker:
         if self.time >= self.cfg.duration - 1e-9:
             return "time_limit"
         return None
+
+
+def _crash_partner(u: Any) -> str:
+    """What the ego hit: ``"obstacle"`` or ``"vehicle"``.
+
+    The nearest centre among the road's objects and vehicles; a static road object is an
+    obstacle (e.g. the merge ramp's closed end).
+    """
+    from highway_env.vehicle.kinematics import Vehicle
+
+    ego = u.vehicle
+    others = [v for v in (*u.road.vehicles, *u.road.objects) if v is not ego]
+    if not others:
+        return "vehicle"
+    nearest = min(others, key=lambda v: float(np.hypot(*(v.position - ego.position))))
+    return "vehicle" if isinstance(nearest, Vehicle) else "obstacle"
 
 
 def _snapshot(u: Any, t: float, plan_world: np.ndarray | None) -> dict[str, Any]:
@@ -528,6 +550,7 @@ def _finish(
         wall_s=time.perf_counter() - t0,
         snapshots=snapshots,
         lanes=lanes,
+        crash_with=tracker.crash_with,
     )
 
 

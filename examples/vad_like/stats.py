@@ -23,7 +23,9 @@ import numpy as np
 
 __all__ = [
     "Interval",
+    "contrast_interval",
     "crossed_bootstrap",
+    "crossed_bootstrap_contrast",
     "crossed_bootstrap_diff",
     "sign_test",
     "t_cdf",
@@ -157,6 +159,39 @@ def welch_interval(a: Sequence[float], b: Sequence[float], level: float = 0.95) 
     return Interval(diff, diff - half, diff + half, n)
 
 
+def contrast_interval(
+    groups: Sequence[Sequence[float]], weights: Sequence[float], level: float = 0.95
+) -> Interval:
+    """Interval of ``sum_k w_k * mean(groups[k])`` for independent groups (Satterthwaite).
+
+    The generalisation of :func:`welch_interval` (``weights = (1, -1)``) to any linear
+    contrast, e.g. the interaction ``(1, -1, -1, 1)`` of a 2 x 2 design: standard error
+    ``sqrt(sum_k w_k^2 s_k^2 / n_k)``, degrees of freedom
+    ``(sum_k v_k)^2 / sum_k v_k^2 / (n_k - 1)`` with ``v_k = w_k^2 s_k^2 / n_k``.
+
+    ``n`` is the smallest group. A group with fewer than two values gives (-inf, inf);
+    zero spread everywhere gives a point interval only when the estimate is exactly 0.
+    """
+    if len(groups) != len(weights) or not groups:
+        raise ValueError(
+            f"`groups` ({len(groups)}) and `weights` ({len(weights)}) must be equally long, >= 1"
+        )
+    xs = [np.asarray(g, dtype=np.float64) for g in groups]
+    if any(x.size == 0 for x in xs):
+        return Interval(math.nan, math.nan, math.nan, 0)
+    est = float(sum(w * x.mean() for w, x in zip(weights, xs, strict=True)))
+    n = int(min(x.size for x in xs))
+    if any(x.size < 2 for x in xs):
+        return Interval(est, -math.inf, math.inf, n)
+    v = [w * w * float(x.var(ddof=1)) / x.size for w, x in zip(weights, xs, strict=True)]
+    se = math.sqrt(sum(v))
+    if se == 0.0:
+        return Interval(est, est, est, n) if est == 0.0 else Interval(est, -math.inf, math.inf, n)
+    df = sum(v) ** 2 / sum(vk**2 / (x.size - 1) for vk, x in zip(v, xs, strict=True) if vk > 0)
+    half = t_quantile(0.5 + level / 2.0, df) * se
+    return Interval(est, est - half, est + half, n)
+
+
 def _as_matrix(y: np.ndarray | Sequence[Sequence[float]], name: str) -> np.ndarray:
     m = np.asarray(y, dtype=np.float64)
     if m.ndim != 2 or m.shape[0] == 0 or m.shape[1] == 0:
@@ -243,6 +278,50 @@ def crossed_bootstrap_diff(
     cw = np.stack([np.bincount(c, minlength=e) for c in cols]) / e
     stats = np.einsum("bs,se,be->b", wa, ma, cw) - np.einsum("bs,se,be->b", wb, mb, cw)
     return _percentile_interval(stats, float(ma.mean() - mb.mean()), level, min(sa, sb))
+
+
+def crossed_bootstrap_contrast(
+    groups: Sequence[np.ndarray | Sequence[Sequence[float]]],
+    weights: Sequence[float],
+    *,
+    n: int = 4000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> Interval:
+    """Percentile interval of ``sum_k w_k * mean(groups[k])`` on the same episodes.
+
+    :func:`crossed_bootstrap_diff` for any linear contrast: each group's seeds (its own
+    models) are resampled independently, one episode resample is shared by all groups.
+
+    Args:
+        groups: (S_k, E) values of each group, the same E episodes in the same order.
+        weights: the contrast's weight per group.
+        n: replicates.
+        level: interval level.
+        seed: resampling randomness.
+
+    Returns:
+        :class:`Interval` with ``n`` = the smallest group's seeds.
+    """
+    if len(groups) != len(weights) or not groups:
+        raise ValueError(
+            f"`groups` ({len(groups)}) and `weights` ({len(weights)}) must be equally long, >= 1"
+        )
+    ms = [_as_matrix(g, f"groups[{k}]") for k, g in enumerate(groups)]
+    e = ms[0].shape[1]
+    if any(m.shape[1] != e for m in ms):
+        raise ValueError(f"every group must share the episodes: {[m.shape for m in ms]}")
+    rng = np.random.default_rng(seed)
+    cols = rng.integers(0, e, size=(n, e))
+    cw = np.stack([np.bincount(c, minlength=e) for c in cols]) / e
+    stats = np.zeros(n)
+    for w, m in zip(weights, ms, strict=True):
+        s = m.shape[0]
+        rows = rng.integers(0, s, size=(n, s))
+        rw = np.stack([np.bincount(r, minlength=s) for r in rows]) / s
+        stats += w * np.einsum("bs,se,be->b", rw, m, cw)
+    point = float(sum(w * m.mean() for w, m in zip(weights, ms, strict=True)))
+    return _percentile_interval(stats, point, level, min(m.shape[0] for m in ms))
 
 
 def sign_test(wins: int, losses: int) -> float:

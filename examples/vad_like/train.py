@@ -145,6 +145,9 @@ VARIANTS: dict[str, Variant] = {
     "stps_mtps_unw": Variant(
         "topology", 1.0, 0.3, 0.0, 1.0, "control: +STPS+MTPS, unweighted CE", class_weights=False
     ),
+    "all_unw": Variant(
+        "topology", 1.0, 0.3, 1.0, 1.0, "control: PGS_All, unweighted CE", class_weights=False
+    ),
     "topo_imit": Variant(
         "topology", 0.0, 0.0, 0.0, 1.0, "control: topology head, imitation only", slot_rule="wta"
     ),

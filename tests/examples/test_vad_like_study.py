@@ -87,226 +87,279 @@ def test_sign_test() -> None:
     assert stats.sign_test(0, 0) == 1.0
 
 
-# ------------------------------------------------------------------------------ study runs
+def test_contrast_interval_hand_computed() -> None:
+    # the interaction (1, -1, -1, 1) of four groups of two: variances 0.5, 2, 0, 0.5;
+    # v_k = w^2 s^2 / n = 0.25, 1, 0, 0.25 -> se^2 = 1.5; df = 1.5^2 / (0.0625 + 1 + 0.0625)
+    groups = [[0.0, 1.0], [1.0, 3.0], [2.0, 2.0], [4.0, 5.0]]
+    iv = stats.contrast_interval(groups, [1.0, -1.0, -1.0, 1.0])
+    est = 0.5 - 2.0 - 2.0 + 4.5
+    half = stats.t_quantile(0.975, 1.5**2 / 1.125) * math.sqrt(1.5)
+    assert iv.mean == pytest.approx(est)
+    assert (iv.low, iv.high) == (pytest.approx(est - half), pytest.approx(est + half))
+    # two groups: exactly Welch's interval
+    w = stats.welch_interval([1.0, 2.0, 3.0], [0.0, 0.0, 1.0])
+    c = stats.contrast_interval([[1.0, 2.0, 3.0], [0.0, 0.0, 1.0]], [1.0, -1.0])
+    assert (c.mean, c.low, c.high) == pytest.approx((w.mean, w.low, w.high))
+    with pytest.raises(ValueError, match="equally long"):
+        stats.contrast_interval([[1.0]], [1.0, -1.0])
+    assert math.isinf(stats.contrast_interval([[1.0], [2.0, 3.0]], [1.0, -1.0]).high)
 
 
-def test_jobs_run_the_primary_contrast_first() -> None:
-    from examples.vad_like.study import FULL, jobs
+def test_crossed_bootstrap_contrast_shares_the_episodes() -> None:
+    # (a - b) - (c - d) is 1 on every episode and every seed: a shared episode resample
+    # gives exactly 1; independent episode resamples per group would spread it
+    a, b = [[2.0, 1.0, 0.0]], [[1.0, 0.0, -1.0]]
+    c, d = [[0.0, 5.0, 3.0]], [[0.0, 5.0, 3.0]]
+    iv = stats.crossed_bootstrap_contrast([a, b, c, d], [1.0, -1.0, -1.0, 1.0], n=2000)
+    assert (iv.mean, iv.low, iv.high) == pytest.approx((1.0, 1.0, 1.0), abs=1e-12)
+    with pytest.raises(ValueError, match="share the episodes"):
+        stats.crossed_bootstrap_contrast([[[1.0, 0.0]], [[1.0]]], [1.0, -1.0])
 
+
+# ------------------------------------------------------------------------------ the study
+
+
+def test_the_design_is_the_declared_two_by_two() -> None:
+    from examples.vad_like.study import CONTRASTS, FULL, PRIMARY, RUNS, jobs
+
+    by = {r.name: r for r in RUNS}
+    arms = ("base", "all", "base_ego", "all_ego")
+    assert all(FULL.seeds_of(by[a]) >= 10 for a in arms)
+    assert by["base"].variant == by["base_ego"].variant == "base"
+    assert by["all"].variant == by["all_ego"].variant == "all"
+    assert by["base"].model == by["all"].model == {}  # masked: the study's default
+    assert FULL.mask_ego_dynamics
+    assert by["base_ego"].model == by["all_ego"].model == {"mask_ego_dynamics": False}
+    tests = dict(FULL.test_episodes)
+    assert tests["merge"] >= 300 and tests["overtake"] >= 300 and tests["highway"] >= 100
+    assert FULL.noise == "moderate"
+    # one primary, the interaction on the M+O mean success, declared in config
+    assert [c.name for c in CONTRASTS if c.role == "primary"] == [PRIMARY.name]
+    assert dict(PRIMARY.terms) == {"all_ego": 1.0, "base_ego": -1.0, "all": -1.0, "base": 1.0}
+    assert (PRIMARY.metric, PRIMARY.scenarios) == ("b2d_success", ("merge", "overtake"))
+    assert all(run in by for c in CONTRASTS for run, _ in c.terms)
+    assert len({c.name for c in CONTRASTS}) == len(CONTRASTS)
     order = jobs(FULL)
-    first = [(s.key, k) for s, k in order[:10]]
-    assert first[:4] == [
-        ("base@moderate", 0),
-        ("all@moderate", 0),
-        ("base@moderate", 1),
-        ("all@moderate", 1),
-    ]
-    assert {k for _, k in first} == set(range(5))
-    seeds = {}
-    for s, k in order:
-        seeds.setdefault(s.key, set()).add(k)
-    for key in ("base@moderate", "all@moderate", "stps_mtps@moderate"):
-        assert len(seeds[key]) >= 5
-    for key in ("stps_mtps_unw@moderate", "topo_imit@moderate", "base_w@moderate"):
-        assert len(seeds[key]) >= 5  # the controls
-    assert all(len(v) >= 3 for v in seeds.values())
-    assert dict(FULL.test_episodes)["merge"] >= 40 and dict(FULL.test_episodes)["overtake"] >= 40
-    tiers = [s.tier for s, _ in order]
-    assert tiers == sorted(tiers)
+    assert [(s.name, k) for s, k in order[:4]] == [(a, 0) for a in arms]
+    assert [s.tier for s, _ in order] == sorted(s.tier for s, _ in order)
+
+
+def test_a_contrast_refuses_an_unknown_role_or_metric() -> None:
+    from examples.vad_like.study import Contrast
+
+    with pytest.raises(ValueError, match="role"):
+        Contrast("x", "x", (("base", 1.0),), role="exploratory")
+    with pytest.raises(ValueError, match="metric"):
+        Contrast("x", "x", (("base", 1.0),), metric="fun")
+    with pytest.raises(ValueError, match="no terms"):
+        Contrast("x", "x", ())
 
 
 def test_a_resume_may_reschedule_and_add_runs_but_not_change_what_a_run_trains() -> None:
     import dataclasses
 
-    from examples.vad_like.study import FULL, _compatible
+    from examples.vad_like.study import FULL
+    from examples.vad_like.study.runner import compatible
 
     d = FULL.to_dict()
     same = FULL.to_dict()
     same["runs"] = list(reversed(same["runs"]))
     same["runs"][0] = {**same["runs"][0], "tier": 9, "seeds": 7}
-    same["seeds"] = 2
-    assert _compatible(d, same) is None
-    # Adding a run, or leaving one out, keeps every finished result valid.
+    same["seeds"], same["lockstep"], same["bootstrap"] = 2, 4, 100
+    same["contrasts"] = same["contrasts"][:1]
+    assert compatible(d, same) is None
     fewer = FULL.to_dict()
     fewer["runs"] = fewer["runs"][:-1]
-    assert _compatible(fewer, d) is None
-    assert _compatible(d, fewer) is None
-    # Redefining a run key (same name@noise, another variant) or the shared rule is refused.
+    assert compatible(fewer, d) is None and compatible(d, fewer) is None
     other = FULL.to_dict()
     other["runs"][0] = {**other["runs"][0], "variant": "all"}
-    why = _compatible(d, other)
-    assert why is not None and "base@moderate" in why
-    why = _compatible(d, dataclasses.replace(FULL, epochs=3).to_dict())
+    why = compatible(d, other)
+    assert why is not None and "base" in why
+    why = compatible(d, dataclasses.replace(FULL, epochs=3).to_dict())
     assert why is not None and "epochs" in why
-    retrained = FULL.to_dict()
-    retrained["runs"][0] = {**retrained["runs"][0], "train": {"label": "ego_future_clean"}}
-    assert _compatible(d, retrained) is not None
+    why = compatible(d, dataclasses.replace(FULL, test_episodes=(("merge", 3),)).to_dict())
+    assert why is not None and "test_episodes" in why
 
 
-def test_run_spec_refuses_unknown_training_overrides() -> None:
-    from examples.vad_like.study import TRAIN_OVERRIDES, RunSpec
-
-    assert RunSpec("x", "base", train={k: 1 for k in ("epochs", "oversample")}).train
-    with pytest.raises(ValueError, match=r"unknown keys \['lr'\]"):
-        RunSpec("x", "base", train={"lr": 1e-3})
-    assert "label" in TRAIN_OVERRIDES
+ARMS = {"base": 8, "all": 8, "base_ego": 2, "all_ego": 8}
+"""Episodes (of 16) each fake arm succeeds on: copycat losses 6/16 (Base) and 0 (All), so
+the interaction is +6/16 = 0.375."""
 
 
-def test_the_competence_and_convergence_checks_are_in_the_full_study() -> None:
-    from examples.vad_like.study import CHECKS, FULL, RUNS
+def _fake_out(out, cfg) -> None:
+    """A study folder: the expert and per-seed closed-loop rows of every run of ``cfg``.
 
-    by_key = {r.key: r for r in (*RUNS, *CHECKS)}
-    dart = by_key["base_dart@moderate"]
-    assert dart.variant == "base" and dart.train == {"label": "ego_future_expert"}
-    assert dart.seeds >= 5
-    e32 = by_key["base_e32@moderate"]
-    assert e32.variant == "base" and e32.train == {"epochs": 32} and e32.seeds >= 3
-    assert by_key["all_e32@moderate"].train == {"epochs": 32}
-    assert by_key["base_dart_e32@moderate"].train == {**dart.train, "epochs": 32}
-    assert by_key["base_dagger@moderate"].train == {**dart.train, "dagger": "base_dart"}
-    assert min(c.tier for c in CHECKS) > max(r.tier for r in RUNS)  # the last to run
-    assert not {c.key for c in CHECKS} & {r.key for r in FULL.runs}  # outside its budget
-
-
-def _fake_out(tmp_path, cfg) -> None:
-    """An output folder with closed-loop rows of base and all (2 seeds each).
-
-    Base succeeds on half of the merge and overtake episodes, all on every one.
+    Seed k of an arm succeeds on the first ARMS[arm] + (k - 1) episodes (seeds 0, 1, 2:
+    one fewer, as many, one more; the mean is ARMS[arm]) and collides on the rest.
     """
-    from examples.vad_like.study import _eval_path, _run_dir
+    from examples.vad_like.study.runner import ROW_KEYS, eval_path, run_dir, write_json
 
-    eval_dir = tmp_path / "eval"
-    eval_dir.mkdir(parents=True)
-    eps = [("merge", 101000), ("merge", 101001), ("overtake", 101000), ("overtake", 101001)]
+    eps = [(sc, 101000 + i) for sc in ("merge", "overtake") for i in range(8)]
 
-    def rows(succ, ts):
-        return [
-            {
-                "scenario": sc,
-                "seed": s,
-                "train_seed": ts,
-                "progress": 100.0,
-                **{m: 0.0 for m in ("success", "driving_score", "route_completion")},
-                "b2d_success": float(ok),
-                "collision": 0.0,
-                "off_road": 0.0,
-                "lane_departure_time": 0.0,
-                "mean_speed": 20.0,
-            }
-            for (sc, s), ok in zip(eps, succ, strict=True)
-        ]
-
-    (eval_dir / "expert.json").write_text(json.dumps({"eval_s": 1, "rows": rows([1] * 4, None)}))
-    for spec in cfg.runs:
-        for seed in range(2):
-            succ = [1, 1, 1, 1] if spec.name == "all" else [1, 0, 1, 0]
-            p = _eval_path(tmp_path, spec, seed)
-            p.parent.mkdir(parents=True, exist_ok=True)
-            p.write_text(json.dumps({"eval_s": 2.0, "rows": rows(succ, seed)}))
-            r = _run_dir(tmp_path, spec, seed)
-            r.mkdir(parents=True, exist_ok=True)
-            val = {"l2_avg_2s": 0.5, "l2_clean_avg_2s": 0.4, "lane_acc": 0.9}
-            (r / "summary.json").write_text(
-                json.dumps({"train_s": 3.0, "epochs_run": 2, "best_epoch": 1, "val": val})
+    def rows(k: int, ts):
+        out_rows = []
+        for i, (sc, s) in enumerate(eps):
+            ok = i < k
+            row = dict.fromkeys(ROW_KEYS, 0.0)
+            row.update(
+                scenario=sc,
+                seed=s,
+                train_seed=ts,
+                progress=100.0,
+                b2d_success=ok,
+                success=ok,
+                collision=not ok,
+                off_road=False,
+                route_completion=100.0 if ok else 50.0,
+                crash_with=None if ok else "vehicle",
+                slots=[5, 1, 0, 0],
             )
+            out_rows.append(row)
+        return out_rows
+
+    write_json(out / "eval" / "expert.json", {"eval_s": 1.0, "rows": rows(len(eps), None)})
+    for spec in cfg.runs:
+        for seed in range(cfg.seeds_of(spec)):
+            k = ARMS[spec.name] + seed - 1
+            write_json(eval_path(out, spec, seed), {"eval_s": 2.0, "rows": rows(k, seed)})
+            val = {"l2_avg_2s": 0.5, "l2_clean_avg_2s": 0.4, "lane_acc": 0.9}
+            summary = {
+                "train_s": 3.0,
+                "epochs_run": 2,
+                "best_epoch": 1,
+                "val": val,
+                "class_counts": [8, 1, 1],
+            }
+            write_json(run_dir(out, spec, seed) / "summary.json", summary)
+    write_json(out / "timings.json", {"runs_wall_s": 10.0})
 
 
-def test_report_from_runs_and_from_the_bundle(tmp_path) -> None:
+def _fake_cfg():
     import dataclasses
 
-    from examples.vad_like.study import QUICK, RunSpec, report, status
+    from examples.vad_like.study import QUICK, RunSpec
 
-    cfg = dataclasses.replace(
+    return dataclasses.replace(
         QUICK,
-        runs=(RunSpec("base", "base", seeds=2), RunSpec("all", "all", seeds=2)),
-        test_episodes=(("merge", 2), ("overtake", 2)),
-        sweep_episodes=(),
+        runs=tuple(RunSpec(a, "base" if a.startswith("base") else "all", seeds=3) for a in ARMS),
+        test_episodes=(("merge", 8), ("overtake", 8)),
+        seeds=None,
     )
+
+
+def test_report_from_runs_and_from_the_committed_bundle(tmp_path) -> None:
+    from examples.vad_like.study.report import report
+
+    cfg = _fake_cfg()
     out = tmp_path / "out"
     _fake_out(out, cfg)
-    bundle_path = tmp_path / "study.json"
-    md = tmp_path / "RESULTS.md"
-    res = report(cfg, out, results_md=md, bundle_path=bundle_path)
-    c = res["analysis"]["contrasts"]["all@moderate - base@moderate"]
-    assert c["diff"] == pytest.approx(0.5)
-    assert c["seed_wins"] == 2 and c["seed_losses"] == 0
-    # every seed of base scores 0.5 on the same episodes: no spread from the seeds, the
-    # episodes' spread (the base failures sit on the even episodes) remains
-    assert c["boot"]["low"] < 0.5 < c["boot"]["high"] or c["boot"]["low"] == c["boot"]["high"]
-    cell = res["analysis"]["cells"]["base@moderate"]["ability"]
-    assert cell["per_seed"] == [0.5, 0.5]
-    assert status(cfg, res["bundle"])["complete"]
-    assert "Status: **complete**" in md.read_text()
-    assert "| 1 | 4 | 12 | 8 |" in md.read_text()  # tier 1: 4 pairs, 4 x 3 s train, 4 x 2 s
-    # --report-only without the runs: the committed bundle gives the same analysis
-    again = report(cfg, tmp_path / "empty", bundle_path=bundle_path)
+    results = tmp_path / "results_dir"
+    res = report(cfg, out, results=results)
+    c = res["results"]["contrasts"]["interaction"]
+    assert c["value"] == pytest.approx(0.375)
+    assert c["seeds"] == [3, 3, 3, 3] and c["episodes"] == 16
+    # seed means 7/16, 8/16, 9/16 in each arm: var (1/16)^2, v = var / 3 per arm
+    se = math.sqrt(4 * (1 / 16) ** 2 / 3)
+    assert c["welch"]["high"] - c["welch"]["low"] == pytest.approx(
+        2 * stats.t_quantile(0.975, 8.0) * se
+    )
+    assert c["verdict"].startswith("positive")
+    col = res["results"]["contrasts"]["interaction_collision"]
+    assert col["value"] == pytest.approx(-0.375)
+    base = res["results"]["outcomes"]["base"]["ability"]
+    assert base["b2d_success"]["per_seed"] == [7 / 16, 8 / 16, 9 / 16]
+    assert base["route_completion"]["mean"] == pytest.approx(75.0)
+    md = (results / "RESULTS.md").read_text()
+    assert "Status: **complete**" in md
+    assert "+37.5 points" in md and "**Yes, in part or in full" in md
+    assert (results / "results" / "study.json").exists()
+    for fig in ("contrasts.png", "per_seed.png"):
+        assert (results / "figures" / fig).stat().st_size > 1000
+    # --report-only without the runs: the committed bundle gives the same tables and text
+    again = report(cfg, tmp_path / "empty", results=results)
     assert again["tables"] == res["tables"]
+    assert (results / "RESULTS.md").read_text() == md
     # a missing seed is reported as missing, never filled in
-    (out / "eval" / "moderate" / "all_seed1.json").unlink()
-    part = report(cfg, out, results_md=md, bundle_path=bundle_path)
-    assert not status(cfg, part["bundle"])["complete"]
-    assert "PARTIAL" in md.read_text() and "all@moderate/s1" in md.read_text()
+    (out / "eval" / "all_ego_seed2.json").unlink()
+    part = report(cfg, out, results=results)
+    assert "Status: **incomplete**" in (results / "RESULTS.md").read_text()
+    assert part["results"]["contrasts"]["interaction"]["seeds"] == [2, 3, 3, 3]
+    assert "all_ego/s2" not in md and "finished" in (results / "RESULTS.md").read_text()
+
+
+def test_the_discussion_claims_no_more_than_its_verdicts(tmp_path) -> None:
+    from examples.vad_like.study.analysis import analyse
+    from examples.vad_like.study.report import discussion
+
+    cfg = _fake_cfg()
+    out = tmp_path / "out"
+    _fake_out(out, cfg)
+    from examples.vad_like.study.analysis import collect
+
+    bundle = collect(cfg, out)
+    res = analyse(bundle)
+    # the same contrast with a wide interval: the text must not say yes
+    c = res["contrasts"]["interaction"]
+    c["welch"] = {"mean": c["value"], "low": -0.1, "high": 0.6, "n": 3}
+    from examples.vad_like.study.analysis import verdict
+
+    c["verdict"] = verdict(c)
+    text = discussion(bundle, res, None)
+    assert "**Not detectably" in text and "**Yes" not in text
+    c["welch"] = {"mean": -0.3, "low": -0.5, "high": -0.1, "n": 3}
+    c["boot"] = {"mean": -0.3, "low": -0.6, "high": -0.05, "n": 3}
+    c["value"] = -0.3
+    c["verdict"] = verdict(c)
+    assert "**No: PGS_All loses more" in discussion(bundle, res, None)
 
 
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
-def test_a_tiny_study_with_branch_labels_and_a_check_runs_resumes_and_reports(
-    tmp_path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_a_tiny_study_runs_resumes_and_reports(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
     import dataclasses
 
     from examples.vad_like import study
+    from examples.vad_like.study import runner
+    from examples.vad_like.study.report import report
 
     monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
-    dart = next(r for r in study.RUNS if r.name == "base_dart")
-    check = dataclasses.replace(study.CHECKS[0], train={"epochs": 2})
-    dagger = next(c for c in study.CHECKS if c.name == "base_dagger")
-    monkeypatch.setattr(study, "CHECKS", (check, dagger))
     cfg = dataclasses.replace(
         study.QUICK,
         train_episodes=(("merge", 1),),
         val_episodes=1,
-        test_episodes=(("merge", 1),),
-        sweep_episodes=(),
+        test_episodes=(("merge", 2), ("overtake", 1)),
         duration=3.0,
         epochs=1,
         max_steps=2,
         d_model=16,
-        runs=(dart, check, dagger),
+        runs=(study.RunSpec("base", "base", seeds=1), study.RunSpec("all", "all", seeds=1)),
         seeds=1,
+        lockstep=2,
     )
     out = tmp_path / "out"
     study.run_study(cfg, out, workers=1)
-    info = json.loads((study._run_dir(out, dart, 0) / "summary.json").read_text())
-    assert info["epochs_run"] == 1 and info["val"]["samples"] > 0
-    assert (
-        json.loads((study._run_dir(out, check, 0) / "summary.json").read_text())["epochs_run"] == 2
-    )  # the check's own epoch budget
-    # The run trained on branch-labelled data: the cache holds a relabelled file.
-    cached = [torch.load(p, weights_only=True) for p in (out / "data").glob("*.pt")]
-    assert any("ego_future_expert" in d for d in cached)
-    # DAgger: base_dart's seed-0 model drove the training episode; its states were added.
-    assert len(list((out / "data").glob("dagger-base_dart-*.pt"))) == 1
-    with_dagger = json.loads((study._run_dir(out, dagger, 0) / "summary.json").read_text())
-    assert with_dagger["train_samples_per_epoch"] > info["train_samples_per_epoch"]
+    rows = json.loads(runner.eval_path(out, cfg.runs[1], 0).read_text())["rows"]
+    assert [(r["scenario"], r["seed"]) for r in rows] == runner.episodes_of(cfg)
+    assert all(len(r["slots"]) == 4 for r in rows)  # All's topology head chose slots
     timings = json.loads((out / "timings.json").read_text())
-    assert timings["checks_wall_s"] > 0 and timings["runs_wall_s"] > 0
-    # A resume finds everything done and trains nothing.
-    mtime = (study._run_dir(out, dart, 0) / "checkpoint.pt").stat().st_mtime_ns
-    study.run_study(cfg, out, workers=1)
-    assert (study._run_dir(out, dart, 0) / "checkpoint.pt").stat().st_mtime_ns == mtime
-    # Reported without --checks, the finished check is still in the bundle.
-    plain = dataclasses.replace(cfg, runs=(dart,))
-    res = study.report(plain, out)
-    assert {"base_dart@moderate", "base_e32@moderate", "base_dagger@moderate"} <= set(
-        res["bundle"]["runs"]
-    )
-    assert "competence: Base, clean labels" in res["tables"]
-    assert study.status(plain, res["bundle"])["complete"]
+    for key in (
+        "data_s",
+        "references_s",
+        "runs_wall_s",
+        "train_process_s",
+        "closed_loop_process_s",
+    ):
+        assert timings[key] > 0, key
+    mtime = (runner.run_dir(out, cfg.runs[0], 0) / "checkpoint.pt").stat().st_mtime_ns
+    study.run_study(cfg, out, workers=1)  # a resume: nothing to do
+    assert (runner.run_dir(out, cfg.runs[0], 0) / "checkpoint.pt").stat().st_mtime_ns == mtime
+    res = report(cfg, out, results=tmp_path / "res")
+    assert res["diagnosis"] is not None and "all" in res["diagnosis"]["confusion"]
+    assert set(res["bundle"]["runs"]) >= {"base", "all", "expert"}
 
 
 def test_verdict_needs_both_intervals() -> None:
-    from examples.vad_like.study import _verdict
+    from examples.vad_like.study.analysis import verdict
 
     def c(welch, boot):
         return {
@@ -314,12 +367,11 @@ def test_verdict_needs_both_intervals() -> None:
             "boot": {"low": boot[0], "high": boot[1]},
         }
 
-    assert _verdict(c((0.1, 0.5), (0.2, 0.4))).startswith("positive")
-    assert _verdict(c((-0.5, -0.1), (-0.4, -0.2))).startswith("negative")
-    # one seed: the Welch interval is unbounded, the bootstrap alone claims nothing
-    assert _verdict(c((-math.inf, math.inf), (0.2, 0.4))).startswith("inconclusive")
-    assert _verdict(c((-0.1, 0.5), (-0.2, 0.4))).startswith("no detectable")
-    assert _verdict(None) == "not measured"
+    assert verdict(c((0.1, 0.5), (0.2, 0.4))).startswith("positive")
+    assert verdict(c((-0.5, -0.1), (-0.4, -0.2))).startswith("negative")
+    assert verdict(c((-math.inf, math.inf), (0.2, 0.4))).startswith("inconclusive")
+    assert verdict(c((-0.1, 0.5), (-0.2, 0.4))).startswith("no detectable")
+    assert verdict(None) == "not measured"
 
 
 # ------------------------------------------------------------------------------ controls
