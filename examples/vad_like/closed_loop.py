@@ -324,7 +324,8 @@ class ModelPolicy:
     (:meth:`plan_batch`, used by :func:`run_episodes`). For a topology head it counts, per
     ``(scenario name, episode seed)``, how often it chose each lane slot (``slot_counts``:
     CURRENT, LEFT, RIGHT, and frames with no valid slot), which the study keeps with the
-    episode's results.
+    episode's results; ``stage_s`` sums the seconds spent perceiving (``observe``, building
+    the batch) and in the planner's forward pass (``forward``).
 
     Args:
         model: a :class:`~examples.vad_like.model.VADLikePlanner` (put in eval mode).
@@ -339,6 +340,7 @@ class ModelPolicy:
         self.perception_exact = perception_exact
         self._seed = 0
         self.slot_counts: dict[tuple[str, int], list[int]] = {}
+        self.stage_s = {"observe": 0.0, "forward": 0.0}
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, **kwargs: Any) -> ModelPolicy:
@@ -372,13 +374,17 @@ class ModelPolicy:
         from .sim import Perception, observe
 
         perception = Perception.exact() if self.perception_exact else Perception()
+        t0 = time.perf_counter()
         samples = [
             observe(env, perception, np.random.default_rng([int(seed), int(frame), 0xC105ED]))
             for env, seed, frame in zip(envs, seeds, frames, strict=True)
         ]
         batch = {k: torch.from_numpy(np.stack([s[k] for s in samples])) for k in samples[0]}
+        t1 = time.perf_counter()
         with torch.no_grad():
             out = self.model(**model_inputs(batch))
+        self.stage_s["observe"] += t1 - t0
+        self.stage_s["forward"] += time.perf_counter() - t1
         if out.ego_modes.shape[1] == 3:
             valid = out.lanes.valid.any(dim=1)
             chosen = torch.where(valid, out.lane_logits.argmax(dim=1), 3).tolist()
@@ -732,6 +738,7 @@ def run_episodes(
     *,
     reference_distances: Sequence[float] | None = None,
     train_seed: int | None = None,
+    stage_s: dict[str, float] | None = None,
 ) -> list[EpisodeResult]:
     """Run several episodes of one scenario in lockstep, the policy planning for all at once.
 
@@ -753,6 +760,8 @@ def run_episodes(
         cfg: the :class:`EpisodeConfig`.
         reference_distances: the clean expert's progress per seed (None: :func:`run_expert`).
         train_seed: training seed of the model, stored in every log.
+        stage_s: if given, ``stage_s["simulate"]`` is increased by the seconds spent
+            driving the plans (control, simulation, scoring).
 
     Returns:
         One :class:`EpisodeResult` per seed, in order.
@@ -784,8 +793,11 @@ def run_episodes(
             )
         else:
             plans = [policy.plan(live[0].env, live[0].frame)]
+        t0 = time.perf_counter()
         for episode, plan in zip(live, plans, strict=True):
             episode.apply(plan)
+        if stage_s is not None:
+            stage_s["simulate"] = stage_s.get("simulate", 0.0) + time.perf_counter() - t0
         still = []
         for i in running:
             if episodes[i].done():
@@ -838,8 +850,9 @@ def _make_policy(spec: PolicySpec, cfg: EpisodeConfig) -> Any:
 
 def _group_job(
     args: tuple[PolicySpec, str, list[int], EpisodeConfig, list[float | None]],
-) -> list[EpisodeResult]:
+) -> tuple[list[EpisodeResult], dict[str, float]]:
     spec, scenario, seeds, cfg, references = args
+    stages: dict[str, float] = {}
     if spec.kind == "expert":
         results = [run_expert(scenario, s, cfg) for s in seeds]
     else:
@@ -850,8 +863,15 @@ def _group_job(
         ]
         if hasattr(policy, "plan_batch"):
             results = run_episodes(
-                policy, scenario, seeds, cfg, reference_distances=refs, train_seed=spec.train_seed
+                policy,
+                scenario,
+                seeds,
+                cfg,
+                reference_distances=refs,
+                train_seed=spec.train_seed,
+                stage_s=stages,
             )
+            stages.update(policy.stage_s)
         else:
             results = [
                 run_episode(
@@ -865,7 +885,7 @@ def _group_job(
     for r in results:
         if spec.name:
             r.policy = spec.name
-    return results
+    return results, stages
 
 
 def _init_worker() -> None:
@@ -883,6 +903,7 @@ def evaluate(
     workers: int = 2,
     batch: int = 16,
     progress: bool = False,
+    stage_s: dict[str, float] | None = None,
 ) -> list[EpisodeResult]:
     """Run ``spec`` on ``(scenario name, seed)`` episodes, in lockstep groups, in a pool.
 
@@ -899,6 +920,9 @@ def evaluate(
         workers: processes (``fork``); 0 or 1 runs in this process.
         batch: the most episodes of a lockstep group (1: one episode at a time).
         progress: show a tqdm bar (per group).
+        stage_s: if given, receives the seconds of a model's closed-loop stages summed
+            over the groups: ``observe`` (perception and batching), ``forward`` (the
+            planner) and ``simulate`` (control, simulation, scoring).
 
     Returns:
         Results in the order of ``episodes``.
@@ -920,7 +944,11 @@ def evaluate(
             done = list(_bar(it, len(groups), spec, progress))
     else:
         done = list(_bar(map(_group_job, groups), len(groups), spec, progress))
-    return [r for group in done for r in group]
+    if stage_s is not None:
+        for _, stages in done:
+            for k, v in stages.items():
+                stage_s[k] = stage_s.get(k, 0.0) + v
+    return [r for group, _ in done for r in group]
 
 
 def _bar(it: Any, total: int, spec: PolicySpec, enabled: bool) -> Any:

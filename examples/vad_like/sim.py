@@ -45,7 +45,7 @@ os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import gymnasium as gym
 import highway_env  # noqa: F401  (registers the environments)
 import numpy as np
-from highway_env.road.lane import AbstractLane
+from highway_env.road.lane import AbstractLane, StraightLane
 from highway_env.road.road import RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
@@ -722,9 +722,17 @@ def _crop_chain(
     total = offsets[-1]
     grid = np.linspace(max(0.0, s - back), min(total, s + ahead), POINTS)
     seg_of = np.clip(np.searchsorted(offsets, grid, side="right") - 1, 0, len(segs) - 1)
-    pts = np.array(
-        [segs[i].position(float(g - offsets[i]), 0.0) for i, g in zip(seg_of, grid, strict=True)]
-    )
+    pts = np.empty((POINTS, 2))
+    for i in np.unique(seg_of):
+        at = seg_of == i
+        lane = segs[i]
+        if type(lane) is StraightLane:
+            # StraightLane.position(s, 0) for every point at once, the same float operations
+            # (start + s * direction, then + 0 * direction_lateral) elementwise
+            longitudinal = (grid[at] - offsets[i])[:, None]
+            pts[at] = lane.start + longitudinal * lane.direction + 0.0 * lane.direction_lateral
+        else:
+            pts[at] = [lane.position(float(g - offsets[i]), 0.0) for g in grid[at]]
     return pts, float(dists[j])
 
 
@@ -835,20 +843,28 @@ def _observe(
     centerlines[~point_mask] = 0.0
 
     others = perceivable(u.road, ego)
-    dist = np.array([np.linalg.norm(v.position - ego.position) for v in others])
-    order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= perception.agent_range]
-    order = order[:MAX_AGENTS]
     agent_states = np.zeros((MAX_AGENTS, 7), dtype=np.float32)
     agent_mask = np.zeros((MAX_AGENTS,), dtype=bool)
     ids: list[int] = []
-    for slot, i in enumerate(order):
-        v = others[i]
-        xy = world_to_ego(v.position, ego.position, ego.heading)
-        vel = vector_to_ego(_velocity(v), ego.heading)
-        h = heading_to_ego(v.heading, ego.heading)
-        agent_states[slot] = (xy[0], xy[1], h, v.LENGTH, v.WIDTH, vel[0], vel[1])
-        agent_mask[slot] = True
-        ids.append(id(v))
+    if others:
+        # Every agent at once, elementwise, with the float operations of the one-agent
+        # conversions (np.linalg.norm of a 2-vector is sqrt(dx * dx + dy * dy)).
+        offset = np.array([v.position for v in others], dtype=np.float64) - ego.position
+        dist = np.sqrt(offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1])
+        order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= perception.agent_range]
+        order = order[:MAX_AGENTS]
+        if order:
+            seen = [others[i] for i in order]
+            n = len(seen)
+            xy = vector_to_ego(offset[order], ego.heading)
+            vel = vector_to_ego(np.array([_velocity(v) for v in seen]), ego.heading)
+            h = heading_to_ego(np.array([v.heading for v in seen], dtype=np.float64), ego.heading)
+            size = np.array([(v.LENGTH, v.WIDTH) for v in seen], dtype=np.float64)
+            agent_states[:n] = np.stack(
+                [xy[:, 0], xy[:, 1], h, size[:, 0], size[:, 1], vel[:, 0], vel[:, 1]], axis=-1
+            )
+            agent_mask[:n] = True
+            ids = [id(v) for v in seen]
 
     speed, yaw_rate, acc = _ego_kinematics(ego)
     lane = ego.lane

@@ -74,6 +74,7 @@ def collect(cfg: StudyConfig, out: Path) -> dict[str, Any]:
             data = json.loads(p.read_text())
             keep["eval_s"] = data.get("eval_s")
             keep["eval_cpu_s"] = data.get("eval_cpu_s")
+            keep["stage_s"] = data.get("stage_s")
             bundle["runs"].setdefault(spec.name, {})[str(seed)] = keep
             bundle["episodes"].setdefault(spec.name, []).extend(
                 [[r.get(k) for k in ROW_KEYS] for r in data["rows"]]

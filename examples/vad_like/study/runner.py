@@ -263,6 +263,7 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
     if not path.exists():
         refs = {(k.split("|")[0], int(k.split("|")[1])): v for k, v in refs_flat.items()}
         t0, c0 = time.perf_counter(), time.process_time()
+        stages: dict[str, float] = {}
         results = evaluate(
             PolicySpec("model", str(run_dir(out, spec, seed) / "checkpoint.pt"), spec.name, seed),
             episodes_of(cfg),
@@ -270,11 +271,19 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
             references=refs,
             workers=1,
             batch=cfg.lockstep,
+            stage_s=stages,
         )
         eval_s, eval_cpu = time.perf_counter() - t0, time.process_time() - c0
         rows = _compact([r.as_dict() for r in results])
+        stage_s = {k: round(v, 1) for k, v in stages.items()}
         write_json(
-            path, {"eval_s": round(eval_s, 1), "eval_cpu_s": round(eval_cpu, 1), "rows": rows}
+            path,
+            {
+                "eval_s": round(eval_s, 1),
+                "eval_cpu_s": round(eval_cpu, 1),
+                "stage_s": stage_s,
+                "rows": rows,
+            },
         )
         info["eval_s"], info["eval_cpu_s"] = round(eval_s, 1), round(eval_cpu, 1)
         info["evaluated_now"] = True
