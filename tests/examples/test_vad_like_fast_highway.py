@@ -241,3 +241,59 @@ def test_evaluate_groups_episodes_and_keeps_their_order() -> None:
     assert all(r.policy == "m" and r.slots is not None for r in results)
     with pytest.raises(ValueError, match="batch"):
         evaluate(PolicySpec("lane_keep"), episodes, cfg, batch=0)
+
+
+# ----------------------------------------------------------------------- perception
+def _naive_crop(network: Any, chain: list[Any], xy: np.ndarray, back: float, ahead: float):
+    # sim._crop_chain as it was, one lane.position call per point (the oracle)
+    from examples.vad_like.sim import POINTS
+
+    segs = [network.get_lane(k) for k in chain]
+    lengths = np.array([ln.length for ln in segs])
+    offsets = np.concatenate([[0.0], np.cumsum(lengths)])
+    dists = [ln.distance(xy) for ln in segs]
+    j = int(np.argmin(dists))
+    s = offsets[j] + float(np.clip(segs[j].local_coordinates(xy)[0], 0.0, lengths[j]))
+    grid = np.linspace(max(0.0, s - back), min(offsets[-1], s + ahead), POINTS)
+    seg_of = np.clip(np.searchsorted(offsets, grid, side="right") - 1, 0, len(segs) - 1)
+    pts = np.array(
+        [segs[i].position(float(g - offsets[i]), 0.0) for i, g in zip(seg_of, grid, strict=True)]
+    )
+    return pts, float(dists[j])
+
+
+def _naive_agents(env: Any) -> np.ndarray:
+    # the per-agent loop of sim._observe as it was (the oracle)
+    from examples.vad_like import sim
+
+    u = env.unwrapped
+    ego = u.vehicle
+    others = sim.perceivable(u.road, ego)
+    dist = np.array([np.linalg.norm(v.position - ego.position) for v in others])
+    order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= sim.Perception().agent_range]
+    out = np.zeros((sim.MAX_AGENTS, 7), dtype=np.float32)
+    for slot, i in enumerate(order[: sim.MAX_AGENTS]):
+        v = others[i]
+        xy = sim.world_to_ego(v.position, ego.position, ego.heading)
+        vel = sim.vector_to_ego(sim._velocity(v), ego.heading)
+        h = sim.heading_to_ego(v.heading, ego.heading)
+        out[slot] = (xy[0], xy[1], h, v.LENGTH, v.WIDTH, vel[0], vel[1])
+    return out
+
+
+@pytest.mark.parametrize("scenario", ["highway", "merge", "roundabout"])
+def test_perception_equals_the_per_point_and_per_agent_oracles(scenario: str) -> None:
+    from examples.vad_like import sim
+
+    env = make_env(scenario_by_name(scenario), SEEDS[0])
+    u = env.unwrapped
+    for _ in range(6):  # a few frames into the episode: traffic around, curved lanes
+        u.step(None)
+        ego = u.vehicle
+        for chain in sim.lane_chains(u.road.network):
+            fast = sim._crop_chain(u.road.network, chain, ego.position, 15.0, 45.0)
+            slow = _naive_crop(u.road.network, chain, ego.position, 15.0, 45.0)
+            assert fast[1] == slow[1]
+            assert fast[0].tobytes() == slow[0].tobytes()
+        got = sim.observe(env, sim.Perception.exact())["agent_states"]
+        assert got.tobytes() == _naive_agents(env).tobytes()
