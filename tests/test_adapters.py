@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from hypothesis import given
@@ -13,8 +14,10 @@ from pgs_supervision import LaneSlot, filter_relevant_lanes, label_target_lane
 from pgs_supervision.adapters import (
     BENCH2DRIVE_EGO_SIZE,
     NUSCENES_EGO_SIZE,
+    VAD_BEV_WINDOW,
     VAD_PC_RANGE,
     PGSInputs,
+    carla_map_centerlines,
     carla_to_library,
     carla_yaw_to_library,
     convert_lidar_outputs,
@@ -23,6 +26,7 @@ from pgs_supervision.adapters import (
     from_sparsedrive,
     from_vad,
     library_heading_to_lidar,
+    library_to_carla,
     library_to_lidar,
     lidar_heading_to_library,
     lidar_to_library,
@@ -130,6 +134,113 @@ def test_carla_yaw_zero_is_world_x() -> None:
     out = carla_to_library(pts, ego, torch.zeros(1))
     # CARLA +y is to the right of +x: library y = -1.
     torch.testing.assert_close(out, torch.tensor([[[1.0, 0.0], [0.0, -1.0]]]))
+
+
+@given(
+    st.lists(st.tuples(finite, finite), min_size=1, max_size=8),
+    st.tuples(finite, finite),
+    st.floats(-720.0, 720.0),
+)
+def test_library_to_carla_inverts_carla_to_library(
+    points: list[tuple[float, float]], ego: tuple[float, float], yaw: float
+) -> None:
+    xy = torch.tensor([points], dtype=torch.float64)
+    e = torch.tensor([ego], dtype=torch.float64)
+    y = torch.tensor([yaw], dtype=torch.float64)
+    torch.testing.assert_close(library_to_carla(carla_to_library(xy, e, y), e, y), xy)
+    torch.testing.assert_close(carla_to_library(library_to_carla(xy, e, y), e, y), xy)
+
+
+# --------------------------------------------------------------------------- CARLA maps
+
+
+def test_carla_map_centerlines_left_handed_road() -> None:
+    # Three lanes along world +y, the ego facing +y (yaw 90) on the middle one. CARLA is
+    # left-handed: world +x is the ego's LEFT.
+    lanes = [np.array([[x, -80.0], [x, 80.0]]) for x in (0.0, 3.5, -3.5)]
+    out = carla_map_centerlines(lanes, torch.zeros(1, 2), torch.tensor([90.0]))
+    assert out.centerlines.shape == (1, 3, 20, 2) and out.lane_mask.all()
+    assert out.source.tolist() == [[0, 1, 2]]
+    xs = torch.linspace(-30.0, 30.0, 20)
+    for k, y in enumerate((0.0, 3.5, -3.5)):
+        expected = torch.stack([xs, torch.full_like(xs, y)], -1)
+        torch.testing.assert_close(out.centerlines[0, k], expected, atol=1e-5, rtol=0)
+    rel = filter_relevant_lanes(out.centerlines, lane_mask=out.lane_mask)
+    assert rel.index.tolist() == [[0, 1, 2]]
+
+
+def test_carla_map_centerlines_pieces_and_padding() -> None:
+    # A U-turn that leaves the window ahead and comes back beside the ego: two lanes;
+    # a lane far away: none; a zero-length polyline: none; padding has source -1.
+    u = np.array([[0.0, -10.0], [0.0, 100.0], [6.0, 100.0], [6.0, -10.0]])
+    far = np.array([[500.0, 0.0], [600.0, 0.0]])
+    dot = np.array([[1.0, 1.0], [1.0, 1.0]])
+    ego = torch.tensor([[0.0, 0.0], [550.0, 0.0]])
+    out = carla_map_centerlines([u, far, dot], ego, torch.tensor([90.0, 0.0]), num_points=5)
+    assert out.centerlines.shape == (2, 2, 5, 2)
+    assert out.source.tolist() == [[0, 0], [1, -1]]
+    assert out.lane_mask.tolist() == [[True, True], [True, False]]
+    torch.testing.assert_close(
+        out.centerlines[0, 0, [0, -1]], torch.tensor([[-10.0, 0.0], [30.0, 0.0]])
+    )
+    torch.testing.assert_close(
+        out.centerlines[0, 1, [0, -1]], torch.tensor([[30.0, 6.0], [-10.0, 6.0]])
+    )
+    assert (out.centerlines[1, 1] == 0).all()
+    empty = carla_map_centerlines([], ego, torch.zeros(2))
+    assert empty.centerlines.shape == (2, 1, 20, 2) and not empty.lane_mask.any()
+
+
+def test_carla_map_centerlines_max_lanes_keeps_the_nearest() -> None:
+    lanes = [np.array([[-50.0, y], [50.0, y]]) for y in (12.0, -3.0, 7.0, 0.5)]
+    out = carla_map_centerlines(lanes, torch.zeros(1, 2), torch.zeros(1), max_lanes=2)
+    assert out.source.tolist() == [[1, 3]]  # nearest two, in input order
+    wide = carla_map_centerlines(lanes, torch.zeros(1, 2), torch.zeros(1), max_lanes=6)
+    assert wide.source.tolist() == [[0, 1, 2, 3, -1, -1]]
+
+
+def test_carla_map_centerlines_crop_matches_shapely() -> None:
+    # Wavy, self-avoiding polylines through and around the window: every output lane lies
+    # on shapely's intersection of the converted polyline with the window, starts and
+    # ends at one of its parts' ends, and there are as many lanes as parts.
+    shapely = pytest.importorskip("shapely")
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        x = np.linspace(-80, 80, int(rng.integers(3, 60)))
+        line = np.stack([x, 12 * np.sin(x / rng.uniform(4, 20)) + rng.uniform(-20, 20)], -1)
+        ego = torch.tensor(rng.normal(0, 5, (1, 2)))
+        yaw = torch.tensor([rng.uniform(-180, 180)], dtype=torch.float64)
+        out = carla_map_centerlines([line], ego, yaw, num_points=12, dtype=torch.float64)
+        local = carla_to_library(torch.tensor(line)[None], ego, yaw)[0].numpy()
+        x0, x1, y0, y1 = VAD_BEV_WINDOW
+        inter = shapely.LineString(local).intersection(shapely.box(x0, y0, x1, y1))
+        parts = [g for g in getattr(inter, "geoms", [inter]) if g.length > 0]
+        merged = shapely.line_merge(shapely.MultiLineString(parts)) if parts else None
+        parts = list(getattr(merged, "geoms", [merged])) if merged is not None else []
+        got = [out.centerlines[0, k].numpy() for k in range(out.lane_mask.shape[1])
+               if out.lane_mask[0, k]]  # fmt: skip
+        assert len(got) == len(parts)
+        ends = [np.asarray(p.coords)[[0, -1]] for p in parts]
+        for pts in got:
+            assert shapely.distance(inter, shapely.points(pts)).max() < 1e-9
+            assert any(np.allclose(pts[[0, -1]], e, atol=1e-9) for e in ends)
+
+
+def test_carla_map_centerlines_errors() -> None:
+    ego, yaw = torch.zeros(1, 2), torch.zeros(1)
+    line = [np.array([[0.0, 0.0], [1.0, 0.0]])]
+    with pytest.raises(ValueError, match=r"`polylines\[0\]` must have shape \(N, 2\)"):
+        carla_map_centerlines([np.zeros((3, 3))], ego, yaw)
+    with pytest.raises(ValueError, match="non-finite"):
+        carla_map_centerlines([np.array([[0.0, 0.0], [np.nan, 1.0]])], ego, yaw)
+    with pytest.raises(ValueError, match="num_points"):
+        carla_map_centerlines(line, ego, yaw, num_points=1)
+    with pytest.raises(ValueError, match="max_lanes"):
+        carla_map_centerlines(line, ego, yaw, max_lanes=0)
+    with pytest.raises(ValueError, match="contain the ego"):
+        carla_map_centerlines(line, ego, yaw, window=(5.0, 30.0, -15.0, 15.0))
+    with pytest.raises(ValueError, match=r"`ego_yaw_deg` must have shape \(B,\)"):
+        carla_map_centerlines(line, ego, torch.zeros(2, 1))
 
 
 # --------------------------------------------------------------------------- VAD scene

@@ -44,8 +44,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -66,8 +67,11 @@ __all__ = [
     "NUSCENES_AGENT_CLASSES",
     "NUSCENES_CLASSES",
     "NUSCENES_EGO_SIZE",
+    "VAD_BEV_WINDOW",
     "VAD_PC_RANGE",
+    "MapLanes",
     "PGSInputs",
+    "carla_map_centerlines",
     "carla_to_library",
     "carla_yaw_to_library",
     "convert_lidar_outputs",
@@ -76,6 +80,7 @@ __all__ = [
     "from_sparsedrive",
     "from_vad",
     "library_heading_to_lidar",
+    "library_to_carla",
     "library_to_lidar",
     "lidar_heading_to_library",
     "lidar_to_library",
@@ -94,6 +99,11 @@ VAD_PC_RANGE: tuple[float, float, float, float, float, float] = (
 )
 """``point_cloud_range`` of VAD and its Bench2Drive port: (x_min, y_min, z_min, x_max, y_max,
 z_max) in the LiDAR frame (x right: +-15 m, y forward: +-30 m)."""
+
+VAD_BEV_WINDOW: tuple[float, float, float, float] = (-30.0, 30.0, -15.0, 15.0)
+"""VAD's BEV window in the library frame: (x_min, x_max, y_min, y_max), metres; the
+:data:`VAD_PC_RANGE` rectangle seen from the ego (30 m behind to 30 m ahead, 15 m to
+either side)."""
 
 NUSCENES_EGO_SIZE: tuple[float, float] = (4.084, 1.85)
 """(length, width) of the nuScenes ego in VAD's converter and metrics, metres."""
@@ -301,6 +311,295 @@ def carla_yaw_to_library(yaw_deg: Tensor, ego_yaw_deg: Tensor) -> Tensor:
     dims.check("yaw_deg", yaw_deg, "B N")
     dims.check("ego_yaw_deg", ego_yaw_deg, "B")
     return wrap_angle(-torch.deg2rad(yaw_deg - ego_yaw_deg[:, None]))
+
+
+def library_to_carla(xy: Tensor, ego_xy: Tensor, ego_yaw_deg: Tensor) -> Tensor:
+    """Inverse of :func:`carla_to_library`: ego-centred library points to the CARLA world.
+
+    Rotates by the ego heading, adds the (mirrored) ego position and mirrors y back, e.g.
+    to compare STPS targets with the lanelets of a CARLA map.
+
+    Args:
+        xy: (B, N, 2) library-frame points (x forward, y left of the ego), metres.
+        ego_xy: (B, 2) ego location in the CARLA world.
+        ego_yaw_deg: (B,) ego yaw in degrees, as ``carla.Rotation.yaw``.
+
+    Returns:
+        (B, N, 2) CARLA world points.
+
+    Shape:
+        - xy: (B, N, 2)
+        - ego_xy: (B, 2)
+        - ego_yaw_deg: (B,)
+        - output: (B, N, 2)
+    """
+    dims = Dims()
+    dims.check("xy", xy, "B N 2")
+    dims.check("ego_xy", ego_xy, "B 2")
+    dims.check("ego_yaw_deg", ego_yaw_deg, "B")
+    check_same_device("xy", xy, ego_xy=ego_xy, ego_yaw_deg=ego_yaw_deg)
+    h = -torch.deg2rad(ego_yaw_deg)[:, None]
+    c, s = torch.cos(h), torch.sin(h)
+    dx = c * xy[..., 0] - s * xy[..., 1]
+    dy = s * xy[..., 0] + c * xy[..., 1]
+    return torch.stack((dx + ego_xy[:, None, 0], -dy + ego_xy[:, None, 1]), dim=-1)
+
+
+# --------------------------------------------------------------------------- CARLA maps
+
+
+class MapLanes(NamedTuple):
+    """Lane centerlines of a map around each ego, as a planner perceives them.
+
+    Attributes:
+        centerlines: (B, L, P, 2) ego-centred library-frame polylines, metres; zeros
+            where padded.
+        lane_mask: (B, L) bool, True for real lanes.
+        source: (B, L) long, the index of the input polyline each lane was cut from;
+            -1 where padded. One input polyline can give several lanes (it may leave
+            the window and come back).
+    """
+
+    centerlines: Tensor
+    lane_mask: Tensor
+    source: Tensor
+
+
+def carla_map_centerlines(
+    polylines: Sequence[Any],
+    ego_xy: Tensor,
+    ego_yaw_deg: Tensor,
+    *,
+    window: Sequence[float] = VAD_BEV_WINDOW,
+    num_points: int = 20,
+    max_lanes: int | None = None,
+    dtype: torch.dtype = torch.float32,
+) -> MapLanes:
+    """Map centerlines in CARLA's world frame as VAD-like perception around each ego.
+
+    Ground-truth map perception for a planner trained on CARLA (Bench2Drive's towns, the
+    Lanelet2 maps shipped with torchdrivesim): every polyline is converted with
+    :func:`carla_to_library` (CARLA is left-handed: mirrored first), clipped to the BEV
+    ``window`` (exactly, at the window's edges; each part inside is its own lane, as
+    Bench2Drive's map annotation keeps the part of a lane inside the range) and resampled
+    to ``num_points`` points evenly spaced along its length (as VAD's
+    ``LiDARInstanceLines`` does with ``fixed_num=20``). The result goes straight into
+    :func:`pgs_supervision.filter_relevant_lanes` with ``lane_mask``.
+
+    Lanes are what the map's polylines are: a map cut into short pieces (lanelets a few
+    metres long between junctions) gives short lanes, and the lane filter then sees the
+    piece ahead of the ego in its own lane as a lane beside it when that piece ends within
+    1.5 lane widths (``README.md``, "Real CARLA maps"); join consecutive pieces first where
+    the map allows it.
+
+    A data-preparation helper: it runs on the host (NumPy, float64) and returns CPU
+    tensors; it is not meant for a compiled forward pass.
+
+    Example (a lane 3.5 m to world +x of an ego facing world +y is on its LEFT, because
+    CARLA's world is left-handed)::
+
+        lanes = carla_map_centerlines(
+            [np.array([[3.5, -50.0], [3.5, 50.0]])], torch.zeros(1, 2), torch.tensor([90.0])
+        )
+        lanes.centerlines[0, 0, :, 1]  # all 3.5: y is left in the library frame
+
+    Args:
+        polylines: N polylines in the CARLA world frame, each an array-like (N_i, 2) of
+            metres in driving direction (e.g. every lanelet's ``centerline``, or
+            ``carla.Map`` waypoints of each lane); one of zero length gives no lane.
+        ego_xy: (B, 2) ego locations in the CARLA world.
+        ego_yaw_deg: (B,) ego yaws in degrees, as ``carla.Rotation.yaw``.
+        window: (x_min, x_max, y_min, y_max) of the BEV window in the library frame,
+            metres, containing the ego; :data:`VAD_BEV_WINDOW` by default.
+        num_points: points per output polyline (P >= 2).
+        max_lanes: keep at most this many lanes per sample, the ones nearest to the ego
+            (in their order); None: all.
+        dtype: floating dtype of ``centerlines``.
+
+    Returns:
+        :class:`MapLanes`; lanes ordered by input polyline, then along it. L is the largest
+        number of lanes of a sample (at least 1), or ``max_lanes``.
+
+    Shape:
+        - ego_xy: (B, 2); ego_yaw_deg: (B,)
+        - output centerlines: (B, L, P, 2); lane_mask, source: (B, L)
+    """
+    dims = Dims()
+    dims.check("ego_xy", ego_xy, "B 2", kind="float")
+    dims.check("ego_yaw_deg", ego_yaw_deg, "B", kind="float")
+    if isinstance(num_points, bool) or not isinstance(num_points, int) or num_points < 2:
+        raise ValueError(f"`num_points` must be an int >= 2, got {num_points!r}")
+    if max_lanes is not None and (
+        isinstance(max_lanes, bool) or not isinstance(max_lanes, int) or max_lanes < 1
+    ):
+        raise ValueError(f"`max_lanes` must be a positive int or None, got {max_lanes!r}")
+    box = _window(window)
+    lines = [_as_polyline(i, p) for i, p in enumerate(polylines)]
+    ego = ego_xy.detach().to("cpu", torch.float64)
+    yaw = ego_yaw_deg.detach().to("cpu", torch.float64)
+    batch = ego.shape[0]
+    sample, line, start, stop, verts = _crop(_Segments(lines), ego, yaw, box)
+    keep = np.ones(len(sample), dtype=bool)
+    if max_lanes is not None and len(sample):
+        gap = np.minimum.reduceat(_origin_distances(verts, start), start)
+        rank = np.lexsort((gap, sample))  # by sample, nearest first
+        pos = np.arange(len(rank)) - np.searchsorted(sample[rank], sample[rank])
+        keep[rank[pos >= max_lanes]] = False
+    counts = np.bincount(sample[keep], minlength=batch) if batch else np.zeros(0, int)
+    num_lanes = max_lanes or max(int(counts.max()) if batch else 0, 1)
+    out = np.zeros((batch, num_lanes, num_points, 2))
+    source = np.full((batch, num_lanes), -1, dtype=np.int64)
+    if keep.any():
+        kept = np.flatnonzero(keep)  # sorted by (sample, polyline, position along it)
+        slot = np.arange(len(kept)) - np.searchsorted(sample[kept], sample[kept])
+        out[sample[kept], slot] = _resample_runs(verts, start, stop, num_points)[kept]
+        source[sample[kept], slot] = line[kept]
+    src = torch.from_numpy(source)
+    return MapLanes(torch.from_numpy(out).to(dtype), src >= 0, src)
+
+
+def _window(window: Sequence[float]) -> tuple[float, float, float, float]:
+    if len(window) != 4:
+        raise ValueError(f"`window` must be (x_min, x_max, y_min, y_max), got {len(window)} values")
+    x0, x1, y0, y1 = (float(v) for v in window)
+    if not (x1 > x0 and y1 > y0):
+        raise ValueError(f"`window` must have x_max > x_min and y_max > y_min, got {window}")
+    if not (x0 <= 0 <= x1 and y0 <= 0 <= y1):
+        raise ValueError(f"`window` must contain the ego (the origin), got {window}")
+    return x0, x1, y0, y1
+
+
+def _as_polyline(i: int, polyline: Any) -> np.ndarray:
+    """One input polyline as a finite (N, 2) float64 array without repeated points."""
+    pts = np.asarray(polyline.cpu() if isinstance(polyline, Tensor) else polyline, float)
+    if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 2:
+        raise ValueError(f"`polylines[{i}]` must have shape (N, 2) with N >= 2, got {pts.shape}")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"`polylines[{i}]` has non-finite points")
+    keep = np.concatenate([[True], np.any(pts[1:] != pts[:-1], axis=1)])
+    return pts[keep]  # a single point (zero length) gives no lane
+
+
+class _Segments:
+    """All segments of the input polylines, in chunks of ``CHUNK`` with bounding boxes."""
+
+    CHUNK = 16
+
+    def __init__(self, lines: list[np.ndarray]) -> None:
+        sizes = np.array([max(len(p) - 1, 0) for p in lines], dtype=np.int64)
+        self.line = np.repeat(np.arange(len(lines)), sizes)  # (S,) polyline of each segment
+        if len(self.line):
+            self.a = np.concatenate([p[:-1] for p in lines if len(p) > 1])  # (S, 2)
+            self.b = np.concatenate([p[1:] for p in lines if len(p) > 1])
+        else:
+            self.a = self.b = np.zeros((0, 2))
+        # Chunks never span two polylines: a chunk starts every CHUNK segments of a line.
+        pos = np.arange(len(self.line)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+        self.chunk = np.cumsum((pos % self.CHUNK) == 0) - 1  # (S,) chunk of each segment
+        n = int(self.chunk[-1]) + 1 if len(self.chunk) else 0
+        first = np.flatnonzero((pos % self.CHUNK) == 0)
+        lo, hi = np.minimum(self.a, self.b), np.maximum(self.a, self.b)
+        self.lo = np.minimum.reduceat(lo, first) if n else np.zeros((0, 2))  # (C, 2)
+        self.hi = np.maximum.reduceat(hi, first) if n else np.zeros((0, 2))
+        self.first = first  # (C,) first segment of each chunk
+        self.count = np.diff(np.append(first, len(self.line)))  # (C,) segments per chunk
+
+    def near(self, ego: np.ndarray, reach: float) -> np.ndarray:
+        """(M, 2) (sample, chunk) pairs whose box comes within ``reach`` of the sample's ego."""
+        gap = np.maximum(
+            np.maximum(self.lo[None] - ego[:, None], ego[:, None] - self.hi[None]), 0.0
+        )
+        return np.argwhere(np.hypot(gap[..., 0], gap[..., 1]) <= reach)
+
+
+def _crop(
+    segs: _Segments, ego: Tensor, yaw: Tensor, box: tuple[float, float, float, float]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The parts inside ``box`` of every polyline near each sample, in the library frame.
+
+    Only the chunks of segments that come near a sample's ego are looked at. Each segment
+    is converted to the sample's ego frame and clipped to the box (Liang-Barsky);
+    consecutive clipped segments of one polyline that meet form one run. Everything is
+    done at once, without a Python loop over samples, points or segments.
+
+    Returns:
+        ``(sample, line, start, stop, verts)``: per run its sample and polyline index
+        and the slice ``start:stop`` of its vertices in ``verts`` (V, 2). Runs are sorted
+        by sample, polyline and position along the polyline.
+    """
+    x0, x1, y0, y1 = box
+    reach = math.hypot(max(abs(x0), abs(x1)), max(abs(y0), abs(y1)))
+    pairs = segs.near(ego.numpy(), reach)  # sorted by sample, then chunk
+    if len(pairs) == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, empty, empty, np.zeros((0, 2))
+    counts = segs.count[pairs[:, 1]]
+    owner = np.repeat(np.arange(len(pairs)), counts)
+    seg = np.repeat(segs.first[pairs[:, 1]], counts) + (
+        np.arange(len(owner)) - np.repeat(np.cumsum(counts) - counts, counts)
+    )  # global segment index, increasing within a sample
+    smp = pairs[owner, 0]
+    ends = torch.from_numpy(np.stack([segs.a[seg], segs.b[seg]], axis=1))  # (K, 2, 2)
+    local = carla_to_library(ends, ego[smp], yaw[smp]).numpy()
+    p0, delta = local[:, 0], local[:, 1] - local[:, 0]
+    t0, t1 = np.zeros(len(seg)), np.ones(len(seg))
+    ok = np.ones(len(seg), dtype=bool)
+    for p, q in (
+        (-delta[:, 0], p0[:, 0] - x0), (delta[:, 0], x1 - p0[:, 0]),
+        (-delta[:, 1], p0[:, 1] - y0), (delta[:, 1], y1 - p0[:, 1]),
+    ):  # fmt: skip
+        ok &= ~((p == 0) & (q < 0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = q / p
+        t0 = np.where(p < 0, np.maximum(t0, r), t0)
+        t1 = np.where(p > 0, np.minimum(t1, r), t1)
+    ok &= t0 < t1
+    # A clipped segment continues the run of the previous one when both are whole at
+    # their shared point: the same sample and polyline, the next segment, the previous
+    # one kept up to its end and this one from its start.
+    cont = np.zeros(len(seg), dtype=bool)
+    cont[1:] = (
+        ok[:-1] & (t1[:-1] == 1.0) & (t0[1:] == 0.0) & (seg[1:] == seg[:-1] + 1)
+        & (smp[1:] == smp[:-1]) & (segs.line[seg[1:]] == segs.line[seg[:-1]])
+    )  # fmt: skip
+    kept = np.flatnonzero(ok)
+    first = ~cont[kept]  # kept segments that start a run
+    # Vertices: a run's start point, then the end point of each of its segments.
+    a = p0[kept] + t0[kept, None] * delta[kept]
+    b = p0[kept] + t1[kept, None] * delta[kept]
+    verts = np.empty((len(kept) + int(first.sum()), 2))
+    at = np.arange(len(kept)) + np.cumsum(first)  # where each b goes
+    verts[at] = b
+    verts[at[first] - 1] = a[first]
+    start = at[first] - 1
+    stop = np.append(start[1:], len(verts))
+    head = kept[first]
+    return smp[head], segs.line[seg[head]], start, stop, verts
+
+
+def _resample_runs(verts: np.ndarray, start: np.ndarray, stop: np.ndarray, num: int) -> np.ndarray:
+    """(R, num, 2): each run's ``num`` points evenly spaced along it, both ends included."""
+    step = np.hypot(*np.diff(verts, axis=0).T)
+    step[stop[:-1] - 1] = 0.0  # no step from one run to the next
+    arc = np.concatenate([[0.0], np.cumsum(step)])
+    base = arc[start]
+    length = arc[stop - 1] - base
+    run = np.repeat(np.arange(len(start)), stop - start)
+    # One increasing key over all runs: run index * span + arc length within the run.
+    span = float(length.max()) + 1.0
+    key = run * span + (arc - base[run])
+    target = np.arange(len(start))[:, None] * span + length[:, None] * np.linspace(0, 1, num)
+    return np.stack([np.interp(target, key, verts[:, k]) for k in (0, 1)], axis=-1)
+
+
+def _origin_distances(verts: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Per vertex segment, its distance to the origin (the ego); inf across runs."""
+    a, d = verts[:-1], verts[1:] - verts[:-1]
+    t = np.clip(-(a * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-300), 0.0, 1.0)
+    dist = np.hypot(*(a + t[:, None] * d).T)
+    dist = np.append(dist, np.inf)
+    dist[start[1:] - 1] = np.inf  # the step from one run to the next is no segment
+    return dist
 
 
 # --------------------------------------------------------------------------- selection
