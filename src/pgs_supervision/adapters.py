@@ -32,7 +32,9 @@ The conventions were read from the public sources listed in ``docs/porting.md``:
   mmdet3d (< 1.0) LiDAR yaw ``r = -h_lidar - pi/2``; SparseDrive boxes are
   ``(x, y, z, log l, log w, log h, sin h, cos h, vx, vy, vz)`` with the plain heading.
 
-Nothing here synchronises with the host: selections are masks and fixed-size top-k.
+Nothing here synchronises with the host: selections are masks and fixed-size top-k. The
+exception is :func:`carla_map_centerlines`, a data-preparation helper that builds
+map perception on the host (NumPy).
 Perception outputs are detached (they are labels for the ego plan); the ego plan keeps
 its gradient.
 
