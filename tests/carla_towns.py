@@ -309,6 +309,16 @@ def center_distance(town: Town, j: int, xy: np.ndarray) -> float:
     return float(lg.distance(lg.to2D(town.lanelets[j].centerline), _pt(xy)))
 
 
+def tapers(town: Town, j: int) -> bool:
+    """Whether lanelet j narrows to under 0.5 m at an end (a lane that opens or merges)."""
+    ll = town.lanelets[j]
+    left, right = lg.to2D(ll.leftBound), lg.to2D(ll.rightBound)
+    for xy in (town.centerlines[j][0], town.centerlines[j][-1]):
+        if lg.distance(left, _pt(xy)) + lg.distance(right, _pt(xy)) < 0.5:
+            return True
+    return False
+
+
 def same_lane(town: Town, i: int, steps: int = 3) -> set[int]:
     """Lanelets ahead of and behind lanelet i in its own lane (successor links only)."""
     out: set[int] = set()
@@ -429,6 +439,8 @@ def classify(
     if slot == LaneSlot.CURRENT:
         if got < 0 and 0.5 * spacing > half:
             return "own lane's points spaced over W (long lane, 20 points)"
+        if got >= 0 and got in same_lane(town, pose.lanelet):
+            return "next piece of the ego's own lane nearer than its coarse points"
         if got >= 0 and center_distance(town, got, pose.xy) <= half:
             return "another lanelet within 0.5 W (overlapping branches)"
         return "unexplained"
@@ -443,6 +455,8 @@ def classify(
             return "overlapping junction lanelets"
         if town.junction[got]:
             return "junction lanelet starting/ending beside"
+        if tapers(town, got):
+            return "tip of a tapering lane (not yet adjacent)"
         if expected == {-1}:
             return "non-adjacent lane within 1.5 W"
         return "unexplained"
@@ -726,7 +740,7 @@ def report(towns: Sequence[str] = TOWNS, route_limit: int | None = None) -> str:
     slots = {(n, k): measure_slots(n, k) for n in towns for k in PERCEPTIONS}
     routes = {(n, k): measure_routes(n, k, limit=route_limit) for n in towns for k in PERCEPTIONS}
     tables = [
-        _slot_table(slots),
+        _slot_table(towns, slots),
         _pose_table(towns, slots),
         _route_table(towns, routes),
         _category_table(slots, routes),
@@ -734,15 +748,18 @@ def report(towns: Sequence[str] = TOWNS, route_limit: int | None = None) -> str:
     return "\n\n".join(tables) + f"\n\n({time.perf_counter() - t0:.0f} s)"
 
 
-def _slot_table(slots: dict[tuple[str, str], SlotResult]) -> str:
+def _slot_table(towns: Sequence[str], slots: dict[tuple[str, str], SlotResult]) -> str:
     lines = [
-        "| town | lane poses | perception | CURRENT | LEFT | RIGHT "
-        "| CURRENT (h) | LEFT (h) | RIGHT (h) |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|",
+        "| town | lane poses | CURRENT | LEFT | RIGHT | CURRENT (h) | LEFT (h) | RIGHT (h) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for (n, k), r in slots.items():
-        cells = [_pct(r.agree[("lane", s, h)]) for h in (False, True) for s in SLOTS]
-        lines.append(f"| {n} | {r.counts['lane']} | {k} | " + " | ".join(cells) + " |")
+    for n in towns:
+        pair = (slots[(n, "lanelets")], slots[(n, "lanes")])
+        cells = [
+            " / ".join(_pct(r.agree[("lane", s, h)]) for r in pair)
+            for h in (False, True) for s in SLOTS
+        ]  # fmt: skip
+        lines.append(f"| {n} | {pair[0].counts['lane']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
