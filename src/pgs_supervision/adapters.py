@@ -367,6 +367,11 @@ class MapLanes(NamedTuple):
     source: Tensor
 
 
+# pdoc resolves the generated ``__new__``'s string annotations in the module it names;
+# namedtuple names a synthetic one, where ``Tensor`` is undefined.
+MapLanes.__new__.__module__ = __name__
+
+
 def carla_map_centerlines(
     polylines: Sequence[Any],
     ego_xy: Tensor,
