@@ -24,8 +24,14 @@ depend on them):
 * ``RoadObject._is_colliding``: the bounding-circle pre-check as ``sqrt(dx*dx + dy*dy)``
   (``np.linalg.norm`` of a 2-vector computes exactly this); the polygon test is unchanged;
 * ``Road.neighbour_vehicles``: the same loop with the coordinate and lane tests inlined
-  for straight search lanes (a version over all objects at once in numpy, and one of
-  ``Road.step``'s collision pre-check over all pairs, were slower at these sizes);
+  for straight search lanes (versions over all objects or pairs at once in numpy were
+  slower at these sizes);
+* ``RoadNetwork.get_closest_lane_index`` (every vehicle, every step) and
+  ``StraightLane.distance_with_heading``: the same loop and sums, ``wrap_to_pi`` as float
+  arithmetic (Python's float ``%`` is numpy's float64 ``%``), argmin's tie and NaN rules;
+* ``Road.step``: the collision pre-check of every pair inlined, so only pairs whose
+  bounding circles meet reach ``handle_collisions`` (the others return there without any
+  side effect);
 * ``np.clip`` of a float between two scalars in ``highway_env.vehicle.{behavior,
   controller, kinematics}``: ``max``/``min`` (numpy's clip is ``minimum(maximum(x, lo),
   hi)``), returned as ``np.float64`` as before; every other call goes to numpy.
@@ -60,17 +66,19 @@ SUPPORTED_VERSIONS = ("1.12.2",)
 """highway-env releases whose functions the replacements copy."""
 
 
-def _lane_params(lane: Any) -> tuple[float, float, float, float, float, float]:
-    p = lane.__dict__.get("_pgs_fast")
-    if p is None:
+def _lane_params(lane: Any) -> tuple[float, ...]:
+    # (start x, y, direction x, y, lateral direction x, y, heading, length) as Python floats
+    try:
+        return lane._pgs_fast  # type: ignore[no-any-return]
+    except AttributeError:
         s, d, lat = lane.start, lane.direction, lane.direction_lateral
         p = (float(s[0]), float(s[1]), float(d[0]), float(d[1]), float(lat[0]), float(lat[1]))
-        lane.__dict__["_pgs_fast"] = p
-    return p
+        lane._pgs_fast = (*p, float(lane.heading), float(lane.length))
+        return lane._pgs_fast  # type: ignore[no-any-return]
 
 
 def _local_coordinates(self: Any, position: Any) -> tuple[float, float]:
-    s0, s1, d0, d1, l0, l1 = _lane_params(self)
+    s0, s1, d0, d1, l0, l1, _, _ = _lane_params(self)
     dx = float(position[0]) - s0
     dy = float(position[1]) - s1
     return dx * d0 + dy * d1, dx * l0 + dy * l1
@@ -152,7 +160,7 @@ def _neighbour_vehicles(self: Any, vehicle: Any, lane_index: Any = None) -> tupl
         py = float(position[1])
         for search_lane, offset, params, half, begin, end in search:
             if params is not None:
-                s0, s1, d0, d1, l0, l1 = params
+                s0, s1, d0, d1, l0, l1, _, _ = params
                 dx = px - s0
                 dy = py - s1
                 s_v = dx * d0 + dy * d1
@@ -171,6 +179,79 @@ def _neighbour_vehicles(self: Any, vehicle: Any, lane_index: Any = None) -> tupl
                 v_rear = v
             break
     return v_front, v_rear
+
+
+_TWO_PI = 2 * math.pi
+
+
+def _distance_with_heading(
+    self: Any, position: Any, heading: float | None, heading_weight: float = 1.0
+) -> Any:
+    # AbstractLane.distance_with_heading (1.12.2) for a StraightLane, whose heading_at is
+    # its constant heading; wrap_to_pi as Python float arithmetic (the same IEEE
+    # operations as numpy's on float64 scalars, % included).
+    if type(self) is not StraightLane:  # a subclass (SineLane): its own heading_at
+        return AbstractLane.distance_with_heading(self, position, heading, heading_weight)
+    if heading is None:
+        return self.distance(position)
+    s0, s1, d0, d1, l0, l1, lane_heading, length = _lane_params(self)
+    dx = float(position[0]) - s0
+    dy = float(position[1]) - s1
+    s = dx * d0 + dy * d1
+    r = dx * l0 + dy * l1
+    angle = abs(((heading - lane_heading + math.pi) % _TWO_PI) - math.pi)
+    return abs(r) + max(s - length, 0) + max(0 - s, 0) + heading_weight * angle
+
+
+def _get_closest_lane_index(self: Any, position: Any, heading: float | None = None) -> Any:
+    # RoadNetwork.get_closest_lane_index (1.12.2): the first lane of smallest distance, as
+    # np.argmin over the same list (a NaN distance, argmin's minimum, wins at once).
+    best_index, best = None, math.inf
+    for _from, to_dict in self.graph.items():
+        for _to, lanes in to_dict.items():
+            for _id, lane in enumerate(lanes):
+                d = lane.distance_with_heading(position, heading)
+                if d != d:  # NaN
+                    return (_from, _to, _id)
+                if best_index is None or d < best:
+                    best_index, best = (_from, _to, _id), d
+    if best_index is None:
+        raise ValueError("attempt to get argmin of an empty sequence")
+    return best_index
+
+
+def _road_step(self: Any, dt: float) -> None:
+    # Road.step (1.12.2), with _is_colliding's bounding-circle pre-check inlined: a pair
+    # that fails it makes handle_collisions return without any side effect, so only the
+    # other pairs are handed to it (in the same order).
+    for vehicle in self.vehicles:
+        vehicle.step(dt)
+    vehicles, objects = self.vehicles, self.objects
+    stock = all(_stock_collisions(type(v)) for v in vehicles) and all(
+        _stock_collisions(type(o)) for o in objects
+    )
+    for i, vehicle in enumerate(vehicles):
+        others = vehicles[i + 1 :] + objects
+        if not stock:
+            for other in others:
+                vehicle.handle_collisions(other, dt)
+            continue
+        px, py = float(vehicle.position[0]), float(vehicle.position[1])
+        diagonal, reach = vehicle.diagonal, vehicle.speed * dt
+        for other in others:
+            q = other.position
+            dx = float(q[0]) - px
+            dy = float(q[1]) - py
+            if math.sqrt(dx * dx + dy * dy) > (diagonal + other.diagonal) / 2 + reach:
+                continue
+            vehicle.handle_collisions(other, dt)
+
+
+def _stock_collisions(cls: type) -> bool:
+    return (
+        cls.handle_collisions is _objects.RoadObject.handle_collisions  # type: ignore[attr-defined]
+        and cls._is_colliding is _is_colliding  # type: ignore[attr-defined]
+    )
 
 
 def _fast_clip(a: Any, a_min: Any, a_max: Any, *args: Any, **kwargs: Any) -> Any:
@@ -199,6 +280,9 @@ _PATCHES: tuple[tuple[Any, str, Any], ...] = (
     (AbstractLane, "on_lane", _on_lane),
     (_objects.RoadObject, "_is_colliding", _is_colliding),
     (_road.Road, "neighbour_vehicles", _neighbour_vehicles),
+    (_road.Road, "step", _road_step),
+    (_road.RoadNetwork, "get_closest_lane_index", _get_closest_lane_index),
+    (StraightLane, "distance_with_heading", _distance_with_heading),
 )
 
 
@@ -240,7 +324,8 @@ def install() -> bool:
             )
         return False
     for owner, name, fn in _PATCHES:
-        _State.originals[(id(owner), name)] = owner.__dict__[name]
+        # None: the class inherits the attribute (uninstall deletes the override)
+        _State.originals[(id(owner), name)] = owner.__dict__.get(name)
         setattr(owner, name, fn)
     shim = _numpy_with_fast_clip()
     for module in _CLIP_MODULES:
@@ -252,8 +337,13 @@ def install() -> bool:
 def uninstall() -> None:
     """Restore stock highway-env."""
     for owner, name, _ in _PATCHES:
-        original = _State.originals.pop((id(owner), name), None)
-        if original is not None:
+        key = (id(owner), name)
+        if key not in _State.originals:
+            continue
+        original = _State.originals.pop(key)
+        if original is None:
+            delattr(owner, name)
+        else:
             setattr(owner, name, original)
     for module in _CLIP_MODULES:
         original = _State.numpy_modules.pop(module.__name__, None)

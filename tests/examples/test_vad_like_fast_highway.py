@@ -297,3 +297,22 @@ def test_perception_equals_the_per_point_and_per_agent_oracles(scenario: str) ->
             assert fast[0].tobytes() == slow[0].tobytes()
         got = sim.observe(env, sim.Perception.exact())["agent_states"]
         assert got.tobytes() == _naive_agents(env).tobytes()
+
+
+@pytest.mark.parametrize("scenario", ["merge", "roundabout", "intersection"])
+def test_closest_lane_equals_stock_on_every_kind_of_lane(scenario: str) -> None:
+    # merge has sine lanes (the ramp), roundabout and intersection circular ones: only
+    # plain straight lanes take the fast distance, the rest their own heading_at
+    env = make_env(scenario_by_name(scenario), SEEDS[0])
+    network = env.unwrapped.road.network
+    rng = np.random.default_rng(0)
+    lanes = list(network.lanes_dict().values())
+    for _ in range(300):
+        lane = lanes[int(rng.integers(len(lanes)))]
+        p = lane.position(float(rng.uniform(-10, lane.length + 10)), float(rng.normal(0, 4)))
+        heading = None if rng.uniform() < 0.2 else float(rng.uniform(-7, 7))
+        fast = network.get_closest_lane_index(p, heading)
+        d_fast = [ln.distance_with_heading(p, heading) for ln in lanes]
+        with fast_highway.disabled():
+            assert network.get_closest_lane_index(p, heading) == fast
+            assert [ln.distance_with_heading(p, heading) for ln in lanes] == d_fast
