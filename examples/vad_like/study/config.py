@@ -133,13 +133,13 @@ RUNS: tuple[RunSpec, ...] = (
     RunSpec("base_ego", "base", {"mask_ego_dynamics": False}),
     RunSpec("all_ego", "all", {"mask_ego_dynamics": False}),
     # tier 2: the same 2 x 2 for the best-performing variant of the earlier study
-    # (+STPS+MTPS with unweighted cross-entropy), a declared secondary
-    RunSpec("unw", "stps_mtps_unw", tier=2),
-    RunSpec("unw_ego", "stps_mtps_unw", {"mask_ego_dynamics": False}, tier=2),
+    # (+STPS+MTPS with unweighted cross-entropy), a declared secondary (with Base's arms)
+    RunSpec("unw", "stps_mtps_unw", seeds=5, tier=2),
+    RunSpec("unw_ego", "stps_mtps_unw", {"mask_ego_dynamics": False}, seeds=5, tier=2),
     # tier 3: why All collides: All with unweighted cross-entropy (the class weights'
     # part), All without NTPS (+STPS+MTPS, weighted; NTPS's part)
-    RunSpec("all_unw", "all_unw", seeds=5, tier=3),
-    RunSpec("stps_mtps", "stps_mtps", seeds=5, tier=3),
+    RunSpec("all_unw", "all_unw", seeds=3, tier=3),
+    RunSpec("stps_mtps", "stps_mtps", seeds=3, tier=3),
 )
 """Every model of the full study, in priority order (all at moderate executed noise)."""
 
