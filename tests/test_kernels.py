@@ -794,47 +794,7 @@ def test_ops_are_registered_with_fake_kernels() -> None:
         args = trajectory_args(0)
         fake_args = [torch.empty(x.shape) for x in args]
         assert OPS.trajectory_overlap(*fake_args, 0.05).shape == args[0].shape
-    ops = ("box_overlap", "box_separation", "box_separation_grads", "box_separation_backward")
-    ops = (*ops, "trajectory_overlap")
-    more = ("top1_modes", "lane_nearest", "lane_slots", "polyline_nearest", "ntps_hinge_sum")
-    more = (*more, "poly_separation", "poly_overlap")
-    for op in (*ops, *more):
-        torch.library.opcheck(
-            getattr(OPS, op),
-            _opcheck_args(op),
-            test_utils=("test_schema", "test_faketensor", "test_aot_dispatch_static"),
-        )
-
-
-#: The schemas of released ops. They never change: a user's warm inductor cache holds
-#: compiled graphs that call them with these signatures (a changed op is a new name).
-RELEASED_SCHEMAS = {
-    "box_separation": "(Tensor a, Tensor b) -> Tensor",
-    "box_overlap": "(Tensor a, Tensor b) -> Tensor",
-    "box_separation_backward": "(Tensor a, Tensor b, Tensor grad) -> Tensor",
-    "trajectory_overlap": (
-        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor a_start, Tensor e_start, "
-        "Tensor a_size, Tensor e_size, float min_step) -> Tensor"
-    ),
-    "top1_modes": "(Tensor agents, Tensor scores) -> Tensor",
-    "lane_nearest": (
-        "(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor ego) "
-        "-> (Tensor, Tensor, Tensor, Tensor)"
-    ),
-    "ntps_hinge_sum": (
-        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
-        "Tensor weight) -> Tensor"
-    ),
-    "ntps_hinge_sum_backward": (
-        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
-        "Tensor weight, Tensor grad) -> Tensor[]"
-    ),
-    "poly_separation": "(Tensor a, Tensor b) -> Tensor",
-    "poly_overlap": "(Tensor a, Tensor b) -> Tensor",
-    "first_collision": (
-        "(Tensor ego, Tensor agents, Tensor? ego_mask, Tensor? agent_mask) -> (Tensor, Tensor)"
-    ),
-}
+    # opcheck of every op: tests/test_ops.py (generated from the op table)
 
 
 @pytest.mark.skipif(shutil.which("nm") is None, reason="needs nm (binutils)")
@@ -854,12 +814,6 @@ def test_the_tile_helpers_are_inlined_into_the_cpu_variants() -> None:
     assert not helpers & local, sorted(helpers & local)
 
 
-def test_released_op_schemas_are_unchanged() -> None:
-    for name, signature in RELEASED_SCHEMAS.items():
-        schema = str(getattr(OPS, name).default._schema)
-        assert schema == f"pgs_supervision::{name}{signature}", schema
-
-
 def test_the_previous_gradient_op_is_the_stacked_gradients() -> None:
     """A graph compiled (and cached) by the previous release calls box_separation_backward."""
     a, b = boxes((6, 1), 3), boxes((1, 7), 4)
@@ -868,30 +822,6 @@ def test_the_previous_gradient_op_is_the_stacked_gradients() -> None:
     both = OPS.box_separation_backward(a, b, grad)
     assert both.shape == (2, 6, 7, 5)
     assert torch.equal(both[0], ga) and torch.equal(both[1], gb)
-
-
-def _opcheck_args(op: str) -> tuple[Any, ...]:
-    a, b = boxes((4, 1, 3), 0), boxes((1, 5, 3), 1)
-    if op in ("box_separation_grads", "box_separation_backward"):
-        return (a, b, torch.randn(4, 5, 3))
-    if op == "trajectory_overlap":
-        return (*trajectory_args(0, a=9), 0.05)
-    if op == "top1_modes":
-        return (torch.randn(2, 7, 3, 4, 2), torch.randn(2, 7, 3))
-    if op in ("poly_separation", "poly_overlap"):
-        return (sat.box_corners(boxes((3, 1), 0)), sat.box_corners(boxes((1, 4), 1))[..., :3, :])
-    if op == "ntps_hinge_sum":
-        return tuple(hinge_args(0, 3, 2, 2, 5, torch.float32))
-    if op == "polyline_nearest":
-        return (*polyline_args(0, 3, 4, 6, "none"), True)
-    if op == "lane_slots":
-        pts, h = torch.randn(2, 5, 4, 2) * 3, torch.randn(2)
-        masks = (torch.rand(2, 5, 4) > 0.2, None, torch.rand(2, 5) > 0.2)
-        return (pts, *masks, torch.randn(2, 2), h.cos(), h.sin(), torch.full((2,), 1.75))
-    if op == "lane_nearest":
-        pts = torch.randn(2, 5, 4, 2)
-        return (pts, torch.rand(2, 5, 4) > 0.2, None, torch.randn(2, 2))
-    return (a, b)
 
 
 class _Recorder:
@@ -1144,4 +1074,4 @@ def test_first_call_is_fast() -> None:
 def test_public_api_has_no_private_fast_path_config() -> None:
     assert not hasattr(sat, "_CONFIG")
     assert not any(name.startswith("_compiled") for name in dir(pgs))
-    assert _ops.box_overlap is torch.ops.pgs_supervision.box_overlap.default
+    assert _ops.OP["box_overlap"].schema == "(Tensor a, Tensor b) -> Tensor"

@@ -365,19 +365,6 @@ def test_vmap_equals_batch() -> None:
     assert torch.equal(mapped[0][:, 0], batched[0]) and torch.equal(mapped[1][:, 0], batched[1])
 
 
-@pytest.mark.parametrize("masks", [False, True])
-def test_opcheck(masks: bool) -> None:
-    g = torch.Generator().manual_seed(5)
-    ego, agents = random_boxes((2, 9, 4), g), random_boxes((2, 5, 4), g)
-    ego_mask = torch.rand(2, 9, 4, generator=g) < 0.8 if masks else None
-    agent_mask = torch.rand(2, 5, 4, generator=g) < 0.8 if masks else None
-    torch.library.opcheck(
-        OPS.first_collision,
-        (ego, agents, ego_mask, agent_mask),
-        test_utils=("test_schema", "test_faketensor", "test_aot_dispatch_static"),
-    )
-
-
 @pytest.mark.parametrize(
     ("kwargs", "error", "match"),
     [

@@ -1,111 +1,136 @@
-"""The kernel layer: torch ops with one fast kernel per device and the eager reference.
+"""The kernel layer: every torch op declared once, in one table, registered in one loop.
 
-Registered with ``torch.library`` (namespace ``pgs_supervision``), each with a fake (meta)
-implementation, so ``torch.compile(fullgraph=True)``, ``torch.export``, FakeTensor and
-``vmap`` see the op and keep its fast kernel instead of tracing the reference:
+Each entry of :data:`OPS` is one op (namespace ``pgs_supervision``): its schema, the
+metadata rules of its arguments, its eager reference, its fake (meta) kernel, its ``vmap``
+rule, its autograd formula, its fast kernel per device and the differentiable formula
+``torch.func`` transforms use. The loop at the end of this module registers all of it with
+``torch.library``, so ``torch.compile(fullgraph=True)``, ``torch.export``, FakeTensor and
+``vmap`` see the op and keep its fast kernel, and the tests (``tests/test_ops.py``) are
+generated from the same table: a forgotten piece fails a test.
 
 ======================================  ==================  =========================
 op                                      CPU (float32)       CUDA (float32, float64)
 ======================================  ==================  =========================
 ``box_separation(a, b)``                C (``_cpu``)        Triton (``_triton``)
-``box_separation_grads(a, b, g)``       C                   Triton
 ``box_overlap(a, b)``                   C                   Triton
-``trajectory_overlap(..., min_step)``   C                   Triton
+``box_separation_grads(a, b, grad)``    C                   Triton
+``box_separation_backward``             (reference)         (reference)
+``trajectory_overlap(..., min_step)``   C                   Triton (float32)
 ``top1_modes(agents, scores)``          C                   (reference)
 ``lane_nearest(pts, masks, ego)``       C                   (reference)
 ``lane_slots(pts, masks, ego, ...)``    C                   (reference)
 ``polyline_nearest(q, poly, mask, s)``  C                   (reference)
-``ntps_hinge_sum(...)`` + backward      C                   (reference)
-``poly_separation``, ``poly_overlap``   C (<= 16 vertices)  (reference)
+``ntps_hinge_sum(...)``                 C                   (reference)
+``ntps_hinge_sum_backward(...)``        C                   (reference)
+``poly_separation(a, b)``               C (<= 16 vertices)  (reference)
+``poly_overlap(a, b)``                  C (<= 16 vertices)  (reference)
+``poly_separation_grads(a, b, grad)``   (reference)         (reference)
 ``first_collision(ego, agents, ...)``   C                   blocks of ``box_overlap``
 ======================================  ==================  =========================
 
-Every other device and dtype (float64 on CPU, MPS, CUDA without Triton) runs the chunked
-eager reference (``_reference``), which is also the tests' oracle. ``box_separation`` has
-a registered autograd formula (its backward is the ``box_separation_grads`` op; the
-gradient is first order only). The environment variable ``PGS_KERNELS=reference`` makes
-every op run the reference (read at each call).
+One path per call, written once (:func:`_kernel`): the entry's metadata check (shapes,
+dtypes, devices of every argument, before any kernel touches memory; ValueError/TypeError
+naming the argument, the expected and the received shape), then the device's kernel, which
+returns ``None`` where it does not apply (another dtype, too many strided dims, kernels not
+installed), then the eager reference (``_reference``, chunked, device-neutral, the tests'
+oracle). ``PGS_KERNELS=reference`` makes every op run the reference (read at each call).
+Every other device and dtype (float64 on CPU, MPS, CUDA without Triton) runs the reference.
+
+Callers (``sat``, ``losses``, ``targets``) call the entries, ``OP["box_separation"](a, b)``:
+the registered op, or, under a ``torch.func`` autodiff transform (where custom-op autograd
+formulas do not run), the entry's differentiable eager formula. ``box_separation``,
+``poly_separation``, ``top1_modes`` and ``ntps_hinge_sum`` have autograd formulas (first
+order); the other ops have no gradient.
+
+The schema of a released op never changes: inductor's caches key a compiled graph on its
+forward graph only, so a warm cache of an earlier version would call a changed op with the
+old outputs (a TypeError). A changed signature is a new op; the old one stays (as
+``box_separation_backward`` did for ``box_separation_grads``).
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import warnings
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from types import ModuleType
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
 
 from . import _cpu, _reference
+from ._validation import Dims
+
+__all__ = ["OP", "OPS", "Op", "under_autodiff_transform"]
 
 _MODES = ("auto", "reference")
+_NAMESPACE = "pgs_supervision"
+#: Box pairs per block of the CUDA ``first_collision`` (its (n, A, T) mask block: 16 MB).
+_CUDA_BLOCK = 1 << 24
 
-# Registered with the low-level torch.library API: ``torch.library.custom_op`` wraps every
-# kernel in a ``torch._dynamo.disable`` that imports dynamo on the first call (~1-3 s).
-_LIB = torch.library.Library("pgs_supervision", "DEF")
-_LIB.define("box_separation(Tensor a, Tensor b) -> Tensor")
-_LIB.define("box_overlap(Tensor a, Tensor b) -> Tensor")
-_LIB.define("box_separation_grads(Tensor a, Tensor b, Tensor grad) -> (Tensor, Tensor)")
-# The schema of a released op never changes: inductor's caches key a compiled graph on its
-# forward graph only, so a warm cache of an earlier version would call a changed op with
-# the old outputs (a TypeError). A changed signature is a new op; the old one stays.
-_LIB.define("box_separation_backward(Tensor a, Tensor b, Tensor grad) -> Tensor")
-_LIB.define(
-    "trajectory_overlap(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor a_start, "
-    "Tensor e_start, Tensor a_size, Tensor e_size, float min_step) -> Tensor"
-)
-_LIB.define("top1_modes(Tensor agents, Tensor scores) -> Tensor")
-_LIB.define(
-    "lane_nearest(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor ego) "
-    "-> (Tensor, Tensor, Tensor, Tensor)"
-)
-_LIB.define(
-    "lane_slots(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor? candidate, "
-    "Tensor ego, Tensor cos_h, Tensor sin_h, Tensor half_w) "
-    "-> (Tensor, Tensor, Tensor, Tensor, Tensor)"
-)
-_LIB.define(
-    "polyline_nearest(Tensor query, Tensor poly, Tensor poly_mask, bool segments) "
-    "-> (Tensor, Tensor)"
-)
-_LIB.define(
-    "ntps_hinge_sum(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
-    "Tensor weight) -> Tensor"
-)
-_LIB.define(
-    "ntps_hinge_sum_backward(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, "
-    "Tensor beta, Tensor weight, Tensor grad) -> Tensor[]"
-)
-_LIB.define("poly_separation(Tensor a, Tensor b) -> Tensor")
-_LIB.define("poly_overlap(Tensor a, Tensor b) -> Tensor")
-_OPS = torch.ops.pgs_supervision
-box_separation = _OPS.box_separation.default
-box_overlap = _OPS.box_overlap.default
-box_separation_grads = _OPS.box_separation_grads.default
-box_separation_backward = _OPS.box_separation_backward.default
-trajectory_overlap = _OPS.trajectory_overlap.default
-top1_modes = _OPS.top1_modes.default
-lane_nearest = _OPS.lane_nearest.default
-polyline_nearest = _OPS.polyline_nearest.default
-lane_slots = _OPS.lane_slots.default
-ntps_hinge_sum = _OPS.ntps_hinge_sum.default
-poly_separation = _OPS.poly_separation.default
-poly_overlap = _OPS.poly_overlap.default
-ntps_hinge_sum_backward = _OPS.ntps_hinge_sum_backward.default
-_ANY = "CompositeExplicitAutograd"  # every device without its own kernel: the reference
+Fn = Callable[..., Any]
 
 
-def _kernel(name: str, key: str) -> Any:
-    def register(fn: Any) -> Any:
-        _LIB.impl(name, fn, key)
-        return fn
+@dataclass(frozen=True)
+class Op:
+    """One op: its schema and everything registered for it (one entry of :data:`OPS`).
 
-    return register
+    Attributes:
+        name: the op's name in ``torch.ops.pgs_supervision``.
+        schema: its signature, e.g. ``"(Tensor a, Tensor b) -> Tensor"``; never changes
+            once released.
+        args: one rule per schema argument, checked before any kernel runs: ``None`` for a
+            non-tensor; else the shape (``"B A K T 2"``: symbols bind across the arguments,
+            digits are sizes, a leading ``...`` takes leading dims that broadcast against
+            the other ``...`` arguments'), prefixed by ``"bool "`` for a mask (otherwise a
+            floating-point tensor, every one of a call in the same dtype).
+        reference: the eager reference (any device and dtype).
+        fake: the fake (meta) kernel: output shapes and dtypes from the inputs' metadata.
+        vmap: builds the ``vmap`` rule from the op overload.
+        cpu: the CPU kernel, returning ``None`` where it does not apply.
+        cuda: the CUDA kernel, returning ``None`` where it does not apply.
+        autograd: ``(setup_context, backward)`` of the registered autograd formula.
+        differentiable: the eager formula that ``torch.func`` autodiff transforms
+            differentiate (they do not run custom-op autograd formulas).
+        check: further metadata rules of the op (raising ValueError/TypeError).
+    """
+
+    name: str
+    schema: str
+    args: tuple[str | None, ...]
+    reference: Fn
+    fake: Fn
+    vmap: Callable[[Fn], Fn]
+    cpu: Fn | None = None
+    cuda: Fn | None = None
+    autograd: tuple[Fn, Fn] | None = None
+    differentiable: Fn | None = None
+    check: Callable[..., None] | None = None
+
+    def __call__(self, *args: Any) -> Any:
+        """Run the op (its differentiable formula under a ``torch.func`` autodiff transform)."""
+        if self.differentiable is not None and under_autodiff_transform():
+            return self.differentiable(*args)
+        return _OVERLOADS[self.name](*args)
 
 
-def _fake(name: str) -> Any:
-    return torch.library.register_fake(f"pgs_supervision::{name}", lib=_LIB)
+def under_autodiff_transform() -> bool:
+    """Whether a ``torch.func`` autodiff transform (grad, vjp, jvp, jacrev, ...) is active.
+
+    Custom-op autograd formulas do not run under them, so :meth:`Op.__call__` runs the
+    entry's differentiable formula there instead (``vmap`` alone keeps the op).
+    """
+    if torch.compiler.is_compiling():
+        return False  # dynamo traces the op itself
+    stack = torch._C._functorch.get_interpreter_stack()
+    vmap = torch._C._functorch.TransformType.Vmap
+    return bool(stack) and any(i.key() != vmap for i in stack)
+
+
+# --------------------------------------------------------------------------- the one path
 
 
 def _use_kernels() -> bool:
@@ -113,6 +138,208 @@ def _use_kernels() -> bool:
     if mode not in _MODES:
         raise ValueError(f"PGS_KERNELS must be one of {_MODES}, got {mode!r}")
     return mode == "auto"
+
+
+def _kernel(op: Op, kernel: Fn | None) -> Fn:
+    """The registered kernel of ``op`` on one device: check, fast kernel, else the reference."""
+
+    def run(*args: Any) -> Any:
+        check_args(op, args)
+        out = kernel(*args) if kernel is not None and _use_kernels() else None
+        return op.reference(*args) if out is None else out
+
+    return run
+
+
+def _checked_fake(op: Op) -> Fn:
+    """The fake kernel of ``op`` after its metadata check (tracing raises what eager raises)."""
+
+    def fake(*args: Any) -> Any:
+        check_args(op, args, fast=False)
+        return op.fake(*args)
+
+    return fake
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _broadcast(shapes: Sequence[tuple[str, tuple[Any, ...]]]) -> tuple[Any, ...]:
+    """The broadcast of named leading shapes; ValueError naming two that do not broadcast."""
+    if any(not isinstance(n, int) for _, s in shapes for n in s):  # symbolic (tracing)
+        try:
+            return tuple(torch.broadcast_shapes(*(s for _, s in shapes)))
+        except RuntimeError:
+            named = ", ".join(f"`{name}` {shape}" for name, shape in shapes)
+            raise ValueError(f"leading dimensions of {named} do not broadcast") from None
+    out: list[int] = []
+    owner: list[tuple[str, tuple[Any, ...]]] = []  # the argument each size comes from
+    for name, shape in shapes:
+        for k, n in enumerate(reversed(shape)):
+            if k == len(out):
+                out.append(n)
+                owner.append((name, shape))
+            elif out[k] == 1 and n != 1:
+                out[k], owner[k] = n, (name, shape)
+            elif n not in (1, out[k]):
+                raise ValueError(
+                    f"leading dimensions of `{owner[k][0]}` {owner[k][1]} and `{name}` "
+                    f"{shape} do not broadcast"
+                )
+    return tuple(reversed(out))
+
+
+class _Rule(NamedTuple):
+    """One argument's rule of :attr:`Op.args`, parsed once (see :func:`_parse`)."""
+
+    name: str
+    spec: str  # the shape, as written ("... 5")
+    mask: bool
+    leading: bool
+    dims: tuple[int | str, ...]  # the fixed dims: sizes and symbols
+
+
+def _parse(op: Op, names: Sequence[str]) -> tuple[_Rule | None, ...]:
+    rules: list[_Rule | None] = []
+    for name, spec in zip(names, op.args, strict=True):
+        if spec is None:
+            rules.append(None)
+            continue
+        mask = spec.startswith("bool ")
+        shape = spec[5:] if mask else spec
+        tokens = shape.split()
+        leading = bool(tokens) and tokens[0] == "..."
+        fixed = tuple(int(t) if t.isdigit() else t for t in tokens[leading:])
+        rules.append(_Rule(name, shape, mask, leading, fixed))
+    return tuple(rules)
+
+
+def _conforms(rules: tuple[_Rule | None, ...], args: Sequence[Any]) -> bool:
+    """Whether ``args`` meet ``rules``: the fast test of every call (plain Python on metadata).
+
+    No message: where it fails, :func:`_explain` finds the argument and says what is wrong.
+    """
+    sizes: dict[int | str, int] = {}
+    dtype = device = None
+    lead: list[int] | None = None
+    for rule, x in zip(rules, args, strict=True):
+        if rule is None or x is None:
+            continue
+        shape = x.shape
+        extra = len(shape) - len(rule.dims)
+        if extra < 0 or (extra and not rule.leading):
+            return False
+        for want, got in zip(rule.dims, shape[extra:], strict=True):
+            if (got != want) if want.__class__ is int else (sizes.setdefault(want, got) != got):
+                return False
+        if rule.mask:
+            if x.dtype is not torch.bool:
+                return False
+        elif dtype is None:
+            if not x.is_floating_point():
+                return False
+            dtype = x.dtype
+        elif x.dtype is not dtype:
+            return False
+        if device is None:
+            device = x.device
+        elif x.device != device:
+            return False
+        if rule.leading:  # broadcast the leading dims with those before
+            head = list(shape[:extra])
+            if lead is None or len(head) > len(lead):
+                lead, head = head, lead or []
+            for k in range(1, len(head) + 1):
+                if head[-k] != lead[-k] and head[-k] != 1:
+                    if lead[-k] != 1:
+                        return False
+                    lead[-k] = head[-k]
+    return True
+
+
+def _explain(op: Op, args: Sequence[Any]) -> None:
+    """Raise the error that names what ``args`` get wrong (the slow, wordy check)."""
+    dims = Dims()
+    first: tuple[str, Tensor] | None = None
+    dtype: tuple[str, torch.dtype] | None = None
+    leading: list[tuple[str, tuple[Any, ...]]] = []
+    for rule, x in zip(_RULES[op.name], args, strict=True):
+        if rule is None or x is None:
+            continue
+        dims.check(rule.name, x, rule.spec, kind="bool" if rule.mask else "float")
+        if not rule.mask and dtype is None:
+            dtype = (rule.name, x.dtype)
+        elif not rule.mask and dtype is not None and x.dtype != dtype[1]:
+            raise TypeError(
+                f"`{rule.name}` must have the dtype of `{dtype[0]}` ({dtype[1]}), got {x.dtype}"
+            )
+        if first is None:
+            first = (rule.name, x)
+        elif x.device != first[1].device:
+            raise ValueError(
+                f"`{rule.name}` is on device {x.device} but `{first[0]}` is on device "
+                f"{first[1].device}"
+            )
+        if rule.leading:
+            leading.append((rule.name, tuple(x.shape[: x.dim() - len(rule.dims)])))
+    if len(leading) > 1:
+        _broadcast(leading)
+
+
+def _shapes(args: Sequence[Any]) -> list[Any]:
+    return [tuple(x.shape) if isinstance(x, Tensor) else x for x in args]
+
+
+def check_args(op: Op, args: Sequence[Any], *, fast: bool = True) -> None:
+    """Check ``args`` against ``op``'s argument rules from metadata only (no data access).
+
+    Every kernel entry calls it (about a microsecond per argument); ``fast=False`` (the
+    fake kernels, which may see symbolic sizes) goes straight to the wordy check.
+
+    Raises:
+        TypeError: a tensor of the wrong dtype (a float argument in another dtype than the
+            first one, a mask that is not bool).
+        ValueError: a wrong rank or size, leading dims that do not broadcast, operands on
+            different devices; the message names the op, the argument, the expected and
+            the received shape.
+    """
+    try:
+        if not (fast and _conforms(_RULES[op.name], args)):
+            _explain(op, args)
+            if fast:  # the two checks disagree: a bug here, never a pass
+                raise ValueError(f"arguments of shapes {_shapes(args)} break the op's rules")
+        if op.check is not None:
+            op.check(*args)
+    except (TypeError, ValueError) as err:
+        raise type(err)(f"{_NAMESPACE}::{op.name}: {err}") from None
+
+
+def _grad_fits(a: Tensor, b: Tensor, grad: Tensor, tail: int = 1) -> None:
+    """``grad`` (the output's gradient) broadcasts to the pairs' batch without growing it."""
+    batch = _broadcast([("a", tuple(a.shape[:-tail])), ("b", tuple(b.shape[:-tail]))])
+    if _broadcast([("a, b", batch), ("grad", tuple(grad.shape))]) != batch:
+        raise ValueError(
+            f"`grad` must broadcast to the batch of `a` and `b` {batch}, got {tuple(grad.shape)}"
+        )
+
+
+def _polygon_sizes(a: Tensor, b: Tensor) -> None:
+    for name, x in (("a", a), ("b", b)):
+        if x.shape[-2] == 0:
+            raise ValueError(f"`{name}` must have at least one vertex, got {tuple(x.shape)}")
+
+
+def _polygon_grads(a: Tensor, b: Tensor, grad: Tensor) -> None:
+    _polygon_sizes(a, b)
+    _grad_fits(a, b, grad, tail=2)
+
+
+def _some_modes(agents: Tensor, scores: Tensor) -> None:
+    if agents.shape[2] == 0:
+        raise ValueError(f"`agents` must have K >= 1 modes, got {tuple(agents.shape)}")
+
+
+# --------------------------------------------------------------------------- shared pieces
 
 
 class _Triton:
@@ -138,151 +365,12 @@ def _triton() -> ModuleType | None:
     return _Triton.module
 
 
-def under_autodiff_transform() -> bool:
-    """Whether a ``torch.func`` autodiff transform (grad, vjp, jvp, jacrev, ...) is active.
-
-    Custom-op autograd formulas do not run under them, so ``sat.box_separation``
-    differentiates the reference there instead (``vmap`` alone keeps the op).
-    """
-    if torch.compiler.is_compiling():
-        return False  # dynamo traces the op itself
-    stack = torch._C._functorch.get_interpreter_stack()
-    vmap = torch._C._functorch.TransformType.Vmap
-    return bool(stack) and any(i.key() != vmap for i in stack)
+def _batch(a: Tensor, b: Tensor, tail: int = 1) -> tuple[int, ...]:
+    return tuple(torch.broadcast_shapes(a.shape[:-tail], b.shape[:-tail]))
 
 
-def _batch(a: Tensor, b: Tensor) -> tuple[int, ...]:
-    return tuple(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]))
-
-
-# --------------------------------------------------------------------------- box pairs
-
-
-@_kernel("box_separation", _ANY)
-def _(a: Tensor, b: Tensor) -> Tensor:
-    """Signed separations of box pairs: (..., 5), (..., 5) -> broadcast(...); same dtype."""
-    return _reference.box_separation(a, b)
-
-
-@_kernel("box_overlap", _ANY)
-def _(a: Tensor, b: Tensor) -> Tensor:
-    """Overlap masks of box pairs: (..., 5), (..., 5) -> broadcast(...) bool."""
-    return _reference.box_overlap(a, b)
-
-
-@_kernel("box_separation_grads", _ANY)
-def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
-    """Per-pair input gradients of ``sum(grad * box_separation(a, b))``: 2 x (*batch, 5).
-
-    Two tensors with their own storage (not halves of one buffer): each becomes ``.grad``
-    as it is (autograd steals it), and an allocator can reuse a freed one of the same size
-    where one twice as large is a fresh ``mmap`` (page faults) on every call.
-    """
-    return _reference.box_separation_backward(a, b, grad)
-
-
-@_kernel("box_separation", "CPU")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    out = _cpu.box_pairs(a, b, mask=False) if _use_kernels() else None
-    return _reference.box_separation(a, b) if out is None else out
-
-
-@_kernel("box_overlap", "CPU")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    out = _cpu.box_pairs(a, b, mask=True) if _use_kernels() else None
-    return _reference.box_overlap(a, b) if out is None else out
-
-
-@_kernel("box_separation_grads", "CPU")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
-    out = _cpu.box_grad(a, b, grad) if _use_kernels() else None
-    return _reference.box_separation_backward(a, b, grad) if out is None else out
-
-
-def _cuda_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
-    if a.dtype not in (torch.float32, torch.float64) or not _use_kernels():
-        return None
-    triton = _triton()
-    if triton is None:
-        return None
-    batch = _batch(a, b)
-    out: Tensor = triton.box_pairs(a.expand(*batch, 5), b.expand(*batch, 5), mask=mask)
-    return out
-
-
-@_kernel("box_separation", "CUDA")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    out = _cuda_pairs(a, b, mask=False)
-    return _reference.box_separation(a, b) if out is None else out
-
-
-@_kernel("box_overlap", "CUDA")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    out = _cuda_pairs(a, b, mask=True)
-    return _reference.box_overlap(a, b) if out is None else out
-
-
-@_kernel("box_separation_grads", "CUDA")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
-    triton = _triton() if a.dtype in (torch.float32, torch.float64) and _use_kernels() else None
-    if triton is None:
-        return _reference.box_separation_backward(a, b, grad)
-    batch = _batch(a, b)
-    grad_a, grad_b = triton.box_separation_backward(
-        a.expand(*batch, 5), b.expand(*batch, 5), grad.expand(batch)
-    )
-    return grad_a, grad_b
-
-
-@_fake("box_separation")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    return a.new_empty(_batch(a, b))
-
-
-@_fake("box_overlap")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    return a.new_empty(_batch(a, b), dtype=torch.bool)
-
-
-@_fake("box_separation_grads")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
-    shape = (*_batch(a, b), 5)
-    return a.new_empty(shape), a.new_empty(shape)
-
-
-@_kernel("box_separation_backward", _ANY)
-def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
-    """The previous release's gradient op: ``box_separation_grads`` stacked, (2, *batch, 5).
-
-    Kept for the compiled graphs that call it from a warm cache (see the schema note).
-    """
-    return torch.stack(box_separation_grads(a, b, grad))
-
-
-@_fake("box_separation_backward")
-def _(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
-    return a.new_empty((2, *_batch(a, b), 5))
-
-
-def _setup_context(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:
+def _save_inputs(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
     ctx.save_for_backward(*inputs)
-
-
-def _backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
-    a, b = ctx.saved_tensors
-    ga, gb = box_separation_grads(a, b, grad)
-    need_a, need_b = ctx.needs_input_grad
-    grad_a = ga.sum_to_size(a.shape) if need_a else None
-    grad_b = gb.sum_to_size(b.shape) if need_b else None
-    return grad_a, grad_b
-
-
-torch.library.register_autograd(
-    "pgs_supervision::box_separation", _backward, setup_context=_setup_context, lib=_LIB
-)
-
-
-# --------------------------------------------------------------------------- vmap
 
 
 def _front(x: Tensor, dim: int | None, lead: int, tail: int) -> Tensor:
@@ -296,129 +384,195 @@ def _front(x: Tensor, dim: int | None, lead: int, tail: int) -> Tensor:
     return x.reshape(x.shape[0], *([1] * missing), *x.shape[1:])
 
 
-def _pair_vmap(op: Any) -> Any:
-    def rule(info: Any, in_dims: tuple[int | None, ...], *args: Tensor) -> tuple[Any, Any]:
-        a, b = args[0], args[1]
-        la = a.dim() - 1 - (in_dims[0] is not None)
-        lb = b.dim() - 1 - (in_dims[1] is not None)
-        lead = max(la, lb)
-        moved = [_front(a, in_dims[0], lead, 1), _front(b, in_dims[1], lead, 1)]
-        if len(args) == 3:  # the backward's grad: logical shape broadcast(a, b)
-            moved.append(_front(args[2], in_dims[2], lead, 0))
-        out = op(*moved)
-        return out, (0, 0) if len(args) == 3 else 0  # the gradients: two (V, ..., 5)
+def _pairs_vmap(tails: tuple[int, ...], out_dims: Any) -> Callable[[Fn], Fn]:
+    """The vmap rule of a broadcasting op: the vmapped dim becomes one more leading dim.
 
-    return rule
+    ``tails``: the trailing (non-broadcast) dims of each operand (5 box fields: 1; N x 2
+    vertices: 2; a gradient of the output: 0). ``out_dims``: where the outputs have it.
+    """
 
+    def make(op: Fn) -> Fn:
+        def rule(info: Any, in_dims: tuple[int | None, ...], *args: Tensor) -> tuple[Any, Any]:
+            lead = max(
+                x.dim() - t - (d is not None) for x, d, t in zip(args, in_dims, tails, strict=True)
+            )
+            moved = [_front(x, d, lead, t) for x, d, t in zip(args, in_dims, tails, strict=True)]
+            return op(*moved), out_dims
 
-for _op in (box_separation, box_overlap, box_separation_grads):
-    torch.library.register_vmap(_op.name(), _pair_vmap(_op), lib=_LIB)
+        return rule
 
-
-# --------------------------------------------------------------------------- NTPS mask
+    return make
 
 
-# Operands: ax, ay (T, B, M, A); ex, ey (T, B); a_start (3, B, M, A); e_start (3, B);
-# a_size (2, B, A); e_size (2, B) tensors, then min_step (float).
+def _fold_vmap(batch_dims: tuple[int | None, ...], out_dims: Any) -> Callable[[Fn], Fn]:
+    """The vmap rule of an op with a batch dim in every operand: fold the vmapped dim into it.
+
+    ``batch_dims``: where each argument has the batch (``None``: not a batched tensor);
+    ``out_dims``: where each output has it (an int for one output). The vmapped dim goes in
+    front of the batch dim (so it is the slower one of the two) and is split off the
+    outputs' batch dims again.
+    """
+
+    def make(op: Fn) -> Fn:
+        def rule(info: Any, in_dims: tuple[int | None, ...], *args: Any) -> tuple[Any, Any]:
+            size = info.batch_size
+            folded = []
+            for x, d, bd in zip(args, in_dims, batch_dims, strict=True):
+                if bd is not None and x is not None:
+                    x = x.unsqueeze(0).expand(size, *x.shape) if d is None else x.movedim(d, 0)
+                    x = x.movedim(0, bd)  # (..., V, B, ...)
+                    x = x.reshape(*x.shape[:bd], size * x.shape[bd + 1], *x.shape[bd + 2 :])
+                folded.append(x)
+            out = op(*folded)
+
+            def split(o: Tensor, k: int) -> Tensor:
+                return o.reshape(*o.shape[:k], size, o.shape[k] // size, *o.shape[k + 1 :])
+
+            if isinstance(out_dims, int):
+                return split(out, out_dims), out_dims
+            outs = [split(o, k) for o, k in zip(out, out_dims, strict=True)]
+            return type(out)(outs), type(out)(out_dims)
+
+        return rule
+
+    return make
 
 
-@_kernel("trajectory_overlap", _ANY)
-def _(*args: Any) -> Tensor:
-    """NTPS step-wise box overlap mask, time-major (see ``_reference.trajectory_overlap``)."""
-    return _reference.trajectory_overlap(*args)
+# --------------------------------------------------------------------------- box pairs
 
 
-@_kernel("trajectory_overlap", "CPU")
-def _(*args: Any) -> Tensor:
-    *tensors, min_step = args
-    out = _cpu.trajectory_overlap(*tensors, min_step=min_step) if _use_kernels() else None
-    return _reference.trajectory_overlap(*args) if out is None else out
+def _pairs_fake(dtype: torch.dtype | None, tail: int = 1) -> Fn:
+    def fake(a: Tensor, b: Tensor) -> Tensor:
+        return a.new_empty(_batch(a, b, tail), dtype=dtype or a.dtype)
+
+    return fake
 
 
-@_kernel("trajectory_overlap", "CUDA")
-def _(*args: Any) -> Tensor:
-    *tensors, min_step = args
-    triton = _triton() if tensors[0].dtype == torch.float32 and _use_kernels() else None
+def _cuda_box_pairs(*, mask: bool) -> Fn:
+    def run(a: Tensor, b: Tensor) -> Tensor | None:
+        triton = _triton() if a.dtype in (torch.float32, torch.float64) else None
+        if triton is None:
+            return None
+        batch = _batch(a, b)
+        out: Tensor = triton.box_pairs(a.expand(*batch, 5), b.expand(*batch, 5), mask=mask)
+        return out
+
+    return run
+
+
+def _cuda_box_grads(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor] | None:
+    triton = _triton() if a.dtype in (torch.float32, torch.float64) else None
     if triton is None:
-        return _reference.trajectory_overlap(*args)
+        return None
+    batch = _batch(a, b)
+    grad_a, grad_b = triton.box_separation_backward(
+        a.expand(*batch, 5), b.expand(*batch, 5), grad.expand(batch)
+    )
+    return grad_a, grad_b
+
+
+def _grads_fake(tails: tuple[int, int] = (1, 1)) -> Fn:
+    def fake(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
+        batch = _batch(a, b, tails[0])
+        return (
+            a.new_empty((*batch, *a.shape[a.dim() - tails[0] :])),
+            a.new_empty((*batch, *b.shape[b.dim() - tails[1] :])),
+        )
+
+    return fake
+
+
+def _box_backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
+    a, b = ctx.saved_tensors
+    ga, gb = OP["box_separation_grads"](a, b, grad)
+    need_a, need_b = ctx.needs_input_grad
+    return (
+        ga.sum_to_size(a.shape) if need_a else None,
+        gb.sum_to_size(b.shape) if need_b else None,
+    )
+
+
+def _stacked_grads(a: Tensor, b: Tensor, grad: Tensor) -> Tensor:
+    """The previous release's gradient op: ``box_separation_grads`` stacked, (2, *batch, 5).
+
+    Kept for the compiled graphs that call it from a warm cache (see the schema note).
+    """
+    return torch.stack(OP["box_separation_grads"](a, b, grad))
+
+
+# --------------------------------------------------------------------------- polygons
+
+
+def _poly_backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, Tensor | None]:
+    a, b = ctx.saved_tensors
+    ga, gb = OP["poly_separation_grads"](a, b, grad)
+    need_a, need_b = ctx.needs_input_grad
+    return (
+        ga.sum_to_size(a.shape) if need_a else None,
+        gb.sum_to_size(b.shape) if need_b else None,
+    )
+
+
+# --------------------------------------------------------------------------- NTPS
+
+
+def _cpu_trajectory(*args: Any) -> Tensor | None:
+    *tensors, min_step = args
+    return _cpu.trajectory_overlap(*tensors, min_step=min_step)
+
+
+def _cuda_trajectory(*args: Any) -> Tensor | None:
+    *tensors, min_step = args
+    triton = _triton() if tensors[0].dtype == torch.float32 else None
+    if triton is None:
+        return None
     out: Tensor = triton.trajectory_overlap(*(t.contiguous() for t in tensors), min_step)
     return out
 
 
-@_fake("trajectory_overlap")
-def _(*args: Any) -> Tensor:
-    return args[0].new_empty(args[0].shape, dtype=torch.bool)
-
-
-def _trajectory_vmap(info: Any, in_dims: tuple[int | None, ...], *args: Any) -> tuple[Tensor, int]:
-    """Every operand has the batch at dim 1: fold the vmapped dim into it."""
-    size = info.batch_size
-    folded = []
-    for x, dim in zip(args[:8], in_dims[:8], strict=True):
-        x = x.unsqueeze(0).expand(size, *x.shape) if dim is None else x.movedim(dim, 0)
-        x = x.movedim(0, 1)  # (lead, V, B, ...)
-        folded.append(x.reshape(x.shape[0], size * x.shape[2], *x.shape[3:]))
-    out = trajectory_overlap(*folded, args[8])  # (T, V * B, M, A)
-    return out.view(out.shape[0], size, -1, *out.shape[2:]), 1
-
-
-torch.library.register_vmap("pgs_supervision::trajectory_overlap", _trajectory_vmap, lib=_LIB)
-
-
-# --------------------------------------------------------------------------- NTPS modes
-
-
-@_kernel("top1_modes", _ANY)
-def _(agents: Tensor, scores: Tensor) -> Tensor:
-    """Best-scoring mode per agent, time-major: (B, A, K, T, 2), (B, A, K) -> (2, T, B, A)."""
-    return _reference.top1_modes(agents, scores)
-
-
-@_kernel("top1_modes", "CPU")
-def _(agents: Tensor, scores: Tensor) -> Tensor:
-    out = _cpu.top1_modes(agents, scores) if _use_kernels() else None
-    return _reference.top1_modes(agents, scores) if out is None else out
-
-
-@_fake("top1_modes")
-def _(agents: Tensor, scores: Tensor) -> Tensor:
+def _top1_fake(agents: Tensor, scores: Tensor) -> Tensor:
     batch, num_agents, _, steps, _ = agents.shape
     return agents.new_empty((2, steps, batch, num_agents))
 
 
-def _top1_vmap(info: Any, in_dims: tuple[int | None, ...], agents: Tensor, scores: Tensor) -> Any:
-    """Fold the vmapped dim into the batch (dim 0 of both operands)."""
-    size = info.batch_size
-    moved = [
-        x.unsqueeze(0).expand(size, *x.shape) if d is None else x.movedim(d, 0)
-        for x, d in ((agents, in_dims[0]), (scores, in_dims[1]))
-    ]
-    out = top1_modes(*(x.reshape(-1, *x.shape[2:]) for x in moved))  # (2, T, V * B, A)
-    return out.view(*out.shape[:2], size, -1, out.shape[-1]), 2
+def _top1_setup(ctx: Any, inputs: tuple[Tensor, Tensor], output: Tensor) -> None:
+    ctx.save_for_backward(inputs[1])
+    ctx.agents_shape = inputs[0].shape
 
 
-torch.library.register_vmap("pgs_supervision::top1_modes", _top1_vmap, lib=_LIB)
+def _top1_backward(ctx: Any, grad: Tensor) -> tuple[Tensor, None]:
+    """The gradient of the selection: each step's gradient goes to the chosen mode."""
+    (scores,) = ctx.saved_tensors
+    batch, num_agents, modes, steps, _ = ctx.agents_shape
+    best = scores.argmax(dim=-1)  # the op's rule: first maximum, NaN the largest
+    index = best[:, :, None, None, None].expand(batch, num_agents, 1, steps, 2)
+    picked = grad.permute(2, 3, 1, 0).unsqueeze(2)  # (B, A, 1, T, 2)
+    zeros = grad.new_zeros((batch, num_agents, modes, steps, 2))
+    return zeros.scatter(2, index, picked), None
 
 
-# --------------------------------------------------------------------------- lane filter
-
-_Nearest = tuple[Tensor, Tensor, Tensor, Tensor]
-
-
-@_kernel("lane_nearest", _ANY)
-def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor) -> _Nearest:
-    """Nearest valid point per lane: see ``_reference.lane_nearest``."""
-    return _reference.lane_nearest(pts, point_mask, lane_mask, ego)
+def _hinge_fake(*args: Tensor) -> Tensor:
+    return args[0].new_empty(args[0].shape[1])
 
 
-@_kernel("lane_nearest", "CPU")
-def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor) -> _Nearest:
-    out = _cpu.lane_nearest(pts, point_mask, lane_mask, ego) if _use_kernels() else None
-    return _reference.lane_nearest(pts, point_mask, lane_mask, ego) if out is None else out
+def _hinge_grads_fake(*args: Tensor) -> list[Tensor]:
+    return [args[i].new_empty(args[i].shape) for i in (0, 1, 2, 3, 6)]  # contiguous
 
 
-@_fake("lane_nearest")
-def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor) -> _Nearest:
+def _hinge_backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
+    saved = ctx.saved_tensors
+    g_ax, g_ay, g_ex, g_ey, g_w = OP["ntps_hinge_sum_backward"](*saved, grad.contiguous())
+    need = ctx.needs_input_grad
+    grads = (g_ax, g_ay, g_ex, g_ey, None, None, g_w)
+    return tuple(g if n and g is not None else None for g, n in zip(grads, need, strict=True))
+
+
+# --------------------------------------------------------------------------- lanes
+
+
+def _lane_nearest_fake(
+    pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     batch, lanes, points, _ = pts.shape
     return (
         pts.new_empty((batch, lanes, points), dtype=torch.bool),
@@ -428,26 +582,7 @@ def _(pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None, ego: Ten
     )
 
 
-_Slots = tuple[Tensor, Tensor, Tensor, Tensor, Tensor]
-
-
-@_kernel("lane_slots", _ANY)
-def _(
-    pts: Tensor, point_mask: Tensor | None, lane_mask: Tensor | None,
-    candidate: Tensor | None, ego: Tensor, cos_h: Tensor, sin_h: Tensor, half_w: Tensor,
-) -> _Slots:  # fmt: skip
-    """The lane filter's slots: see ``_reference.lane_slots``."""
-    return _reference.lane_slots(pts, point_mask, lane_mask, candidate, ego, cos_h, sin_h, half_w)
-
-
-@_kernel("lane_slots", "CPU")
-def _(*args: Any) -> _Slots:
-    out = _cpu.lane_slots(*args) if _use_kernels() else None
-    return _reference.lane_slots(*args) if out is None else out
-
-
-@_fake("lane_slots")
-def _(pts: Tensor, *args: Any) -> _Slots:
+def _lane_slots_fake(pts: Tensor, *args: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     batch, _, points, _ = pts.shape
     return (
         pts.new_empty((batch, 3), dtype=torch.long),
@@ -458,211 +593,214 @@ def _(pts: Tensor, *args: Any) -> _Slots:
     )
 
 
-# --------------------------------------------------------------------------- lane targets
-
-_Located = tuple[Tensor, Tensor]
-
-
-@_kernel("polyline_nearest", _ANY)
-def _(query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool) -> _Located:
-    """Nearest location on a masked polyline: see ``_reference.polyline_nearest``."""
-    return _reference.polyline_nearest(query, poly, poly_mask, segments)
-
-
-@_kernel("polyline_nearest", "CPU")
-def _(query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool) -> _Located:
-    out = _cpu.polyline_nearest(query, poly, poly_mask, segments) if _use_kernels() else None
-    return _reference.polyline_nearest(query, poly, poly_mask, segments) if out is None else out
-
-
-@_fake("polyline_nearest")
-def _(query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool) -> _Located:
+def _polyline_fake(query: Tensor, poly: Tensor, poly_mask: Tensor, segments: bool) -> Any:
     return query.new_empty(query.shape[:2]), query.new_empty(query.shape)
-
-
-def _polyline_vmap(
-    info: Any, in_dims: tuple[int | None, ...], query: Tensor, poly: Tensor,
-    poly_mask: Tensor, segments: bool,
-) -> tuple[_Located, tuple[int, int]]:  # fmt: skip
-    """Fold the vmapped dim into the rows (dim 0 of every operand)."""
-    size = info.batch_size
-    moved = [
-        x.unsqueeze(0).expand(size, *x.shape) if d is None else x.movedim(d, 0)
-        for x, d in zip((query, poly, poly_mask), in_dims[:3], strict=True)
-    ]
-    dist, loc = polyline_nearest(*(x.reshape(-1, *x.shape[2:]) for x in moved), segments)
-    return (dist.view(size, -1, dist.shape[-1]), loc.view(size, -1, *loc.shape[-2:])), (0, 0)
-
-
-torch.library.register_vmap("pgs_supervision::polyline_nearest", _polyline_vmap, lib=_LIB)
-
-
-# --------------------------------------------------------------------------- NTPS hinge
-
-
-@_kernel("ntps_hinge_sum", _ANY)
-def _(*args: Tensor) -> Tensor:
-    """NTPS's hinge sums per sample: see ``_reference.ntps_hinge_sum``."""
-    return _reference.ntps_hinge_sum(*args)
-
-
-@_kernel("ntps_hinge_sum", "CPU")
-def _(*args: Tensor) -> Tensor:
-    out = _cpu.ntps_hinge(*args) if _use_kernels() else None
-    return _reference.ntps_hinge_sum(*args) if out is None else out
-
-
-@_kernel("ntps_hinge_sum_backward", _ANY)
-def _(*args: Tensor) -> list[Tensor]:
-    return _reference.ntps_hinge_sum_backward(*args)
-
-
-@_kernel("ntps_hinge_sum_backward", "CPU")
-def _(*args: Tensor) -> list[Tensor]:
-    out = _cpu.ntps_hinge_grad(*args) if _use_kernels() else None
-    return _reference.ntps_hinge_sum_backward(*args) if out is None else out
-
-
-@_fake("ntps_hinge_sum")
-def _(*args: Tensor) -> Tensor:
-    return args[0].new_empty(args[0].shape[1])
-
-
-@_fake("ntps_hinge_sum_backward")
-def _(*args: Tensor) -> list[Tensor]:
-    return [args[i].new_empty(args[i].shape) for i in (0, 1, 2, 3, 6)]  # contiguous
-
-
-def _hinge_setup(ctx: Any, inputs: tuple[Tensor, ...], output: Tensor) -> None:
-    ctx.save_for_backward(*inputs)
-
-
-def _hinge_backward(ctx: Any, grad: Tensor) -> tuple[Tensor | None, ...]:
-    saved = ctx.saved_tensors
-    g_ax, g_ay, g_ex, g_ey, g_w = ntps_hinge_sum_backward(*saved, grad.contiguous())
-    need = ctx.needs_input_grad
-    grads = (g_ax, g_ay, g_ex, g_ey, None, None, g_w)
-    return tuple(g if n and g is not None else None for g, n in zip(grads, need, strict=True))
-
-
-torch.library.register_autograd(
-    "pgs_supervision::ntps_hinge_sum", _hinge_backward, setup_context=_hinge_setup, lib=_LIB
-)
 
 
 # --------------------------------------------------------------------------- trajectory sets
 
-_LIB.define(
-    "first_collision(Tensor ego, Tensor agents, Tensor? ego_mask, Tensor? agent_mask) "
-    "-> (Tensor, Tensor)"
-)
-first_collision = _OPS.first_collision.default
-#: Box pairs per block of the CUDA path (its (n, A, T) mask block: 16 MB of bool).
-_CUDA_BLOCK = 1 << 24
 
-
-@_kernel("first_collision", _ANY)
-def _(
-    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
-) -> tuple[Tensor, Tensor]:
-    """First collision per candidate: (B, N, T, 5), (B, A, T, 5) -> 2 x (B, N) long."""
-    return _reference.first_collision(ego, agents, ego_mask, agent_mask)
-
-
-@_kernel("first_collision", "CPU")
-def _(
-    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
-) -> tuple[Tensor, Tensor]:
-    out = _cpu.first_collision(ego, agents, ego_mask, agent_mask) if _use_kernels() else None
-    return _reference.first_collision(ego, agents, ego_mask, agent_mask) if out is None else out
-
-
-@_kernel("first_collision", "CUDA")
-def _(
+def _cuda_first_collision(
     ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
 ) -> tuple[Tensor, Tensor]:
     """Blocks of candidates through the ``box_overlap`` op (Triton), reduced on the device."""
     return _reference.first_collision(
-        ego, agents, ego_mask, agent_mask, overlap=box_overlap, block=_CUDA_BLOCK
+        ego, agents, ego_mask, agent_mask, overlap=OP["box_overlap"], block=_CUDA_BLOCK
     )
 
 
-@_fake("first_collision")
-def _(
-    ego: Tensor, agents: Tensor, ego_mask: Tensor | None, agent_mask: Tensor | None
-) -> tuple[Tensor, Tensor]:
+def _first_collision_fake(ego: Tensor, *args: Any) -> tuple[Tensor, Tensor]:
     shape = ego.shape[:2]
     return ego.new_empty(shape, dtype=torch.long), ego.new_empty(shape, dtype=torch.long)
 
 
-def _first_collision_vmap(
-    info: Any,
-    in_dims: tuple[int | None, ...],
-    ego: Tensor,
-    agents: Tensor,
-    ego_mask: Tensor | None,
-    agent_mask: Tensor | None,
-) -> tuple[tuple[Tensor, Tensor], tuple[int, int]]:
-    """Fold the vmapped dim into the batch (dim 0 of every operand)."""
-    size = info.batch_size
+# --------------------------------------------------------------------------- the table
 
-    def fold(x: Tensor, dim: int | None) -> Tensor:
-        x = x.unsqueeze(0).expand(size, *x.shape) if dim is None else x.movedim(dim, 0)
-        return x.reshape(size * x.shape[1], *x.shape[2:])
+_TRAJ = ("T B M A", "T B M A", "T B", "T B")  # agent x, y; ego x, y (time-major)
+_HINGE = (*_TRAJ, "bool T B M A", "B A", "B M A")  # ... overlap, beta, weight
 
-    em = None if ego_mask is None else fold(ego_mask, in_dims[2])
-    am = None if agent_mask is None else fold(agent_mask, in_dims[3])
-    step, agent = first_collision(fold(ego, in_dims[0]), fold(agents, in_dims[1]), em, am)
-    return (step.view(size, -1, step.shape[-1]), agent.view(size, -1, agent.shape[-1])), (0, 0)
+#: Every op of the package, one entry each (registered by the loop below).
+OPS: tuple[Op, ...] = (
+    Op(
+        "box_separation",
+        "(Tensor a, Tensor b) -> Tensor",
+        args=("... 5", "... 5"),
+        reference=_reference.box_separation,
+        fake=_pairs_fake(None),
+        vmap=_pairs_vmap((1, 1), 0),
+        cpu=functools.partial(_cpu.box_pairs, mask=False),
+        cuda=_cuda_box_pairs(mask=False),
+        autograd=(_save_inputs, _box_backward),
+        differentiable=_reference.box_sep_fields,
+    ),
+    Op(
+        "box_overlap",
+        "(Tensor a, Tensor b) -> Tensor",
+        args=("... 5", "... 5"),
+        reference=_reference.box_overlap,
+        fake=_pairs_fake(torch.bool),
+        vmap=_pairs_vmap((1, 1), 0),
+        cpu=functools.partial(_cpu.box_pairs, mask=True),
+        cuda=_cuda_box_pairs(mask=True),
+    ),
+    Op(
+        "box_separation_grads",
+        "(Tensor a, Tensor b, Tensor grad) -> (Tensor, Tensor)",
+        args=("... 5", "... 5", "..."),
+        reference=_reference.box_separation_backward,
+        fake=_grads_fake(),
+        vmap=_pairs_vmap((1, 1, 0), (0, 0)),
+        cpu=_cpu.box_grad,
+        cuda=_cuda_box_grads,
+        check=_grad_fits,
+    ),
+    Op(
+        "box_separation_backward",
+        "(Tensor a, Tensor b, Tensor grad) -> Tensor",
+        args=("... 5", "... 5", "..."),
+        reference=_stacked_grads,
+        fake=lambda a, b, grad: a.new_empty((2, *_batch(a, b), 5)),
+        vmap=_pairs_vmap((1, 1, 0), 1),
+        check=_grad_fits,
+    ),
+    Op(
+        "trajectory_overlap",
+        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor a_start, Tensor e_start, "
+        "Tensor a_size, Tensor e_size, float min_step) -> Tensor",
+        args=(*_TRAJ, "3 B M A", "3 B", "2 B A", "2 B", None),
+        reference=_reference.trajectory_overlap,
+        fake=lambda ax, *args: ax.new_empty(ax.shape, dtype=torch.bool),
+        vmap=_fold_vmap((1, 1, 1, 1, 1, 1, 1, 1, None), 1),
+        cpu=_cpu_trajectory,
+        cuda=_cuda_trajectory,
+    ),
+    Op(
+        "top1_modes",
+        "(Tensor agents, Tensor scores) -> Tensor",
+        args=("B A K T 2", "B A K"),
+        reference=_reference.top1_modes,
+        fake=_top1_fake,
+        vmap=_fold_vmap((0, 0), 2),
+        cpu=_cpu.top1_modes,
+        autograd=(_top1_setup, _top1_backward),
+        differentiable=_reference.top1_modes,
+        check=_some_modes,
+    ),
+    Op(
+        "lane_nearest",
+        "(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor ego) "
+        "-> (Tensor, Tensor, Tensor, Tensor)",
+        args=("B L P 2", "bool B L P", "bool B L", "B 2"),
+        reference=_reference.lane_nearest,
+        fake=_lane_nearest_fake,
+        vmap=_fold_vmap((0, 0, 0, 0), (0, 0, 0, 1)),
+        cpu=_cpu.lane_nearest,
+    ),
+    Op(
+        "lane_slots",
+        "(Tensor pts, Tensor? point_mask, Tensor? lane_mask, Tensor? candidate, "
+        "Tensor ego, Tensor cos_h, Tensor sin_h, Tensor half_w) "
+        "-> (Tensor, Tensor, Tensor, Tensor, Tensor)",
+        args=("B L P 2", "bool B L P", "bool B L", "bool B L", "B 2", "B", "B", "B"),
+        reference=_reference.lane_slots,
+        fake=_lane_slots_fake,
+        vmap=_fold_vmap((0,) * 8, (0,) * 5),
+        cpu=_cpu.lane_slots,
+    ),
+    Op(
+        "polyline_nearest",
+        "(Tensor query, Tensor poly, Tensor poly_mask, bool segments) -> (Tensor, Tensor)",
+        args=("N Q 2", "N P 2", "bool N P", None),
+        reference=_reference.polyline_nearest,
+        fake=_polyline_fake,
+        vmap=_fold_vmap((0, 0, 0, None), (0, 0)),
+        cpu=_cpu.polyline_nearest,
+    ),
+    Op(
+        "ntps_hinge_sum",
+        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
+        "Tensor weight) -> Tensor",
+        args=_HINGE,
+        reference=_reference.ntps_hinge_sum,
+        fake=_hinge_fake,
+        vmap=_fold_vmap((1, 1, 1, 1, 1, 0, 0), 0),
+        cpu=_cpu.ntps_hinge,
+        autograd=(_save_inputs, _hinge_backward),
+        differentiable=_reference.ntps_hinge_sum,
+    ),
+    Op(
+        "ntps_hinge_sum_backward",
+        "(Tensor ax, Tensor ay, Tensor ex, Tensor ey, Tensor overlap, Tensor beta, "
+        "Tensor weight, Tensor grad) -> Tensor[]",
+        args=(*_HINGE, "B"),
+        reference=_reference.ntps_hinge_sum_backward,
+        fake=_hinge_grads_fake,
+        vmap=_fold_vmap((1, 1, 1, 1, 1, 0, 0, 0), [1, 1, 1, 1, 0]),
+        cpu=_cpu.ntps_hinge_grad,
+    ),
+    Op(
+        "poly_separation",
+        "(Tensor a, Tensor b) -> Tensor",
+        args=("... N 2", "... M 2"),
+        reference=functools.partial(_reference.poly_pairs, mask=False),
+        fake=_pairs_fake(None, 2),
+        vmap=_pairs_vmap((2, 2), 0),
+        cpu=functools.partial(_cpu.poly_pairs, mask=False),
+        autograd=(_save_inputs, _poly_backward),
+        differentiable=_reference.poly_sep_vertices,
+        check=_polygon_sizes,
+    ),
+    Op(
+        "poly_overlap",
+        "(Tensor a, Tensor b) -> Tensor",
+        args=("... N 2", "... M 2"),
+        reference=functools.partial(_reference.poly_pairs, mask=True),
+        fake=_pairs_fake(torch.bool, 2),
+        vmap=_pairs_vmap((2, 2), 0),
+        cpu=functools.partial(_cpu.poly_pairs, mask=True),
+        check=_polygon_sizes,
+    ),
+    Op(
+        "poly_separation_grads",
+        "(Tensor a, Tensor b, Tensor grad) -> (Tensor, Tensor)",
+        args=("... N 2", "... M 2", "..."),
+        reference=_reference.poly_separation_backward,
+        fake=_grads_fake((2, 2)),
+        vmap=_pairs_vmap((2, 2, 0), (0, 0)),
+        check=_polygon_grads,
+    ),
+    Op(
+        "first_collision",
+        "(Tensor ego, Tensor agents, Tensor? ego_mask, Tensor? agent_mask) -> (Tensor, Tensor)",
+        args=("B N T 5", "B A T 5", "bool B N T", "bool B A T"),
+        reference=_reference.first_collision,
+        fake=_first_collision_fake,
+        vmap=_fold_vmap((0, 0, 0, 0), (0, 0)),
+        cpu=_cpu.first_collision,
+        cuda=_cuda_first_collision,
+    ),
+)
+#: The entries by name: what callers call (``OP["box_overlap"](a, b)``).
+OP: dict[str, Op] = {op.name: op for op in OPS}
 
-
-torch.library.register_vmap("pgs_supervision::first_collision", _first_collision_vmap, lib=_LIB)
-
-
-# --------------------------------------------------------------------------- polygons
-
-
-@_kernel("poly_separation", _ANY)
-def _(a: Tensor, b: Tensor) -> Tensor:
-    """Signed SAT separations of convex polygons: (..., N, 2), (..., M, 2) -> broadcast(...)."""
-    return _reference.poly_pairs(a, b, mask=False)
-
-
-@_kernel("poly_overlap", _ANY)
-def _(a: Tensor, b: Tensor) -> Tensor:
-    """Overlap masks of convex polygons: (..., N, 2), (..., M, 2) -> broadcast(...) bool."""
-    return _reference.poly_pairs(a, b, mask=True)
-
-
-@_kernel("poly_separation", "CPU")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    out = _cpu.poly_pairs(a, b, mask=False) if _use_kernels() else None
-    return _reference.poly_pairs(a, b, mask=False) if out is None else out
-
-
-@_kernel("poly_overlap", "CPU")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    out = _cpu.poly_pairs(a, b, mask=True) if _use_kernels() else None
-    return _reference.poly_pairs(a, b, mask=True) if out is None else out
-
-
-@_fake("poly_separation")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    return a.new_empty(torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]))
-
-
-@_fake("poly_overlap")
-def _(a: Tensor, b: Tensor) -> Tensor:
-    return a.new_empty(torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]), dtype=torch.bool)
-
-
-def _poly_vmap(op: Any) -> Any:
-    def rule(info: Any, in_dims: tuple[int | None, ...], a: Tensor, b: Tensor) -> Any:
-        lead = max(a.dim() - 2 - (in_dims[0] is not None), b.dim() - 2 - (in_dims[1] is not None))
-        return op(_front(a, in_dims[0], lead, 2), _front(b, in_dims[1], lead, 2)), 0
-
-    return rule
-
-
-for _op in (poly_separation, poly_overlap):
-    torch.library.register_vmap(_op.name(), _poly_vmap(_op), lib=_LIB)
+# Registered with the low-level torch.library API: ``torch.library.custom_op`` wraps every
+# kernel in a ``torch._dynamo.disable`` that imports dynamo on the first call (~1-3 s).
+_LIB = torch.library.Library(_NAMESPACE, "DEF")
+_OVERLOADS: dict[str, Any] = {}
+_RULES: dict[str, tuple[_Rule | None, ...]] = {}
+for _op in OPS:
+    _LIB.define(_op.name + _op.schema)
+    _overload = getattr(getattr(torch.ops, _NAMESPACE), _op.name).default
+    _OVERLOADS[_op.name] = _overload
+    _RULES[_op.name] = _parse(_op, [a.name for a in _overload._schema.arguments])
+    _LIB.impl(_op.name, _kernel(_op, None), "CompositeExplicitAutograd")  # other devices
+    for _key, _fast in (("CPU", _op.cpu), ("CUDA", _op.cuda)):
+        if _fast is not None:
+            _LIB.impl(_op.name, _kernel(_op, _fast), _key)
+    torch.library.register_fake(f"{_NAMESPACE}::{_op.name}", _checked_fake(_op), lib=_LIB)
+    torch.library.register_vmap(f"{_NAMESPACE}::{_op.name}", _op.vmap(_overload), lib=_LIB)
+    if _op.autograd is not None:
+        _setup, _backward = _op.autograd
+        torch.library.register_autograd(
+            f"{_NAMESPACE}::{_op.name}", _backward, setup_context=_setup, lib=_LIB
+        )

@@ -19,9 +19,10 @@ The formulas (see :mod:`pgs_supervision.sat` for the conventions):
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import torch
 from torch import Tensor
@@ -47,6 +48,42 @@ def blocks(shape: tuple[int, ...], size: int = _BLOCK) -> Iterator[tuple[int | s
     for prefix in itertools.product(*(range(n) for n in shape[: j - 1])):
         for r0 in range(0, shape[j - 1], rows):
             yield (*prefix, slice(r0, min(r0 + rows, shape[j - 1])))
+
+
+# Every autograd dispatch key (one per backend) and ADInplaceOrView, which a dispatch mode's
+# redispatch excludes (see :func:`vjp`).
+_AUTOGRAD_KEYS = torch._C.DispatchKeySet(torch._C.DispatchKey.ADInplaceOrView)
+for _name in dir(torch._C.DispatchKey):
+    if _name.startswith("Autograd") and _name != "Autograd":  # "Autograd" is an alias
+        _AUTOGRAD_KEYS = _AUTOGRAD_KEYS | torch._C.DispatchKeySet(
+            getattr(torch._C.DispatchKey, _name)
+        )
+
+
+@contextlib.contextmanager
+def _autograd_in_kernel() -> Iterator[None]:
+    """Grad mode on and the autograd dispatch keys not excluded, inside an op's kernel.
+
+    A kernel runs below autograd; where a ``TorchDispatchMode`` (``SchemaCheckMode``,
+    ``FlopCounterMode``, ...) redispatched the op, every key above Python is excluded too,
+    autograd's included (``torch.func.vjp`` fails there as well).
+    """
+    exclude = torch._C._dispatch_tls_local_exclude_set()
+    include = torch._C._dispatch_tls_local_include_set()
+    with torch._C._ForceDispatchKeyGuard(include, exclude - _AUTOGRAD_KEYS), torch.enable_grad():
+        yield
+
+
+def vjp(fn: Callable[..., Tensor], primals: Sequence[Tensor], cotangent: Tensor) -> list[Tensor]:
+    """Gradients of ``sum(cotangent * fn(*primals))`` by autograd (usable inside a kernel).
+
+    The reference's gradient ops differentiate their formula rather than a second,
+    hand-derived one. A primal the value does not depend on gets zeros.
+    """
+    with _autograd_in_kernel():
+        leaves = [p.detach().requires_grad_() for p in primals]  # views stay views
+        grads = torch.autograd.grad(fn(*leaves), leaves, cotangent, allow_unused=True)
+    return [torch.zeros_like(p) if g is None else g for p, g in zip(primals, grads, strict=True)]
 
 
 # --------------------------------------------------------------------------- boxes
@@ -121,8 +158,8 @@ def box_overlap(a: Tensor, b: Tensor) -> Tensor:
 def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
     """Gradients of ``sum(grad * box_separation(a, b))`` per pair, by autograd, in blocks.
 
-    ``torch.func.vjp`` of :func:`box_sep_fields` (it works inside an op's kernel, where the
-    autograd dispatch keys are off), so the reference has no second, hand-derived formula.
+    Autograd of :func:`box_sep_fields` (:func:`vjp`), so the reference has no second,
+    hand-derived formula.
 
     Shape:
         a: (..., 5), b: (..., 5), grad: broadcast(...) -> 2 x (*broadcast(...), 5): the
@@ -134,8 +171,7 @@ def box_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor,
     out_a = torch.empty((*batch, 5), dtype=a.dtype, device=a.device)
     out_b = torch.empty((*batch, 5), dtype=a.dtype, device=a.device)
     for index in blocks(batch):
-        vjp = torch.func.vjp(box_sep_fields, a[index], b[index])[1]
-        ga, gb = vjp(grad[index])
+        ga, gb = vjp(box_sep_fields, (a[index], b[index]), grad[index])
         out_a[index] = ga
         out_b[index] = gb
     return out_a, out_b
@@ -219,6 +255,35 @@ def poly_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor:
             sep = poly_sep_core(sa[..., 0], sa[..., 1], sb[..., 0], sb[..., 1])
             out[index] = sep <= 0 if mask else sep
     return out
+
+
+def poly_sep_vertices(a: Tensor, b: Tensor) -> Tensor:
+    """:func:`poly_sep_core` of ``(..., N, 2)`` and ``(..., M, 2)`` vertices (differentiable)."""
+    return poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1])
+
+
+def poly_separation_backward(a: Tensor, b: Tensor, grad: Tensor) -> tuple[Tensor, Tensor]:
+    """Gradients of ``sum(grad * poly_pairs(a, b, mask=False))`` per pair, in blocks.
+
+    Autograd of :func:`poly_sep_core` (:func:`vjp`), as :func:`box_separation_backward`
+    does for boxes: the formula has one definition.
+
+    Shape:
+        a: (..., N, 2), b: (..., M, 2), grad: broadcast(...) -> (*broadcast(...), N, 2),
+        (*broadcast(...), M, 2): the gradients of ``a`` and ``b`` per pair (the caller
+        sums over the dims that ``a`` and ``b`` were broadcast along).
+    """
+    batch = tuple(torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]))
+    a = a.expand(*batch, *a.shape[-2:])
+    b = b.expand(*batch, *b.shape[-2:])
+    grad = grad.expand(batch)
+    out_a = torch.empty(a.shape, dtype=a.dtype, device=a.device)
+    out_b = torch.empty(b.shape, dtype=a.dtype, device=a.device)
+    for index in blocks(batch, _BLOCK // 8):
+        ga, gb = vjp(poly_sep_vertices, (a[index], b[index]), grad[index])
+        out_a[index] = ga
+        out_b[index] = gb
+    return out_a, out_b
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -591,8 +656,7 @@ def ntps_hinge_sum_backward(
     def value(ax: Tensor, ay: Tensor, ex: Tensor, ey: Tensor, weight: Tensor) -> Tensor:
         return ntps_hinge_sum(ax, ay, ex, ey, overlap, beta, weight)
 
-    vjp = torch.func.vjp(value, ax, ay, ex, ey, weight)[1]
-    return [g.contiguous() for g in vjp(grad)]
+    return [g.contiguous() for g in vjp(value, (ax, ay, ex, ey, weight), grad)]
 
 
 # --------------------------------------------------------------------------- trajectory sets

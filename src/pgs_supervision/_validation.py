@@ -81,9 +81,9 @@ class Dims:
                 bound.append(token)
         if not ok:
             prefix = ["..."] if leading else []
-            raise ValueError(
-                f"`{name}` must have shape {expected} = {_fmt(prefix + bound)}, got {_fmt(shape)}"
-            )
+            bound_fmt = _fmt(prefix + bound)
+            sizes = "" if bound_fmt == expected else f" = {bound_fmt}"
+            raise ValueError(f"`{name}` must have shape {expected}{sizes}, got {_fmt(shape)}")
         for token, size in zip(fixed, actual, strict=True):
             if not token.isdigit():
                 self.sizes.setdefault(token, size)

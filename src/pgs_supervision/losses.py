@@ -446,13 +446,10 @@ def _top1_time_major(agents: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
         scores: (B, A, K) cleaned mode scores (the first maximum wins, as ``argmax``).
 
     Returns:
-        ``(x, y)``, each (T, B, 1, A), contiguous; differentiable in ``agents`` (through
-        the reference's gather) when they require a gradient.
+        ``(x, y)``, each (T, B, 1, A), contiguous; differentiable in ``agents`` (the op's
+        gradient goes to the chosen modes) when they require a gradient.
     """
-    if torch.is_grad_enabled() and agents.requires_grad:
-        picked = _reference.top1_modes(agents, scores)
-    else:
-        picked = _ops.top1_modes(agents, scores)
+    picked: Tensor = _ops.OP["top1_modes"](agents, scores)
     x, y = picked.unsqueeze(3).unbind(0)
     return x, y
 
@@ -616,10 +613,9 @@ def _ntps_terms(
         mode_weight = torch.ones((), dtype=dtype, device=ego.device).expand(ax.shape[1:])
     # Eq. 15 summed over (t, mode, agent) per sample: the ntps_hinge_sum op (one C pass
     # forward and backward on CPU; the reference's ntps_hinge chain elsewhere).
-    hinge_sum = (
-        _reference.ntps_hinge_sum if _ops.under_autodiff_transform() else _ops.ntps_hinge_sum
+    per_sample = _ops.OP["ntps_hinge_sum"](
+        ax, ay, ego[..., 0].t(), ego[..., 1].t(), overlap, beta, mode_weight
     )
-    per_sample = hinge_sum(ax, ay, ego[..., 0].t(), ego[..., 1].t(), overlap, beta, mode_weight)
     collisions = overlap.any(dim=2).permute(1, 2, 0)  # (B, A, T)
     return _NTPSTerms(per_sample, collisions, torch.count_nonzero(overlap))
 

@@ -32,8 +32,10 @@ kernel per device: C on CPU for float32 (built when the package is installed; an
 broadcast or strided layout runs without copies), Triton on CUDA; elsewhere, and with
 ``PGS_KERNELS=reference``, a chunked eager reference. All give the same masks and
 separations (to ~1e-6 relative to the scene's extent) for every finite heading, and NaN
-where the reference gives NaN. Polygons (``sat_separation``, ``sat_overlap``) run eagerly,
-in blocks when no gradient is needed, so memory stays linear in the number of pairs.
+where the reference gives NaN. Polygons (``sat_separation``, ``sat_overlap``) are ops too:
+C on CPU for float32 polygons of up to 16 vertices, the reference elsewhere, and the
+gradient of ``sat_separation`` by autograd of the reference, in blocks, so memory stays
+linear in the number of pairs.
 """
 
 from __future__ import annotations
@@ -44,8 +46,8 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from . import _ops, _reference
-from ._reference import last_valid_step, poly_sep_core, step_offsets
+from . import _ops
+from ._reference import last_valid_step, step_offsets
 from ._validation import Dims, check_floating, check_same_device, compute_dtype
 
 __all__ = [
@@ -111,13 +113,6 @@ def box_corners(boxes: Tensor) -> Tensor:
 # --------------------------------------------------------------------------- polygons
 
 
-def _poly_pairs(a: Tensor, b: Tensor, batch: torch.Size, *, mask: bool) -> Tensor:
-    """``_reference.poly_sep_core`` (or its ``<= 0`` mask) without gradient: the polygon ops."""
-    op = _ops.poly_overlap if mask else _ops.poly_separation
-    out: Tensor = op(a.detach(), b.detach())
-    return out
-
-
 def _prepare_boxes(boxes_a: Tensor, boxes_b: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
     dims = Dims()
     _check_boxes(dims, "boxes_a", boxes_a)
@@ -148,10 +143,8 @@ def box_separation(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
     Shape:
         boxes_a: (..., 5), boxes_b: (..., 5) -> broadcast(...).
     """
-    a, b, batch = _prepare_boxes(boxes_a, boxes_b)
-    if _ops.under_autodiff_transform():  # torch.func.grad & co.: differentiate the reference
-        return _reference.box_sep_fields(a, b).expand(batch)
-    out: Tensor = _ops.box_separation(a, b)
+    a, b, _ = _prepare_boxes(boxes_a, boxes_b)
+    out: Tensor = _ops.OP["box_separation"](a, b)
     return out
 
 
@@ -170,7 +163,7 @@ def box_overlap(boxes_a: Tensor, boxes_b: Tensor) -> Tensor:
         boxes_a: (..., 5), boxes_b: (..., 5) -> broadcast(...).
     """
     a, b, _ = _prepare_boxes(boxes_a, boxes_b)
-    out: Tensor = _ops.box_overlap(a.detach(), b.detach())
+    out: Tensor = _ops.OP["box_overlap"](a.detach(), b.detach())
     return out
 
 
@@ -213,10 +206,9 @@ def sat_separation(poly_a: Tensor, poly_b: Tensor) -> Tensor:
     Shape:
         poly_a: (..., N, 2), poly_b: (..., M, 2) -> broadcast(...).
     """
-    a, b, batch = _prepare_polygons(poly_a, poly_b)
-    if torch.is_grad_enabled() and (a.requires_grad or b.requires_grad):
-        return poly_sep_core(a[..., 0], a[..., 1], b[..., 0], b[..., 1]).expand(batch)
-    return _poly_pairs(a, b, batch, mask=False)
+    a, b, _ = _prepare_polygons(poly_a, poly_b)
+    out: Tensor = _ops.OP["poly_separation"](a, b)
+    return out
 
 
 def sat_overlap(poly_a: Tensor, poly_b: Tensor) -> Tensor:
@@ -232,8 +224,9 @@ def sat_overlap(poly_a: Tensor, poly_b: Tensor) -> Tensor:
     Shape:
         poly_a: (..., N, 2), poly_b: (..., M, 2) -> broadcast(...).
     """
-    a, b, batch = _prepare_polygons(poly_a, poly_b)
-    return _poly_pairs(a.detach(), b.detach(), batch, mask=True)
+    a, b, _ = _prepare_polygons(poly_a, poly_b)
+    out: Tensor = _ops.OP["poly_overlap"](a.detach(), b.detach())
+    return out
 
 
 # --------------------------------------------------------------------------- trajectories
@@ -320,7 +313,7 @@ def _trajectory_overlap(
         ax, ay: (T, B, M, A); ex, ey: (T, B); a_start: (3, B, M, A); e_start: (3, B);
         a_size: (2, B, A); e_size: (2, B) -> (T, B, M, A) bool.
     """
-    out: Tensor = _ops.trajectory_overlap(
+    out: Tensor = _ops.OP["trajectory_overlap"](
         ax, ay, ex, ey, a_start, e_start, a_size, e_size, _DEFAULT_MIN_STEP
     )
     return out
@@ -473,6 +466,6 @@ def first_collision(
     agents = _flat_batch(agent_boxes.detach().to(dtype), lead, 3)
     em = None if ego_mask is None else _flat_batch(ego_mask, lead, 2)
     am = None if agent_mask is None else _flat_batch(agent_mask, lead, 2)
-    step, agent = _ops.first_collision(ego, agents, em, am)
+    step, agent = _ops.OP["first_collision"](ego, agents, em, am)
     shape = (*lead, ego_boxes.shape[-3])
     return FirstCollision(step.view(shape), agent.view(shape))

@@ -177,7 +177,7 @@ def _polyline_nearest(
     """
     lead, num_queries, num_points = query.shape[:-2], query.shape[-2], poly.shape[-2]
     rows = math.prod(lead)
-    dist2, loc = _ops.polyline_nearest(
+    dist2, loc = _ops.OP["polyline_nearest"](
         query.reshape(rows, num_queries, 2),
         poly.reshape(rows, num_points, 2),
         poly_mask.reshape(rows, num_points),
@@ -300,15 +300,15 @@ def _filter_relevant_lanes(
     candidate = None
     if max_heading_diff is not None and num_points > 0:
         # The opt-in direction check needs each lane's nearest point first (``lane_nearest``).
-        valid, _, arg, _ = _ops.lane_nearest(pts, point_mask, lane_mask, ego)
+        valid, _, arg, _ = _ops.OP["lane_nearest"](pts, point_mask, lane_mask, ego)
         candidate = _heading_ok(pts, valid, arg, heading, float(max_heading_diff))
     # One pass over the (B, L, P) points: nearest valid point per lane, the slot rule and
     # the gather of the chosen lanes (the ``lane_slots`` op); labels, so no gradient.
-    index, slot_valid, slot_d2, slot_pts, slot_pmask = _ops.lane_slots(
+    index, slot_valid, slot_d2, slot_pts, slot_pmask = _ops.OP["lane_slots"](
         pts.detach(), point_mask, lane_mask, candidate, ego, cos_h, sin_h, half_w
     )
     if _diagnostics.lanes_due():  # the points' validity only when the check runs
-        valid = _ops.lane_nearest(pts, point_mask, lane_mask, ego)[0]
+        valid = _ops.OP["lane_nearest"](pts, point_mask, lane_mask, ego)[0]
         _diagnostics.check_lanes(pts, valid, ego, heading, width, slot_valid[:, 0])
     return RelevantLanes(index, slot_valid, slot_d2.sqrt(), slot_pts, slot_pmask)
 
