@@ -402,6 +402,51 @@ def test_a_missing_extension_warns_once_and_runs_the_reference(
     assert_same_pairs(second, _reference.box_separation(a, b), atol=0)
 
 
+@pytest.mark.parametrize("fraction", [0.3, 0.9])
+def test_a_truncated_library_is_refused_before_it_is_mapped(
+    fraction: float, tmp_path: Path
+) -> None:
+    """A truncated copy of the kernels warns once and runs the reference (no SIGBUS).
+
+    At 30 % a loadable segment is cut (``dlopen`` maps it and the process dies with SIGBUS
+    when it is touched), at 90 % only the section table: both are refused from the ELF
+    header. In a subprocess, so a crash fails the test instead of killing pytest.
+    """
+    path = _cpu._find()
+    if path is None:
+        pytest.skip("the C kernels are not installed")
+    data = path.read_bytes()
+    cut = tmp_path / path.name
+    cut.write_bytes(data[: int(len(data) * fraction)])
+    code = f"""
+import warnings, torch
+from pathlib import Path
+from pgs_supervision import _cpu, _reference, sat
+_cpu._find = lambda: Path({str(cut)!r})
+a, b = torch.rand(100, 5) * 5, torch.rand(100, 5) * 5
+with warnings.catch_warnings(record=True) as seen:
+    warnings.simplefilter("always")
+    mask = sat.box_overlap(a, b)
+    sat.box_separation(a, b)
+messages = [str(w.message) for w in seen if issubclass(w.category, RuntimeWarning)]
+assert len(messages) == 1 and "is truncated" in messages[0], messages
+assert torch.equal(mask, _reference.box_overlap(a, b))
+print("reference ok")
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0 and "reference ok" in res.stdout, (
+        res.returncode,
+        res.stderr[-2000:],
+    )
+
+
+def test_the_installed_library_passes_the_check() -> None:
+    path = _cpu._find()
+    if path is None:
+        pytest.skip("the C kernels are not installed")
+    _cpu._verify(path)  # no error
+
+
 # --------------------------------------------------------------------------- NTPS mask
 
 

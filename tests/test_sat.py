@@ -363,6 +363,22 @@ def test_empty_and_dtypes() -> None:
     assert box_overlap(h, h).dtype == torch.bool
 
 
+@pytest.mark.parametrize("value", [math.nan, math.inf])
+@pytest.mark.parametrize("kernels", ["auto", "reference"])
+def test_one_polygon_pair_with_a_non_finite_vertex_is_nan(
+    value: float, kernels: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """One (N, 2) pair gives what the same pair in a batch gives (it raised IndexError)."""
+    monkeypatch.setenv("PGS_KERNELS", kernels)
+    a = torch.tensor([[0.0, 0], [1, 0], [1, 1], [value, 1]])
+    b = torch.tensor([[0.5, 0.5], [2, 0.5], [2, 2]])
+    sep, mask = sat_separation(a, b), sat_overlap(a, b)
+    assert sep.shape == mask.shape == ()
+    assert sep.isnan() and sat_separation(a[None], b[None])[0].isnan()
+    assert mask == sat_overlap(a[None], b[None])[0]
+    assert not mask  # NaN never overlaps
+
+
 def test_benchmark_quick_smoke(tmp_path: Path) -> None:
     cmd = [sys.executable, str(ROOT / "benchmarks" / "sat_throughput.py"), "--smoke"]
     res = subprocess.run(

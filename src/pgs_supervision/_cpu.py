@@ -16,6 +16,8 @@ from __future__ import annotations
 import ctypes
 import importlib.machinery
 import math
+import struct
+import sys
 import warnings
 from pathlib import Path
 
@@ -74,10 +76,60 @@ def _find() -> Path | None:
     return None
 
 
+#: ELF header fields: (offset, struct format) of e_phoff/e_shoff and of e_phentsize..e_shnum,
+#: and the (struct format) of a program header's p_type, p_offset and p_filesz, per class.
+_ELF = {
+    1: ((28, "II"), (42, "HHHH"), "II8xI"),  # ELFCLASS32: 52-byte header
+    2: ((32, "QQ"), (54, "HHHH"), "I4xQ16xQ"),  # ELFCLASS64
+}
+_PT_LOAD = 1
+
+
+def _verify(path: Path) -> None:
+    """Raise OSError unless ``path`` is a whole ELF file (checked before ``dlopen`` maps it).
+
+    A truncated library (an interrupted copy or install) maps without an error and kills
+    the process with SIGBUS when a page past its end is touched. From the header alone: the
+    program headers, every loadable segment and the section header table (written last,
+    at the end of the file) must lie within the file. Non-ELF files are refused on Linux;
+    elsewhere (Mach-O) they are left to the loader.
+    """
+    size = path.stat().st_size
+    with path.open("rb") as f:
+        head = f.read(64)
+        if head[:4] != b"\x7fELF":
+            if sys.platform.startswith("linux"):
+                raise OSError(f"{path.name} is not an ELF shared library ({size} bytes)")
+            return
+        layout = _ELF.get(head[4])
+        if layout is None or len(head) < 52 + 12 * (head[4] == 2) or head[5] not in (1, 2):
+            raise OSError(f"{path.name} has a malformed ELF header ({size} bytes)")
+        order = "<" if head[5] == 1 else ">"
+        (offsets_at, offsets), (sizes_at, sizes), segment = layout
+        phoff, shoff = struct.unpack_from(order + offsets, head, offsets_at)
+        phentsize, phnum, shentsize, shnum = struct.unpack_from(order + sizes, head, sizes_at)
+        ends = {"the section header table": shoff + shentsize * shnum}
+        ends["the program headers"] = phoff + phentsize * phnum
+        if ends["the program headers"] <= size:
+            f.seek(phoff)
+            table = f.read(phentsize * phnum)
+            for i in range(phnum):
+                kind, offset, filesz = struct.unpack_from(order + segment, table, i * phentsize)
+                if kind == _PT_LOAD:
+                    ends[f"loadable segment {i}"] = offset + filesz
+    for what, end in ends.items():
+        if end > size:
+            raise OSError(
+                f"{path.name} is truncated: {what} ends at byte {end}, the file has {size}; "
+                "reinstall the package"
+            )
+
+
 def _load() -> ctypes.CDLL:
     path = _find()
     if path is None:
         raise OSError("the package was installed without its C kernels (no C compiler then?)")
+    _verify(path)
     lib = ctypes.CDLL(str(path))
     for name, (restype, argtypes) in _SIGNATURES.items():
         fn = getattr(lib, name)  # AttributeError: not our library
@@ -543,6 +595,9 @@ def poly_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
     na, nb = a.shape[-2], b.shape[-2]
     if not (1 <= na <= _MAX_VERTS and 1 <= nb <= _MAX_VERTS):
         return None
+    if a.dim() == 2 and b.dim() == 2:  # one pair: as a batch of one (the fix-up indexes it)
+        one = poly_pairs(a[None], b[None], mask=mask)
+        return None if one is None else one[0]
     batch = tuple(torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]))
     # Each polygon's vertices contiguous; copied before broadcasting (never to the batch).
     a = a if a.stride()[-2:] == (2, 1) else a.contiguous()
