@@ -107,3 +107,58 @@ def test_every_public_callable_is_covered() -> None:
     }
     modules = {"pgs_loss"}  # covered with the PGSLoss compile test in test_pgs_loss.py
     assert functions - modules <= set(CASES), functions - modules - set(CASES)
+
+
+_LOSS = pgs.PGSLoss(w_imitation=1.0, label_horizon=4)
+
+
+def _pgs_total(logits: Any, lanes: Any, gt: Any, agents: Any) -> Any:
+    rel = pgs.filter_relevant_lanes(lanes, lane_width=3.5)
+    size = torch.ones(gt.shape[0], agents.shape[1], 2) * 2
+    multi = agents.expand(-1, -1, gt.shape[1], -1)[:, :, None].expand(-1, -1, 2, -1, -1)
+    scores = torch.zeros(gt.shape[0], agents.shape[1], 2)
+    out = _LOSS(logits, gt, rel, gt, agent_traj=multi, agent_size=size, agent_scores=scores)
+    return out.total, out.target_lane
+
+
+#: Functions traced with symbolic sizes, and their inputs from a scene (floats too: with
+#: ``dynamic=True`` dynamo traces Python floats as symbols, so a check that reads one with
+#: ``math.isfinite`` broke the trace).
+DYNAMIC: dict[str, tuple[Callable[..., Any], Callable[[dict[str, Any]], tuple[Any, ...]]]] = {
+    "filter_relevant_lanes": (
+        lambda lanes, w: pgs.filter_relevant_lanes(lanes, lane_width=w, max_heading_diff=1.0),
+        lambda s: (s["lanes"], 3.5),
+    ),
+    "label_target_lane": (
+        lambda rel, gt: pgs.label_target_lane(rel, gt, horizon=4),
+        lambda s: (s["rel"], s["gt"]),
+    ),
+    "ntps_loss": (
+        lambda gt, agents, margin: pgs.ntps_loss(
+            gt,
+            agents.expand(-1, -1, gt.shape[1], -1),
+            torch.ones(gt.shape[0], 5, 2) * 2,
+            margin=margin,
+        ),
+        lambda s: (s["gt"], s["agents"], 3.0),
+    ),
+    "PGSLoss": (_pgs_total, lambda s: (s["logits"], s["lanes"], s["gt"], s["agents"])),
+}
+
+
+@pytest.mark.parametrize("name", sorted(DYNAMIC))
+def test_compiles_fullgraph_with_dynamic_shapes(name: str) -> None:
+    """``dynamic=True, fullgraph=True``: one graph for two batch sizes, equal to eager.
+
+    Traced by dynamo and AOT autograd with symbolic sizes (``aot_eager``: inductor's code
+    generation of the same graphs is covered by the static tests above).
+    """
+    fn, make = DYNAMIC[name]
+    torch._dynamo.reset()
+    compiled = torch.compile(fn, dynamic=True, fullgraph=True, backend="aot_eager")
+    for batch in (7, 9):  # sizes no other dim has: dynamo gives equal sizes one symbol
+        args = make(scene(batch))
+        with torch._dynamo.config.patch(error_on_recompile=batch == 9):  # one graph
+            out = compiled(*args)
+        for a, b in zip(flatten(fn(*args)), flatten(out), strict=True):
+            torch.testing.assert_close(a, b)

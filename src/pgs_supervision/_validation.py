@@ -19,6 +19,7 @@ import torch
 from torch import Tensor
 
 __all__ = [
+    "NUMBERS",
     "REDUCTIONS",
     "Dims",
     "check_bool",
@@ -31,6 +32,7 @@ __all__ = [
     "check_same_device",
     "check_tensor",
     "compute_dtype",
+    "is_finite",
     "reduce_loss",
 ]
 
@@ -105,11 +107,20 @@ def check_tensor(name: str, x: object) -> Tensor:
     return x
 
 
+#: Python numbers, and the symbolic ones ``torch.compile(dynamic=True)`` traces them as.
+NUMBERS = (int, float, torch.SymInt, torch.SymFloat)
+
+
+def is_finite(value: float | torch.SymInt | torch.SymFloat) -> bool:
+    """``math.isfinite`` by comparisons (NaN fails both), which ``torch.compile`` traces."""
+    return -math.inf < value < math.inf
+
+
 def check_number(name: str, value: object, *, positive: bool = False) -> float:
     """A finite non-negative (``positive``: > 0) Python number as float; bools are refused."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if isinstance(value, bool) or not isinstance(value, NUMBERS):
         raise TypeError(f"`{name}` must be a number, got {type(value).__name__}")
-    bad = not math.isfinite(value) or value < 0 or (positive and value == 0)
+    bad = not is_finite(value) or value < 0 or (positive and value == 0)
     if bad:
         kind = "positive" if positive else "non-negative"
         raise ValueError(f"`{name}` must be a finite {kind} number, got {value!r}")

@@ -48,7 +48,7 @@ from torch import Tensor
 
 from . import _ops
 from ._reference import last_valid_step, step_offsets
-from ._validation import Dims, check_floating, check_same_device, compute_dtype
+from ._validation import NUMBERS, Dims, check_floating, check_same_device, compute_dtype
 
 __all__ = [
     "FirstCollision",
@@ -277,7 +277,7 @@ def trajectory_headings(
     for name, t in (("traj", traj), ("start_xy", start_xy), ("start_heading", start_heading)):
         check_floating(name, t)
     check_same_device("traj", traj, start_xy=start_xy, start_heading=start_heading)
-    if not (isinstance(min_step, (int, float)) and min_step >= 0):
+    if not (isinstance(min_step, NUMBERS) and not isinstance(min_step, bool) and min_step >= 0):
         raise ValueError(f"`min_step` must be a non-negative number, got {min_step!r}")
     batch = _broadcast("traj", traj.shape[:-2], "start_xy", start_xy.shape[:-1])
     batch = _broadcast("traj", batch, "start_heading", start_heading.shape)

@@ -35,6 +35,7 @@ from torch import Tensor, nn
 from . import _ops
 from . import diagnostics as _diagnostics
 from ._validation import (
+    NUMBERS,
     Dims,
     check_floating,
     check_index,
@@ -43,6 +44,7 @@ from ._validation import (
     check_same_device,
     check_tensor,
     compute_dtype,
+    is_finite,
 )
 
 __all__ = [
@@ -137,9 +139,9 @@ def _as_batch_param(
                 f"got {tuple(value.shape)}"
             )
         return value.to(like.dtype)
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
+    if not isinstance(value, NUMBERS) or isinstance(value, bool):
         raise TypeError(f"`{name}` must be a float or a tensor, got {type(value).__name__}")
-    if not math.isfinite(value) or (positive and value <= 0) or value < 0:
+    if not is_finite(value) or (positive and value <= 0) or value < 0:
         kind = "positive" if positive else "non-negative"
         raise ValueError(f"`{name}` must be a finite {kind} number, got {value}")
     return torch.full((batch,), float(value), dtype=like.dtype, device=like.device)
