@@ -714,3 +714,22 @@ def test_targets_never_start_torch_compile(monkeypatch: pytest.MonkeyPatch) -> N
     stps_targets(lanes, label, gt, 1.75)
     with pytest.raises(ValueError, match="lane_width"):
         filter_relevant_lanes(lines, lane_mask=mask, lane_width=-1.0)
+
+
+# --------------------------------------------------------------------------- wrong units / shapes
+
+
+@pytest.mark.parametrize("value", [45.0, 90, 3.2])
+def test_max_heading_diff_in_degrees_raises(value: float) -> None:
+    with pytest.raises(ValueError, match=r"`max_heading_diff` is an angle in radians in \[0, pi\]"):
+        filter_relevant_lanes(straight([0.0, W]), max_heading_diff=value)
+    out = filter_relevant_lanes(straight([0.0, W]), max_heading_diff=math.pi)  # the largest
+    assert out.index.tolist() == [[0, 1, -1]]
+
+
+def test_gather_lane_features_with_too_few_lanes_names_the_shapes() -> None:
+    lanes = filter_relevant_lanes(straight([0.0, W, -W, 2 * W]))  # slots 0, 1, 2
+    with pytest.raises(ValueError, match=r"selects lane 2 but `features` has L = 2 lanes.*"
+                       r"got features \(1, 2, 8\) for lanes.index \(1, 3\)"):  # fmt: skip
+        gather_lane_features(torch.randn(1, 2, 8), lanes)
+    assert gather_lane_features(torch.randn(1, 4, 8), lanes).shape == (1, 3, 8)

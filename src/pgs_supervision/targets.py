@@ -226,7 +226,8 @@ def filter_relevant_lanes(
             (central difference of the neighbouring valid points) differs from the ego
             heading by more than this angle, so oncoming or crossing lanes at junctions
             cannot be taken as LEFT/RIGHT. A lane with a single valid point has no
-            direction and is not rejected. ``None`` (paper): no check.
+            direction and is not rejected. ``None`` (paper): no check. In ``[0, pi]``: a
+            larger value (``45``: degrees, not radians) raises ValueError.
 
     Returns:
         :class:`RelevantLanes`, slots ``(CURRENT, LEFT, RIGHT)``; ``points`` in the
@@ -282,6 +283,12 @@ def _filter_relevant_lanes(
     _check_filter_inputs(centerlines, ego_xy, ego_heading, lane_mask, point_mask)
     if max_heading_diff is not None:
         max_heading_diff = check_number("max_heading_diff", max_heading_diff)
+        if max_heading_diff > math.pi:  # every difference is <= pi: a value in degrees
+            value = max_heading_diff
+            raise ValueError(
+                f"`max_heading_diff` is an angle in radians in [0, pi], got {value} "
+                f"(degrees? math.radians({value}) = {math.radians(value):.4f})"
+            )
     batch, _, num_points, _ = centerlines.shape
     dtype = compute_dtype(centerlines, ego_xy, ego_heading)
     dev = centerlines.device
@@ -348,6 +355,10 @@ def gather_lane_features(features: Tensor, lanes: RelevantLanes) -> Tensor:
     Returns:
         (B, 3, D) features of the CURRENT, LEFT and RIGHT slots; zeros for empty slots.
 
+    Raises:
+        ValueError: ``features`` has fewer lanes than ``lanes`` selects from (on CPU; the
+            lane indices are values, so on CUDA an index past L is a device-side assert).
+
     Shape:
         - features: (B, L, D)
         - output: (B, 3, D)
@@ -360,7 +371,16 @@ def gather_lane_features(features: Tensor, lanes: RelevantLanes) -> Tensor:
     if num_lanes == 0:
         return features.new_zeros(batch, NUM_SLOTS, feat_dim) + 0.0 * features.sum()
     idx = lanes.index.clamp(min=0)[..., None].expand(batch, NUM_SLOTS, feat_dim)
-    picked = features.gather(1, idx)
+    try:
+        picked = features.gather(1, idx)
+    except (IndexError, RuntimeError) as err:  # a slot's lane index is not below L
+        largest = int(lanes.index.max())  # the error path only: no host read otherwise
+        raise ValueError(
+            f"`lanes` selects lane {largest} but `features` has L = {num_lanes} lanes: "
+            "`features` must be the (B, L, D) features of the L centerlines given to "
+            f"filter_relevant_lanes, got features {tuple(features.shape)} for lanes.index "
+            f"{tuple(lanes.index.shape)}"
+        ) from err
     return torch.where(lanes.valid.unsqueeze(-1), picked, torch.zeros_like(picked))
 
 
