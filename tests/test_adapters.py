@@ -582,6 +582,7 @@ def test_end_to_end_pgs_loss_on_adapter_outputs() -> None:
         agent_size=inp.agent_size,
         agent_mask=inp.agent_mask,
         agent_scores=inp.agent_scores,
+        agent_score_type=inp.agent_score_type,  # unpacked by hand: say what they are
         agent_start_xy=inp.agent_start_xy,
         agent_start_heading=inp.agent_start_heading,
     )

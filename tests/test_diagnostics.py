@@ -16,6 +16,7 @@ from pgs_supervision import (
     EgoStart,
     PGSLoss,
     filter_relevant_lanes,
+    ntps_loss,
     pgs_loss,
 )
 from pgs_supervision import diagnostics as diag
@@ -166,6 +167,52 @@ def test_warns_once_per_code_and_checks_first_or_every_nth_call(
         warnings.simplefilter("error")
         loss(torch.zeros(4, 3), s["gt"], lanes, s["gt"])
     assert len(syncs) == 4
+
+
+def _modal_agents(s: dict[str, torch.Tensor], scores: torch.Tensor, kind: str) -> AgentForecast:
+    """The scene's agents with K = 3 modes (the same path three times) and these scores."""
+    traj = s["agent_traj"][:, :, None].expand(-1, -1, 3, -1, -1)
+    return AgentForecast(traj, s["agent_size"], s["agent_mask"], scores, kind)
+
+
+def _score_codes(agents: AgentForecast) -> set[str]:
+    s = scene()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ntps_loss(s["gt"], agents)
+    return {str(w.message).split("[")[1].split("]")[0] for w in caught
+            if issubclass(w.category, diag.InputWarning)}  # fmt: skip
+
+
+@pytest.mark.parametrize("form", ["softmax", "sigmoid"])
+def test_probabilities_passed_as_logits_warn_once(form: str) -> None:
+    """An adapter's scores unpacked into ntps_loss by hand, without their score type."""
+    s = scene()
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(4, 4, 3, generator=g) * 2
+    probs = logits.softmax(-1) if form == "softmax" else logits.sigmoid()
+    assert "agent_scores" in _score_codes(_modal_agents(s, probs, "logits"))
+    diag.reset()
+    assert "agent_scores" not in _score_codes(_modal_agents(s, probs, "probabilities"))
+    diag.reset()
+    assert "agent_scores" not in _score_codes(_modal_agents(s, logits, "logits"))
+    diag.reset()  # PGSLoss too, once
+    lanes = filter_relevant_lanes(s["centerlines"], lane_mask=s["lane_mask"])
+    with pytest.warns(diag.InputWarning, match=r"\[agent_scores\].*'probabilities'"):
+        PGSLoss()(torch.zeros(4, 3), s["gt"], lanes, s["gt"], agent_traj=_modal_agents(
+            s, probs, "logits"))  # fmt: skip
+
+
+def test_the_score_check_reads_nothing_when_diagnostics_are_off(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    s = scene()
+    probs = torch.full((4, 4, 3), 1 / 3)
+    diag.configure(enabled=False)
+    monkeypatch.setattr(diag, "_host", lambda stats: pytest.fail("a host sync"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ntps_loss(s["gt"], _modal_agents(s, probs, "logits"))
 
 
 def test_diagnose_returns_findings_without_warning() -> None:

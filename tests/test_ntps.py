@@ -573,3 +573,32 @@ def test_hinge_and_grouped_inputs_compile_fullgraph() -> None:
         return ntps_loss(e, agents, agent_modes="weighted", ego_start=start)
 
     torch.testing.assert_close(torch.compile(f, fullgraph=True)(ego), f(ego))
+
+
+@pytest.mark.parametrize("huge", [1e37, 3e38, math.inf, math.nan])
+def test_absurd_agent_sizes_are_invalid_agents(huge: float) -> None:
+    """A 1e37 m agent (an overflowed exp of a log size) is ignored, as a non-finite one.
+
+    Its hinge margin would be 5e36 per step: the sum over steps overflowed to inf.
+    """
+    ego, agent, size = head_on()
+    agents = torch.cat([agent, agent], 1)  # (1, 2, T, 2): the same car twice
+    sizes = torch.cat([size, torch.tensor([[[huge, 1.8]]])], 1)
+    loss = ntps_loss(ego, agents, sizes)
+    assert torch.isfinite(loss)
+    torch.testing.assert_close(loss, ntps_loss(ego, agent, size))
+    mask = torch.tensor([[True, False]])
+    torch.testing.assert_close(loss, ntps_loss(ego, agents, sizes, agent_mask=mask))
+    big = torch.tensor([[[999.0, 1.8]]])  # up to 1 km a box counts
+    assert ntps_loss(ego, agent, big) > ntps_loss(ego, agent, size)
+
+
+def test_absurd_ego_sizes() -> None:
+    ego, agent, size = head_on()
+    with pytest.raises(
+        ValueError, match=r"`ego_size` must be \(length, width\) in metres, at most"
+    ):
+        ntps_loss(ego, agent, size, ego_size=(1e37, 1.8))
+    as_point = ntps_loss(ego, agent, size, ego_size=torch.tensor([0.0, 0.0]))
+    loss = ntps_loss(ego, agent, size, ego_size=torch.tensor([1e37, 1.8]))
+    torch.testing.assert_close(loss, as_point)  # a tensor's absurd size: a point, as NaN is

@@ -13,11 +13,13 @@ become the CURRENT slot. The checks here look at the *values* of one batch and w
 * the scale looks like centimetres (``centimetres``) or headings like degrees
   (``degrees``);
 * rows of exactly zero look like unmasked padding (``lane_padding``, ``agent_padding``);
-* agent sizes look swapped (width, length) or log-encoded (``agent_size``).
+* agent sizes look swapped (width, length) or log-encoded (``agent_size``);
+* agent mode scores look like probabilities but are passed as logits (``agent_scores``).
 
-When: :func:`pgs_supervision.filter_relevant_lanes` (lane checks) and
-:func:`pgs_supervision.pgs_loss` (trajectory and agent checks) run them on their first
-call and then every ``every``-th call (default 0: the first call only). Each run costs one
+When: :func:`pgs_supervision.filter_relevant_lanes` (lane checks),
+:func:`pgs_supervision.pgs_loss` (trajectory and agent checks) and
+:func:`pgs_supervision.ntps_loss` (agent checks) run them on their first call and then
+every ``every``-th call (default 0: the first call only). Each run costs one
 host-device synchronisation (all statistics come back in one ``tolist``); no other call
 synchronises. Never while ``torch.compile`` traces. Switch them off with
 ``configure(enabled=False)`` or ``PGS_DIAGNOSTICS=0`` in the environment; call
@@ -199,12 +201,29 @@ def _agent_stats(agents: object) -> dict[str, Tensor]:
     fast = (_max(torch.nan_to_num(steps, nan=0.0), -1) > 1.5) & real & ~zero_row
     stats["agent_fast"] = fast.sum().to(torch.float64)
     stats["agent_big"] = (big & real).sum().to(torch.float64)
+    stats.update(_score_stats(agents, real))
     heading = agents.start_heading  # type: ignore[attr-defined]
     stats["agent_heading"] = (
         _max(torch.nan_to_num(heading.abs(), nan=0.0, posinf=0.0)).to(torch.float64)
         if heading is not None
         else size.new_zeros((), dtype=torch.float64)
     )
+    return stats
+
+
+def _score_stats(agents: object, real: Tensor) -> dict[str, Tensor]:
+    """How many real agents' mode scores given as logits look like probabilities."""
+    scores: Tensor | None = agents.scores  # type: ignore[attr-defined]
+    kind = agents.score_type  # type: ignore[attr-defined]
+    if scores is None or kind != "logits" or scores.dim() != 3 or scores.shape[-1] < 2:
+        return {}
+    s = scores.detach().to(torch.float64)
+    eligible = real & torch.isfinite(s).all(-1)
+    unit = ((s >= 0) & (s <= 1)).all(-1)
+    normalised = unit & ((s.sum(-1) - 1).abs() <= 1e-3)
+    stats = {}
+    stats["scores_softmax"], stats["scores_n"] = _frac(normalised, eligible)
+    stats["scores_unit"] = _frac(unit, eligible)[0]
     return stats
 
 
@@ -249,6 +268,17 @@ def _agent_findings(v: dict[str, float]) -> list[Finding]:
         out.append(Finding("agent_padding", (
             f"{v['agent_padding']:.0f} agents have all-zero trajectories and sizes but count as "
             "real: this looks like unmasked padding; pass agent_mask (True = real agent)"
+        )))  # fmt: skip
+    # Logits of a real head are rarely all in [0, 1]; probabilities always are. Summing to
+    # 1 over the modes is a softmax's output; all in [0, 1] over many agents, sigmoids'.
+    n = v.get("scores_n", 0)
+    if n >= 1 and (v["scores_softmax"] > 0.5 or (n >= 4 and v["scores_unit"] == 1.0)):
+        what = "sum to 1 over the K modes" if v["scores_softmax"] > 0.5 else "lie in [0, 1]"
+        out.append(Finding("agent_scores", (
+            f"the agents' mode scores {what} (as probabilities do) but agent_score_type is "
+            "'logits': the modes would be weighted by softmax(p), nearly uniformly; pass "
+            "agent_score_type='probabilities' (an adapter's PGSInputs says so itself: pass "
+            "it, or its .agents, whole)"
         )))  # fmt: skip
     log_like = v.get("agent_negative", 0) > 0 or (
         v.get("agent_fast", 0) >= 4 and v.get("agent_big", 0) == 0
@@ -456,6 +486,11 @@ def diagnose_lanes(
     stats["ego_heading"] = _max(ego_heading.abs())
     v = _host(stats)
     return _lane_findings(v) + _heading_finding(v["ego_heading"], "ego_heading")
+
+
+def ntps_due() -> bool:
+    """Whether this :func:`pgs_supervision.ntps_loss` call is checked (counts the call)."""
+    return _due("ntps")
 
 
 def lanes_due() -> bool:

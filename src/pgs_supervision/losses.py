@@ -316,6 +316,24 @@ class _NTPSTerms(NamedTuple):
     num_pairs: Tensor  # () long, overlapping (agent[, mode], t) pairs
 
 
+#: The largest box length or width (metres) NTPS takes for a road user. Beyond it a size is
+#: a decoding error (the exp of an unclipped log size, a unit mistake), and the agent is
+#: invalid, as one with a non-finite size is (DESIGN: non-finite perception inputs are
+#: invalid, never NaN or inf in a result): a 1e37 m box would make the hinge margin, and
+#: the loss, overflow.
+_MAX_BOX_SIZE = 1000.0
+
+
+def _valid_size(size: Tensor) -> Tensor:
+    """(..., 2) sizes -> (...) bool: finite and at most ``_MAX_BOX_SIZE`` (NaN fails)."""
+    return (size.abs() <= _MAX_BOX_SIZE).all(-1)
+
+
+def _clean_size(size: Tensor) -> Tensor:
+    """Sizes with the invalid ones zeroed and the negative ones clamped to 0."""
+    return torch.where(_valid_size(size).unsqueeze(-1), size, 0.0).clamp(min=0)
+
+
 def _check_ego_size(ego_size: object) -> tuple[float, float] | Tensor:
     """A (length, width) pair of finite non-negative floats, or a tensor (checked later)."""
     if isinstance(ego_size, Tensor):
@@ -325,6 +343,11 @@ def _check_ego_size(ego_size: object) -> tuple[float, float] | Tensor:
         raise ValueError(f"`ego_size` must be (length, width) in metres, got {ego_size!r}")
     length = check_number("ego_size[0] (length)", ego_size[0])
     width = check_number("ego_size[1] (width)", ego_size[1])
+    if max(length, width) > _MAX_BOX_SIZE:
+        raise ValueError(
+            f"`ego_size` must be (length, width) in metres, at most {_MAX_BOX_SIZE:g}, got "
+            f"{ego_size!r}"
+        )
     return (length, width)
 
 
@@ -353,7 +376,7 @@ def _size_tensor(size: tuple[float, float] | Tensor, batch: int, like: Tensor) -
         if size.shape == (2,):
             size = size.expand(batch, 2)
         Dims().check("ego_size", size, f"{batch} 2")
-        return torch.nan_to_num(size.to(like.dtype), nan=0.0, posinf=0.0).clamp(min=0)
+        return _clean_size(size.to(like.dtype))  # invalid sizes: a point
     return torch.tensor(size, dtype=like.dtype, device=like.device).expand(batch, 2)
 
 
@@ -576,17 +599,28 @@ def _overlap_mask(
         ax, ay, ex, ey, a_start, e_start, asize.permute(2, 0, 1).contiguous(),
         esize.t().contiguous(),
     )  # fmt: skip
-    real = torch.isfinite(agents.size).all(-1)  # non-finite sizes: not an agent
+    real = _valid_size(agents.size)  # non-finite or absurd sizes: not an agent
     if agents.mask is not None:
         real = real & agents.mask
     return overlap & real[None, :, None]
 
 
 def _ntps_terms(
-    ego_traj: Tensor, agents: AgentForecast, start: EgoStart, cfg: _NTPSConfig
+    ego_traj: Tensor,
+    agents: AgentForecast,
+    start: EgoStart,
+    cfg: _NTPSConfig,
+    *,
+    diagnose: bool = False,
 ) -> _NTPSTerms:
-    """The NTPS hinge sums (Eq. 15) and overlap masks of a checked configuration."""
+    """The NTPS hinge sums (Eq. 15) and overlap masks of a checked configuration.
+
+    ``diagnose``: run the agent diagnostics when they are due (``ntps_loss``' own calls;
+    ``pgs_loss`` runs its own diagnostics).
+    """
     multimodal = _check_forecast(ego_traj, agents, start)
+    if diagnose and _diagnostics.ntps_due():
+        _diagnostics.check_once(agents=agents, ego_start=start)
     dtype = compute_dtype(ego_traj, agents.traj)
     batch = agents.size.shape[0]
     ego = ego_traj.to(dtype)
@@ -601,7 +635,7 @@ def _ntps_terms(
         ax_d, ay_d = ax.detach(), ay.detach()
         a_start, e_start = _start_states(ax_d, ay_d, agents, start, batch)
         esize = _size_tensor(cfg.ego_size, batch, ego)
-        asize = torch.nan_to_num(size.detach(), nan=0.0, posinf=0.0).clamp(min=0)  # (B, A, 2)
+        asize = _clean_size(size.detach())  # (B, A, 2)
         overlap = _overlap_mask(ax_d, ay_d, ego.detach(), agents, a_start, e_start, asize, esize)
         if cfg.margin is None:  # hypot: no overflow for huge (mis-decoded) sizes
             r_ego = 0.5 * torch.hypot(esize[..., 0], esize[..., 1])  # (B,)
@@ -663,21 +697,25 @@ def ntps_loss(
 
     Mode scores: ``agent_score_type="logits"`` (softmax over K gives the probabilities)
     or ``"probabilities"`` (per-mode values in [0, 1] such as VAD's sigmoids; the
-    adapters' :class:`pgs_supervision.PGSInputs` say so themselves). Non-finite scores
-    are never NaN in the result: a NaN logit is -inf (never picked, weight 0), +inf the
-    largest float; an agent whose logits are all -inf (or whose probabilities are all 0)
-    gets weight 0 under ``"weighted"`` and its first mode under ``"top1"``.
+    adapters' :class:`pgs_supervision.PGSInputs` say so themselves). Scores that look
+    like probabilities given as logits (every real agent's in [0, 1], or summing to 1
+    over K) warn once (:mod:`pgs_supervision.diagnostics`, code ``agent_scores``, on the
+    checked calls only: no host sync otherwise). Non-finite scores are never NaN in the
+    result: a NaN logit is -inf (never picked, weight 0), +inf the largest float; an agent
+    whose logits are all -inf (or whose probabilities are all 0) gets weight 0 under
+    ``"weighted"`` and its first mode under ``"top1"``.
 
     Args:
         ego_traj: (B, T, 2) planned ego positions (box centres), metres.
         agent_traj: (B, A, T, 2) or (B, A, K, T, 2) predicted agent positions, or an
             :class:`pgs_supervision.AgentForecast` / :class:`pgs_supervision.PGSInputs`
             holding every agent field (then give none of the agent arguments).
-        agent_size: (B, A, 2) agent (length, width); agents with a non-finite size are
-            ignored.
+        agent_size: (B, A, 2) agent (length, width); agents with a non-finite size, or
+            one beyond 1 km (a decoding error, no road user), are ignored.
         margin: hinge margin ``beta`` in metres; ``None``: per pair ``R_ego + R_agent``.
         ego_size: ego (length, width), a pair or a (B, 2) / (2,) tensor; ``None``: the
-            ``PGSInputs``' ego size when given one, else :data:`BENCH2DRIVE_EGO_SIZE`.
+            ``PGSInputs``' ego size when given one, else :data:`BENCH2DRIVE_EGO_SIZE`. A
+            pair beyond 1 km raises; a tensor's non-finite or absurd rows count as 0.
         agent_modes: ``"top1"`` (highest score; the default), ``"all"`` (every mode as
             an agent) or ``"weighted"`` (hinge weighted by the mode probability).
         detach_agents: stop gradients into agent trajectories, sizes and scores.
@@ -716,7 +754,7 @@ def ntps_loss(
         start_heading=agent_start_heading,
     )
     start = _as_ego_start(ego_start, ego_start_xy, ego_start_heading)
-    terms = _ntps_terms(check_tensor("ego_traj", ego_traj), agents, start, cfg)
+    terms = _ntps_terms(check_tensor("ego_traj", ego_traj), agents, start, cfg, diagnose=True)
     per = terms.per_sample
     return reduce_loss(per, torch.ones_like(per), reduction)
 
