@@ -275,3 +275,59 @@ class TestMTPSDegenerate:
             MTPSLoss(class_weights="uniform")  # type: ignore[arg-type]
         with pytest.raises(TypeError, match=r"`logits` must be a torch\.Tensor, got ndarray"):
             mtps_loss(np.zeros((2, 3)), torch.zeros(2, dtype=torch.long))  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------- class weights
+
+
+@pytest.mark.parametrize(
+    "weights", [[1.0, -2.0, 3.0], [1.0, math.nan, 1.0], [1.0, math.inf, 1.0], [0.0, 0.0, 0.0]]
+)
+def test_functional_mtps_refuses_bad_class_weights(weights: list[float]) -> None:
+    logits, target = logits_case()
+    w = torch.tensor(weights)
+    with pytest.raises(ValueError, match="`class_weights` must be finite and non-negative"):
+        mtps_loss(logits, target, class_weights=w)
+    with pytest.raises(ValueError, match="`class_weights` must be finite and non-negative"):
+        MTPSLoss(class_weights=w)
+
+
+def test_class_weights_are_read_once_per_tensor(monkeypatch: pytest.MonkeyPatch) -> None:
+    """One host read the first time a weights tensor is seen, none per step after that."""
+    from pgs_supervision import losses
+
+    reads = []
+    real = losses._check_class_weight_values
+    monkeypatch.setattr(losses, "_check_class_weight_values", lambda w: reads.append(1) or real(w))
+    logits, target = logits_case()
+    w = torch.tensor([1.0, 2.0, 3.0])
+    for _ in range(3):
+        mtps_loss(logits, target, class_weights=w)
+    assert len(reads) == 1
+    w.mul_(-1.0)  # changed in place: read again, and refused
+    with pytest.raises(ValueError, match="non-negative"):
+        mtps_loss(logits, target, class_weights=w)
+    assert len(reads) == 2
+    other = torch.tensor([1.0, 2.0, 3.0])  # another tensor: read once
+    mtps_loss(logits, target, class_weights=other)
+    mtps_loss(logits, target, class_weights=other)
+    assert len(reads) == 3
+    fn = torch.compile(lambda x: mtps_loss(x, target, class_weights=other * 2), fullgraph=True,
+                       backend="eager")  # fmt: skip
+    torch.testing.assert_close(fn(logits), mtps_loss(logits, target, class_weights=other * 2))
+
+
+def test_normalize_is_checked_and_local_without_a_process_group() -> None:
+    logits, target = logits_case()
+    w = torch.tensor([1.0, 32.0, 26.0])
+    with pytest.raises(ValueError, match="`normalize` must be one of"):
+        mtps_loss(logits, target, class_weights=w, normalize="world")
+    with pytest.raises(ValueError, match="`normalize` must be one of"):
+        MTPSLoss(normalize="world")
+    with pytest.raises(ValueError, match="`mtps_normalize` must be one of"):
+        PGSLoss(mtps_normalize="world")
+    local = mtps_loss(logits, target, class_weights=w)
+    torch.testing.assert_close(
+        mtps_loss(logits, target, class_weights=w, normalize="global"), local
+    )
+    assert "normalize='global'" in repr(MTPSLoss(normalize="global"))

@@ -13,11 +13,15 @@ holds hyper-parameters and delegates to it. Every loss
 
 from __future__ import annotations
 
+import functools
 import math
+import weakref
 from typing import Any, NamedTuple
 
 import torch
+import torch.distributed as dist
 from torch import Tensor, nn
+from torch._subclasses.fake_tensor import is_fake
 
 from . import _ops, _reference
 from . import diagnostics as _diagnostics
@@ -70,12 +74,54 @@ def _check_class_weights(class_weights: Tensor | None, num_classes: int) -> None
     Dims().check("class_weights", class_weights, f"{num_classes}", kind="float")
 
 
-def _class_weight_buffer(class_weights: object) -> Tensor | None:
-    """Class weights of a Module, checked once at construction (a host sync, not per step).
+def _check_class_weight_values(w: Tensor) -> None:
+    """Finite, non-negative, with a positive sum (one host read of the C values).
 
-    Finite, non-negative, with a positive sum: all-zero weights (e.g. the inverse
-    frequencies of an empty count) would make every MTPS loss 0 without a word.
+    All-zero weights (e.g. the inverse frequencies of an empty count) would make every MTPS
+    loss 0 without a word; negative or NaN ones train towards the wrong classes.
     """
+    w = w.detach()
+    finite, negative, total = torch.stack(
+        [torch.isfinite(w).all().to(w.dtype), (w < 0).any().to(w.dtype), w.sum()]
+    ).tolist()
+    if not finite or negative or not total > 0:
+        raise ValueError(
+            f"`class_weights` must be finite and non-negative with a positive sum, got {w.tolist()}"
+        )
+
+
+#: The class-weight tensors of functional calls whose values were checked:
+#: ``id -> (weak reference, version counter)`` (see :func:`mtps_loss`).
+_CHECKED_WEIGHTS: dict[int, tuple[weakref.ref[Tensor], int]] = {}
+
+
+def _forget_weights(key: int, ref: weakref.ref[Tensor]) -> None:
+    if _CHECKED_WEIGHTS.get(key, (None, 0))[0] is ref:
+        del _CHECKED_WEIGHTS[key]
+
+
+def _check_class_weights_once(w: Tensor) -> None:
+    """Check the values the first time a tensor is seen, and again after in-place changes.
+
+    Never while tracing, where values cannot be read.
+    """
+    if torch.compiler.is_compiling() or is_fake(w):
+        return
+    try:
+        version = w._version
+    except RuntimeError:  # an inference tensor: no version counter
+        version = -1
+    key = id(w)
+    seen = _CHECKED_WEIGHTS.get(key)
+    if seen is not None and seen[0]() is w and seen[1] == version:
+        return
+    _check_class_weight_values(w)
+    ref = weakref.ref(w, functools.partial(_forget_weights, key))
+    _CHECKED_WEIGHTS[key] = (ref, version)
+
+
+def _class_weight_buffer(class_weights: object) -> Tensor | None:
+    """Class weights of a Module, checked once at construction (a host read, not per step)."""
     if class_weights is None:
         return None
     if not isinstance(class_weights, Tensor):
@@ -86,12 +132,28 @@ def _class_weight_buffer(class_weights: object) -> Tensor | None:
             )
         class_weights = torch.as_tensor(class_weights, dtype=torch.float32)
     _check_class_weights(class_weights, NUM_SLOTS)
-    w = class_weights.detach()
-    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or not bool(w.sum() > 0):
-        raise ValueError(
-            f"`class_weights` must be finite and non-negative with a positive sum, got {w.tolist()}"
-        )
-    return w.clone()
+    _check_class_weight_values(class_weights)
+    return class_weights.detach().clone()
+
+
+#: How the ``"mean"`` of MTPS is normalised under ``torch.distributed`` (see :func:`mtps_loss`).
+NORMALIZATIONS = ("local", "global")
+
+
+def _mean_denominator(weight: Tensor, normalize: str, group: Any) -> tuple[Tensor, int]:
+    """The weight sum a mean divides by, and the factor it multiplies the sum by.
+
+    ``"global"`` with torch.distributed initialised: the sum over the ranks of ``group``
+    (one all-reduce of one scalar, traceable: functional collectives) and the world size.
+    """
+    local = weight.sum()
+    if normalize == "local" or not (dist.is_available() and dist.is_initialized()):
+        return local, 1
+    import torch.distributed._functional_collectives as funcol  # where distributed is built
+
+    group = dist.group.WORLD if group is None else group
+    total = funcol.all_reduce(local.detach(), "sum", group)
+    return total, dist.get_world_size(group)
 
 
 # --------------------------------------------------------------------------- MTPS
@@ -105,6 +167,8 @@ def mtps_loss(
     class_weights: Tensor | None = None,
     ignore_index: int = IGNORE_INDEX,
     reduction: str = "mean",
+    normalize: str = "local",
+    group: Any = None,
 ) -> Tensor:
     """Target-lane classification loss of MTPS (paper Eq. 11): weighted cross-entropy.
 
@@ -124,11 +188,30 @@ def mtps_loss(
         valid: (B, C) bool, True for slots that hold a lane (``RelevantLanes.valid``);
             ``None``: all valid.
         class_weights: (C,) per-class weights, e.g. from
-            :func:`pgs_supervision.inverse_frequency_weights`. ``None``: all 1.
+            :func:`pgs_supervision.inverse_frequency_weights`; finite, non-negative, with
+            a positive sum (else ValueError). ``None``: all 1. The values are checked the
+            first time a weights tensor is seen, one host read (on CUDA one
+            synchronisation), and not again while the same, unmodified tensor comes back
+            (a tensor changed in place is read again); not while ``torch.compile`` traces
+            (a trace cannot read values). Every call would synchronise every step; never
+            would let negative or NaN weights train towards the wrong classes silently.
+            The Modules check theirs at construction.
         ignore_index: label of unsupervised samples.
         reduction: ``"none"`` gives (B,) weighted per-sample losses (0 where not
             supervised); ``"mean"`` the weighted mean ``sum_i w_{y_i} l_i / sum_i
             w_{y_i}`` over supervised samples; ``"sum"`` the sum.
+        normalize: what the ``"mean"`` divides by under ``torch.distributed`` (DDP).
+            ``"local"`` (default): this rank's weight sum; each rank's loss is the mean
+            of its own shard, so with class weights the gradient DDP averages differs
+            from that of one process on the global batch (a rank holding the rare,
+            heavily weighted classes has a larger weight sum). ``"global"``: the weight
+            sum over the ranks of ``group`` (one all-reduce of a scalar in the forward
+            pass: every rank must call the loss), times the world size, so that DDP's
+            average of the ranks' gradients is the gradient of the global batch's
+            weighted mean (each rank's value is its share times the world size; their
+            mean over the ranks is the global mean). Without an initialised process
+            group both are the same; ``"none"`` and ``"sum"`` are not affected.
+        group: the process group of ``"global"`` (``None``: the default group).
 
     Returns:
         The loss, float32 (float64 for float64 logits).
@@ -142,8 +225,11 @@ def mtps_loss(
     dims.check("logits", logits, "B C", kind="float")
     dims.check("target", target, "B", kind="index")
     dims.optional("valid", valid, "B C", kind="bool")
+    check_choice("normalize", normalize, NORMALIZATIONS)
     _check_class_weights(class_weights, logits.shape[1])
     check_same_device("logits", logits, target=target, valid=valid, class_weights=class_weights)
+    if class_weights is not None:
+        _check_class_weights_once(class_weights)
     dtype = compute_dtype(logits)
     x = logits.to(dtype)
     num_classes = x.shape[1]
@@ -170,7 +256,10 @@ def mtps_loss(
     if class_weights is not None:
         weight = weight * class_weights.to(dtype)[tgt]
     per_sample = torch.where(active, -logp, torch.zeros_like(logp)) * weight
-    return reduce_loss(per_sample, weight, reduction)
+    if reduction != "mean" or normalize == "local":
+        return reduce_loss(per_sample, weight, reduction)
+    denominator, world = _mean_denominator(weight, normalize, group)
+    return per_sample.sum() * world / denominator.clamp(min=torch.finfo(dtype).tiny)
 
 
 class MTPSLoss(nn.Module):
@@ -184,6 +273,10 @@ class MTPSLoss(nn.Module):
             ``None``: unweighted.
         ignore_index: label of unsupervised samples.
         reduction: ``"none" | "mean" | "sum"``.
+        normalize: ``"local"`` or ``"global"``: under DDP, whether the mean divides by
+            this rank's weight sum or by the sum over all ranks (see :func:`mtps_loss`;
+            ``"global"`` makes DDP's gradient that of the global batch).
+        group: the process group of ``"global"`` (``None``: the default group).
 
     Shape:
         - logits: (B, 3); target: (B,); valid: (B, 3)
@@ -197,10 +290,15 @@ class MTPSLoss(nn.Module):
         class_weights: Tensor | None = None,
         ignore_index: int = IGNORE_INDEX,
         reduction: str = "mean",
+        *,
+        normalize: str = "local",
+        group: Any = None,
     ) -> None:
         super().__init__()
         self.reduction = check_reduction(reduction)
         self.ignore_index = check_int("ignore_index", ignore_index, minimum=-(2**63))
+        self.normalize = check_choice("normalize", normalize, NORMALIZATIONS)
+        self.group = group
         self.register_buffer("class_weights", _class_weight_buffer(class_weights))
 
     def forward(self, logits: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
@@ -212,6 +310,8 @@ class MTPSLoss(nn.Module):
             class_weights=self.class_weights,
             ignore_index=self.ignore_index,
             reduction=self.reduction,
+            normalize=self.normalize,
+            group=self.group,
         )
 
     def extra_repr(self) -> str:
@@ -221,7 +321,10 @@ class MTPSLoss(nn.Module):
             if self.class_weights is None
             else [round(v, 3) for v in self.class_weights.tolist()]
         )
-        return f"class_weights={w}, ignore_index={self.ignore_index}, reduction={self.reduction!r}"
+        return (
+            f"class_weights={w}, ignore_index={self.ignore_index}, "
+            f"reduction={self.reduction!r}, normalize={self.normalize!r}"
+        )
 
 
 # --------------------------------------------------------------------------- STPS
@@ -917,6 +1020,7 @@ class _PGSConfig(NamedTuple):
     stps_radius: float | Tensor
     stps_mode: str
     ntps: _NTPSConfig
+    mtps_normalize: str = "local"
 
 
 def _pgs_config(
@@ -929,6 +1033,7 @@ def _pgs_config(
     stps_radius: object,
     stps_mode: object,
     ntps: _NTPSConfig,
+    mtps_normalize: object = "local",
 ) -> _PGSConfig:
     weights = (
         check_number("w_mtps", w_mtps),
@@ -944,7 +1049,8 @@ def _pgs_config(
     else:
         radius = check_number("stps_radius", stps_radius)
     mode = check_choice("stps_mode", stps_mode, ("point", "segment"))
-    return _PGSConfig(weights, horizon, terminal, radius, mode, ntps)
+    normalize = check_choice("mtps_normalize", mtps_normalize, NORMALIZATIONS)
+    return _PGSConfig(weights, horizon, terminal, radius, mode, ntps, normalize)
 
 
 def _pgs_targets(
@@ -1072,6 +1178,7 @@ def pgs_loss(
     ego_size: tuple[float, float] | Tensor | None = None,
     agent_modes: str = "top1",
     detach_agents: bool = True,
+    mtps_normalize: str = "local",
 ) -> PGSLossOutput:
     """The PGS part of the paper's objective ``L'_total`` (Eq. 16), with its labels.
 
@@ -1137,6 +1244,9 @@ def pgs_loss(
             ``PGSInputs``' raises.
         agent_modes: ``"top1" | "all" | "weighted"``, see :func:`ntps_loss`.
         detach_agents: stop NTPS gradients into agent predictions.
+        mtps_normalize: ``"local"`` or ``"global"``, the MTPS mean's normalisation under
+            DDP (see :func:`mtps_loss`: ``"global"`` all-reduces its weight sum, so
+            DDP's gradient is that of the global batch).
 
     Returns:
         :class:`PGSLossOutput`.
@@ -1152,7 +1262,7 @@ def pgs_loss(
     ntps_cfg = _ntps_config(ntps_margin, ego_size, agent_modes, detach_agents, "ntps_margin")
     cfg = _pgs_config(
         w_mtps, w_stps, w_ntps, w_imitation, label_horizon, label_terminal, stps_radius,
-        stps_mode, ntps_cfg,
+        stps_mode, ntps_cfg, mtps_normalize,
     )  # fmt: skip
     _check_class_weights(class_weights, NUM_SLOTS)
     agents = None
@@ -1192,7 +1302,10 @@ def _pgs_terms(
     plan = _supervised_plan(ego_traj, target_lane)
     mtps = zero
     if w_mtps > 0 and lane_logits is not None and lanes is not None:
-        mtps = mtps_loss(lane_logits, target_lane, lanes.valid, class_weights=class_weights)
+        mtps = mtps_loss(
+            lane_logits, target_lane, lanes.valid, class_weights=class_weights,
+            normalize=cfg.mtps_normalize,
+        )  # fmt: skip
     stps = stps_loss(plan, target.points, gt_mask) if w_stps > 0 else zero
     imitation = stps_loss(plan, gt_traj, gt_mask) if w_imitation > 0 else zero
     num_agents = 0 if agents is None else agents.size.shape[1]
@@ -1236,6 +1349,7 @@ class PGSLoss(nn.Module):
             when the forward gets one, else Bench2Drive's.
         agent_modes: ``"top1" | "all" | "weighted"``.
         detach_agents: stop NTPS gradients into agent predictions.
+        mtps_normalize: ``"local"`` or ``"global"`` (under DDP, see :func:`mtps_loss`).
 
     Example:
         >>> import torch
@@ -1275,13 +1389,15 @@ class PGSLoss(nn.Module):
         ego_size: tuple[float, float] | None = None,
         agent_modes: str = "top1",
         detach_agents: bool = True,
+        mtps_normalize: str = "local",
     ) -> None:
         super().__init__()
         ntps = _ntps_config(ntps_margin, ego_size, agent_modes, detach_agents, "ntps_margin")
         _pgs_config(
             w_mtps, w_stps, w_ntps, w_imitation, label_horizon, label_terminal, stps_radius,
-            stps_mode, ntps,
+            stps_mode, ntps, mtps_normalize,
         )  # fmt: skip
+        self.mtps_normalize = mtps_normalize
         self.w_mtps, self.w_stps = w_mtps, w_stps
         self.w_ntps, self.w_imitation = w_ntps, w_imitation
         self.register_buffer("class_weights", _class_weight_buffer(class_weights))
@@ -1339,6 +1455,7 @@ class PGSLoss(nn.Module):
             ego_size=self.ego_size,
             agent_modes=self.agent_modes,
             detach_agents=self.detach_agents,
+            mtps_normalize=self.mtps_normalize,
         )
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
@@ -1358,7 +1475,8 @@ class PGSLoss(nn.Module):
             f"label_horizon={self.label_horizon}, label_terminal={self.label_terminal}, "
             f"stps_radius={self.stps_radius}, stps_mode={self.stps_mode!r}, "
             f"ntps_margin={self.ntps_margin}, ego_size={self.ego_size}, "
-            f"agent_modes={self.agent_modes!r}, detach_agents={self.detach_agents}"
+            f"agent_modes={self.agent_modes!r}, detach_agents={self.detach_agents}, "
+            f"mtps_normalize={self.mtps_normalize!r}"
         )
 
 
