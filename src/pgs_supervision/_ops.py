@@ -64,7 +64,7 @@ from torch import Tensor
 from . import _cpu, _reference
 from ._validation import Dims
 
-__all__ = ["OP", "OPS", "Op", "under_autodiff_transform"]
+__all__ = ["OP", "OPS", "Op", "check_args", "under_autodiff_transform"]
 
 _MODES = ("auto", "reference")
 _NAMESPACE = "pgs_supervision"
@@ -293,8 +293,11 @@ def _shapes(args: Sequence[Any]) -> list[Any]:
 def check_args(op: Op, args: Sequence[Any], *, fast: bool = True) -> None:
     """Check ``args`` against ``op``'s argument rules from metadata only (no data access).
 
-    Every kernel entry calls it (about a microsecond per argument); ``fast=False`` (the
-    fake kernels, which may see symbolic sizes) goes straight to the wordy check.
+    Every kernel entry calls it (a few microseconds per call); ``fast=False`` (the fake
+    kernels, which may see symbolic sizes) goes straight to the wordy check. Strides need
+    no rule: each kernel reads its operands through their strides or copies them
+    contiguous first (``tests/test_op_hostile.py`` passes strided, stride-0 and
+    misaligned operands to every op).
 
     Raises:
         TypeError: a tensor of the wrong dtype (a float argument in another dtype than the
