@@ -13,11 +13,15 @@ holds hyper-parameters and delegates to it. Every loss
 
 from __future__ import annotations
 
+import functools
 import math
+import weakref
 from typing import Any, NamedTuple
 
 import torch
+import torch.distributed as dist
 from torch import Tensor, nn
+from torch._subclasses.fake_tensor import is_fake
 
 from . import _ops, _reference
 from . import diagnostics as _diagnostics
@@ -70,12 +74,54 @@ def _check_class_weights(class_weights: Tensor | None, num_classes: int) -> None
     Dims().check("class_weights", class_weights, f"{num_classes}", kind="float")
 
 
-def _class_weight_buffer(class_weights: object) -> Tensor | None:
-    """Class weights of a Module, checked once at construction (a host sync, not per step).
+def _check_class_weight_values(w: Tensor) -> None:
+    """Finite, non-negative, with a positive sum (one host read of the C values).
 
-    Finite, non-negative, with a positive sum: all-zero weights (e.g. the inverse
-    frequencies of an empty count) would make every MTPS loss 0 without a word.
+    All-zero weights (e.g. the inverse frequencies of an empty count) would make every MTPS
+    loss 0 without a word; negative or NaN ones train towards the wrong classes.
     """
+    w = w.detach()
+    finite, negative, total = torch.stack(
+        [torch.isfinite(w).all().to(w.dtype), (w < 0).any().to(w.dtype), w.sum()]
+    ).tolist()
+    if not finite or negative or not total > 0:
+        raise ValueError(
+            f"`class_weights` must be finite and non-negative with a positive sum, got {w.tolist()}"
+        )
+
+
+#: The class-weight tensors of functional calls whose values were checked:
+#: ``id -> (weak reference, version counter)`` (see :func:`mtps_loss`).
+_CHECKED_WEIGHTS: dict[int, tuple[weakref.ref[Tensor], int]] = {}
+
+
+def _forget_weights(key: int, ref: weakref.ref[Tensor]) -> None:
+    if _CHECKED_WEIGHTS.get(key, (None, 0))[0] is ref:
+        del _CHECKED_WEIGHTS[key]
+
+
+def _check_class_weights_once(w: Tensor) -> None:
+    """Check the values the first time a tensor is seen, and again after in-place changes.
+
+    Never while tracing, where values cannot be read.
+    """
+    if torch.compiler.is_compiling() or is_fake(w):
+        return
+    try:
+        version = w._version
+    except RuntimeError:  # an inference tensor: no version counter
+        version = -1
+    key = id(w)
+    seen = _CHECKED_WEIGHTS.get(key)
+    if seen is not None and seen[0]() is w and seen[1] == version:
+        return
+    _check_class_weight_values(w)
+    ref = weakref.ref(w, functools.partial(_forget_weights, key))
+    _CHECKED_WEIGHTS[key] = (ref, version)
+
+
+def _class_weight_buffer(class_weights: object) -> Tensor | None:
+    """Class weights of a Module, checked once at construction (a host read, not per step)."""
     if class_weights is None:
         return None
     if not isinstance(class_weights, Tensor):
@@ -86,12 +132,28 @@ def _class_weight_buffer(class_weights: object) -> Tensor | None:
             )
         class_weights = torch.as_tensor(class_weights, dtype=torch.float32)
     _check_class_weights(class_weights, NUM_SLOTS)
-    w = class_weights.detach()
-    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or not bool(w.sum() > 0):
-        raise ValueError(
-            f"`class_weights` must be finite and non-negative with a positive sum, got {w.tolist()}"
-        )
-    return w.clone()
+    _check_class_weight_values(class_weights)
+    return class_weights.detach().clone()
+
+
+#: How the ``"mean"`` of MTPS is normalised under ``torch.distributed`` (see :func:`mtps_loss`).
+NORMALIZATIONS = ("local", "global")
+
+
+def _mean_denominator(weight: Tensor, normalize: str, group: Any) -> tuple[Tensor, int]:
+    """The weight sum a mean divides by, and the factor it multiplies the sum by.
+
+    ``"global"`` with torch.distributed initialised: the sum over the ranks of ``group``
+    (one all-reduce of one scalar, traceable: functional collectives) and the world size.
+    """
+    local = weight.sum()
+    if normalize == "local" or not (dist.is_available() and dist.is_initialized()):
+        return local, 1
+    import torch.distributed._functional_collectives as funcol  # where distributed is built
+
+    group = dist.group.WORLD if group is None else group
+    total = funcol.all_reduce(local.detach(), "sum", group)
+    return total, dist.get_world_size(group)
 
 
 # --------------------------------------------------------------------------- MTPS
@@ -105,6 +167,8 @@ def mtps_loss(
     class_weights: Tensor | None = None,
     ignore_index: int = IGNORE_INDEX,
     reduction: str = "mean",
+    normalize: str = "local",
+    group: Any = None,
 ) -> Tensor:
     """Target-lane classification loss of MTPS (paper Eq. 11): weighted cross-entropy.
 
@@ -124,11 +188,30 @@ def mtps_loss(
         valid: (B, C) bool, True for slots that hold a lane (``RelevantLanes.valid``);
             ``None``: all valid.
         class_weights: (C,) per-class weights, e.g. from
-            :func:`pgs_supervision.inverse_frequency_weights`. ``None``: all 1.
+            :func:`pgs_supervision.inverse_frequency_weights`; finite, non-negative, with
+            a positive sum (else ValueError). ``None``: all 1. The values are checked the
+            first time a weights tensor is seen, one host read (on CUDA one
+            synchronisation), and not again while the same, unmodified tensor comes back
+            (a tensor changed in place is read again); not while ``torch.compile`` traces
+            (a trace cannot read values). Every call would synchronise every step; never
+            would let negative or NaN weights train towards the wrong classes silently.
+            The Modules check theirs at construction.
         ignore_index: label of unsupervised samples.
         reduction: ``"none"`` gives (B,) weighted per-sample losses (0 where not
             supervised); ``"mean"`` the weighted mean ``sum_i w_{y_i} l_i / sum_i
             w_{y_i}`` over supervised samples; ``"sum"`` the sum.
+        normalize: what the ``"mean"`` divides by under ``torch.distributed`` (DDP).
+            ``"local"`` (default): this rank's weight sum; each rank's loss is the mean
+            of its own shard, so with class weights the gradient DDP averages differs
+            from that of one process on the global batch (a rank holding the rare,
+            heavily weighted classes has a larger weight sum). ``"global"``: the weight
+            sum over the ranks of ``group`` (one all-reduce of a scalar in the forward
+            pass: every rank must call the loss), times the world size, so that DDP's
+            average of the ranks' gradients is the gradient of the global batch's
+            weighted mean (each rank's value is its share times the world size; their
+            mean over the ranks is the global mean). Without an initialised process
+            group both are the same; ``"none"`` and ``"sum"`` are not affected.
+        group: the process group of ``"global"`` (``None``: the default group).
 
     Returns:
         The loss, float32 (float64 for float64 logits).
@@ -142,8 +225,11 @@ def mtps_loss(
     dims.check("logits", logits, "B C", kind="float")
     dims.check("target", target, "B", kind="index")
     dims.optional("valid", valid, "B C", kind="bool")
+    check_choice("normalize", normalize, NORMALIZATIONS)
     _check_class_weights(class_weights, logits.shape[1])
     check_same_device("logits", logits, target=target, valid=valid, class_weights=class_weights)
+    if class_weights is not None:
+        _check_class_weights_once(class_weights)
     dtype = compute_dtype(logits)
     x = logits.to(dtype)
     num_classes = x.shape[1]
@@ -170,7 +256,10 @@ def mtps_loss(
     if class_weights is not None:
         weight = weight * class_weights.to(dtype)[tgt]
     per_sample = torch.where(active, -logp, torch.zeros_like(logp)) * weight
-    return reduce_loss(per_sample, weight, reduction)
+    if reduction != "mean" or normalize == "local":
+        return reduce_loss(per_sample, weight, reduction)
+    denominator, world = _mean_denominator(weight, normalize, group)
+    return per_sample.sum() * world / denominator.clamp(min=torch.finfo(dtype).tiny)
 
 
 class MTPSLoss(nn.Module):
@@ -184,6 +273,10 @@ class MTPSLoss(nn.Module):
             ``None``: unweighted.
         ignore_index: label of unsupervised samples.
         reduction: ``"none" | "mean" | "sum"``.
+        normalize: ``"local"`` or ``"global"``: under DDP, whether the mean divides by
+            this rank's weight sum or by the sum over all ranks (see :func:`mtps_loss`;
+            ``"global"`` makes DDP's gradient that of the global batch).
+        group: the process group of ``"global"`` (``None``: the default group).
 
     Shape:
         - logits: (B, 3); target: (B,); valid: (B, 3)
@@ -197,10 +290,15 @@ class MTPSLoss(nn.Module):
         class_weights: Tensor | None = None,
         ignore_index: int = IGNORE_INDEX,
         reduction: str = "mean",
+        *,
+        normalize: str = "local",
+        group: Any = None,
     ) -> None:
         super().__init__()
         self.reduction = check_reduction(reduction)
         self.ignore_index = check_int("ignore_index", ignore_index, minimum=-(2**63))
+        self.normalize = check_choice("normalize", normalize, NORMALIZATIONS)
+        self.group = group
         self.register_buffer("class_weights", _class_weight_buffer(class_weights))
 
     def forward(self, logits: Tensor, target: Tensor, valid: Tensor | None = None) -> Tensor:
@@ -212,6 +310,8 @@ class MTPSLoss(nn.Module):
             class_weights=self.class_weights,
             ignore_index=self.ignore_index,
             reduction=self.reduction,
+            normalize=self.normalize,
+            group=self.group,
         )
 
     def extra_repr(self) -> str:
@@ -221,7 +321,10 @@ class MTPSLoss(nn.Module):
             if self.class_weights is None
             else [round(v, 3) for v in self.class_weights.tolist()]
         )
-        return f"class_weights={w}, ignore_index={self.ignore_index}, reduction={self.reduction!r}"
+        return (
+            f"class_weights={w}, ignore_index={self.ignore_index}, "
+            f"reduction={self.reduction!r}, normalize={self.normalize!r}"
+        )
 
 
 # --------------------------------------------------------------------------- STPS
@@ -316,6 +419,24 @@ class _NTPSTerms(NamedTuple):
     num_pairs: Tensor  # () long, overlapping (agent[, mode], t) pairs
 
 
+#: The largest box length or width (metres) NTPS takes for a road user. Beyond it a size is
+#: a decoding error (the exp of an unclipped log size, a unit mistake), and the agent is
+#: invalid, as one with a non-finite size is (DESIGN: non-finite perception inputs are
+#: invalid, never NaN or inf in a result): a 1e37 m box would make the hinge margin, and
+#: the loss, overflow.
+_MAX_BOX_SIZE = 1000.0
+
+
+def _valid_size(size: Tensor) -> Tensor:
+    """(..., 2) sizes -> (...) bool: finite and at most ``_MAX_BOX_SIZE`` (NaN fails)."""
+    return (size.abs() <= _MAX_BOX_SIZE).all(-1)
+
+
+def _clean_size(size: Tensor) -> Tensor:
+    """Sizes with the invalid ones zeroed and the negative ones clamped to 0."""
+    return torch.where(_valid_size(size).unsqueeze(-1), size, 0.0).clamp(min=0)
+
+
 def _check_ego_size(ego_size: object) -> tuple[float, float] | Tensor:
     """A (length, width) pair of finite non-negative floats, or a tensor (checked later)."""
     if isinstance(ego_size, Tensor):
@@ -325,6 +446,11 @@ def _check_ego_size(ego_size: object) -> tuple[float, float] | Tensor:
         raise ValueError(f"`ego_size` must be (length, width) in metres, got {ego_size!r}")
     length = check_number("ego_size[0] (length)", ego_size[0])
     width = check_number("ego_size[1] (width)", ego_size[1])
+    if max(length, width) > _MAX_BOX_SIZE:
+        raise ValueError(
+            f"`ego_size` must be (length, width) in metres, at most {_MAX_BOX_SIZE:g}, got "
+            f"{ego_size!r}"
+        )
     return (length, width)
 
 
@@ -353,7 +479,7 @@ def _size_tensor(size: tuple[float, float] | Tensor, batch: int, like: Tensor) -
         if size.shape == (2,):
             size = size.expand(batch, 2)
         Dims().check("ego_size", size, f"{batch} 2")
-        return torch.nan_to_num(size.to(like.dtype), nan=0.0, posinf=0.0).clamp(min=0)
+        return _clean_size(size.to(like.dtype))  # invalid sizes: a point
     return torch.tensor(size, dtype=like.dtype, device=like.device).expand(batch, 2)
 
 
@@ -446,13 +572,10 @@ def _top1_time_major(agents: Tensor, scores: Tensor) -> tuple[Tensor, Tensor]:
         scores: (B, A, K) cleaned mode scores (the first maximum wins, as ``argmax``).
 
     Returns:
-        ``(x, y)``, each (T, B, 1, A), contiguous; differentiable in ``agents`` (through
-        the reference's gather) when they require a gradient.
+        ``(x, y)``, each (T, B, 1, A), contiguous; differentiable in ``agents`` (the op's
+        gradient goes to the chosen modes) when they require a gradient.
     """
-    if torch.is_grad_enabled() and agents.requires_grad:
-        picked = _reference.top1_modes(agents, scores)
-    else:
-        picked = _ops.top1_modes(agents, scores)
+    picked: Tensor = _ops.OP["top1_modes"](agents, scores)
     x, y = picked.unsqueeze(3).unbind(0)
     return x, y
 
@@ -579,17 +702,28 @@ def _overlap_mask(
         ax, ay, ex, ey, a_start, e_start, asize.permute(2, 0, 1).contiguous(),
         esize.t().contiguous(),
     )  # fmt: skip
-    real = torch.isfinite(agents.size).all(-1)  # non-finite sizes: not an agent
+    real = _valid_size(agents.size)  # non-finite or absurd sizes: not an agent
     if agents.mask is not None:
         real = real & agents.mask
     return overlap & real[None, :, None]
 
 
 def _ntps_terms(
-    ego_traj: Tensor, agents: AgentForecast, start: EgoStart, cfg: _NTPSConfig
+    ego_traj: Tensor,
+    agents: AgentForecast,
+    start: EgoStart,
+    cfg: _NTPSConfig,
+    *,
+    diagnose: bool = False,
 ) -> _NTPSTerms:
-    """The NTPS hinge sums (Eq. 15) and overlap masks of a checked configuration."""
+    """The NTPS hinge sums (Eq. 15) and overlap masks of a checked configuration.
+
+    ``diagnose``: run the agent diagnostics when they are due (``ntps_loss``' own calls;
+    ``pgs_loss`` runs its own diagnostics).
+    """
     multimodal = _check_forecast(ego_traj, agents, start)
+    if diagnose and _diagnostics.ntps_due():
+        _diagnostics.check_once(agents=agents, ego_start=start)
     dtype = compute_dtype(ego_traj, agents.traj)
     batch = agents.size.shape[0]
     ego = ego_traj.to(dtype)
@@ -604,7 +738,7 @@ def _ntps_terms(
         ax_d, ay_d = ax.detach(), ay.detach()
         a_start, e_start = _start_states(ax_d, ay_d, agents, start, batch)
         esize = _size_tensor(cfg.ego_size, batch, ego)
-        asize = torch.nan_to_num(size.detach(), nan=0.0, posinf=0.0).clamp(min=0)  # (B, A, 2)
+        asize = _clean_size(size.detach())  # (B, A, 2)
         overlap = _overlap_mask(ax_d, ay_d, ego.detach(), agents, a_start, e_start, asize, esize)
         if cfg.margin is None:  # hypot: no overflow for huge (mis-decoded) sizes
             r_ego = 0.5 * torch.hypot(esize[..., 0], esize[..., 1])  # (B,)
@@ -616,10 +750,9 @@ def _ntps_terms(
         mode_weight = torch.ones((), dtype=dtype, device=ego.device).expand(ax.shape[1:])
     # Eq. 15 summed over (t, mode, agent) per sample: the ntps_hinge_sum op (one C pass
     # forward and backward on CPU; the reference's ntps_hinge chain elsewhere).
-    hinge_sum = (
-        _reference.ntps_hinge_sum if _ops.under_autodiff_transform() else _ops.ntps_hinge_sum
+    per_sample = _ops.OP["ntps_hinge_sum"](
+        ax, ay, ego[..., 0].t(), ego[..., 1].t(), overlap, beta, mode_weight
     )
-    per_sample = hinge_sum(ax, ay, ego[..., 0].t(), ego[..., 1].t(), overlap, beta, mode_weight)
     collisions = overlap.any(dim=2).permute(1, 2, 0)  # (B, A, T)
     return _NTPSTerms(per_sample, collisions, torch.count_nonzero(overlap))
 
@@ -667,21 +800,25 @@ def ntps_loss(
 
     Mode scores: ``agent_score_type="logits"`` (softmax over K gives the probabilities)
     or ``"probabilities"`` (per-mode values in [0, 1] such as VAD's sigmoids; the
-    adapters' :class:`pgs_supervision.PGSInputs` say so themselves). Non-finite scores
-    are never NaN in the result: a NaN logit is -inf (never picked, weight 0), +inf the
-    largest float; an agent whose logits are all -inf (or whose probabilities are all 0)
-    gets weight 0 under ``"weighted"`` and its first mode under ``"top1"``.
+    adapters' :class:`pgs_supervision.PGSInputs` say so themselves). Scores that look
+    like probabilities given as logits (every real agent's in [0, 1], or summing to 1
+    over K) warn once (:mod:`pgs_supervision.diagnostics`, code ``agent_scores``, on the
+    checked calls only: no host sync otherwise). Non-finite scores are never NaN in the
+    result: a NaN logit is -inf (never picked, weight 0), +inf the largest float; an agent
+    whose logits are all -inf (or whose probabilities are all 0) gets weight 0 under
+    ``"weighted"`` and its first mode under ``"top1"``.
 
     Args:
         ego_traj: (B, T, 2) planned ego positions (box centres), metres.
         agent_traj: (B, A, T, 2) or (B, A, K, T, 2) predicted agent positions, or an
             :class:`pgs_supervision.AgentForecast` / :class:`pgs_supervision.PGSInputs`
             holding every agent field (then give none of the agent arguments).
-        agent_size: (B, A, 2) agent (length, width); agents with a non-finite size are
-            ignored.
+        agent_size: (B, A, 2) agent (length, width); agents with a non-finite size, or
+            one beyond 1 km (a decoding error, no road user), are ignored.
         margin: hinge margin ``beta`` in metres; ``None``: per pair ``R_ego + R_agent``.
         ego_size: ego (length, width), a pair or a (B, 2) / (2,) tensor; ``None``: the
-            ``PGSInputs``' ego size when given one, else :data:`BENCH2DRIVE_EGO_SIZE`.
+            ``PGSInputs``' ego size when given one, else :data:`BENCH2DRIVE_EGO_SIZE`. A
+            pair beyond 1 km raises; a tensor's non-finite or absurd rows count as 0.
         agent_modes: ``"top1"`` (highest score; the default), ``"all"`` (every mode as
             an agent) or ``"weighted"`` (hinge weighted by the mode probability).
         detach_agents: stop gradients into agent trajectories, sizes and scores.
@@ -720,7 +857,7 @@ def ntps_loss(
         start_heading=agent_start_heading,
     )
     start = _as_ego_start(ego_start, ego_start_xy, ego_start_heading)
-    terms = _ntps_terms(check_tensor("ego_traj", ego_traj), agents, start, cfg)
+    terms = _ntps_terms(check_tensor("ego_traj", ego_traj), agents, start, cfg, diagnose=True)
     per = terms.per_sample
     return reduce_loss(per, torch.ones_like(per), reduction)
 
@@ -883,6 +1020,7 @@ class _PGSConfig(NamedTuple):
     stps_radius: float | Tensor
     stps_mode: str
     ntps: _NTPSConfig
+    mtps_normalize: str = "local"
 
 
 def _pgs_config(
@@ -895,6 +1033,7 @@ def _pgs_config(
     stps_radius: object,
     stps_mode: object,
     ntps: _NTPSConfig,
+    mtps_normalize: object = "local",
 ) -> _PGSConfig:
     weights = (
         check_number("w_mtps", w_mtps),
@@ -910,7 +1049,8 @@ def _pgs_config(
     else:
         radius = check_number("stps_radius", stps_radius)
     mode = check_choice("stps_mode", stps_mode, ("point", "segment"))
-    return _PGSConfig(weights, horizon, terminal, radius, mode, ntps)
+    normalize = check_choice("mtps_normalize", mtps_normalize, NORMALIZATIONS)
+    return _PGSConfig(weights, horizon, terminal, radius, mode, ntps, normalize)
 
 
 def _pgs_targets(
@@ -1038,6 +1178,7 @@ def pgs_loss(
     ego_size: tuple[float, float] | Tensor | None = None,
     agent_modes: str = "top1",
     detach_agents: bool = True,
+    mtps_normalize: str = "local",
 ) -> PGSLossOutput:
     """The PGS part of the paper's objective ``L'_total`` (Eq. 16), with its labels.
 
@@ -1103,6 +1244,9 @@ def pgs_loss(
             ``PGSInputs``' raises.
         agent_modes: ``"top1" | "all" | "weighted"``, see :func:`ntps_loss`.
         detach_agents: stop NTPS gradients into agent predictions.
+        mtps_normalize: ``"local"`` or ``"global"``, the MTPS mean's normalisation under
+            DDP (see :func:`mtps_loss`: ``"global"`` all-reduces its weight sum, so
+            DDP's gradient is that of the global batch).
 
     Returns:
         :class:`PGSLossOutput`.
@@ -1118,7 +1262,7 @@ def pgs_loss(
     ntps_cfg = _ntps_config(ntps_margin, ego_size, agent_modes, detach_agents, "ntps_margin")
     cfg = _pgs_config(
         w_mtps, w_stps, w_ntps, w_imitation, label_horizon, label_terminal, stps_radius,
-        stps_mode, ntps_cfg,
+        stps_mode, ntps_cfg, mtps_normalize,
     )  # fmt: skip
     _check_class_weights(class_weights, NUM_SLOTS)
     agents = None
@@ -1158,7 +1302,10 @@ def _pgs_terms(
     plan = _supervised_plan(ego_traj, target_lane)
     mtps = zero
     if w_mtps > 0 and lane_logits is not None and lanes is not None:
-        mtps = mtps_loss(lane_logits, target_lane, lanes.valid, class_weights=class_weights)
+        mtps = mtps_loss(
+            lane_logits, target_lane, lanes.valid, class_weights=class_weights,
+            normalize=cfg.mtps_normalize,
+        )  # fmt: skip
     stps = stps_loss(plan, target.points, gt_mask) if w_stps > 0 else zero
     imitation = stps_loss(plan, gt_traj, gt_mask) if w_imitation > 0 else zero
     num_agents = 0 if agents is None else agents.size.shape[1]
@@ -1202,6 +1349,7 @@ class PGSLoss(nn.Module):
             when the forward gets one, else Bench2Drive's.
         agent_modes: ``"top1" | "all" | "weighted"``.
         detach_agents: stop NTPS gradients into agent predictions.
+        mtps_normalize: ``"local"`` or ``"global"`` (under DDP, see :func:`mtps_loss`).
 
     Example:
         >>> import torch
@@ -1241,13 +1389,15 @@ class PGSLoss(nn.Module):
         ego_size: tuple[float, float] | None = None,
         agent_modes: str = "top1",
         detach_agents: bool = True,
+        mtps_normalize: str = "local",
     ) -> None:
         super().__init__()
         ntps = _ntps_config(ntps_margin, ego_size, agent_modes, detach_agents, "ntps_margin")
         _pgs_config(
             w_mtps, w_stps, w_ntps, w_imitation, label_horizon, label_terminal, stps_radius,
-            stps_mode, ntps,
+            stps_mode, ntps, mtps_normalize,
         )  # fmt: skip
+        self.mtps_normalize = mtps_normalize
         self.w_mtps, self.w_stps = w_mtps, w_stps
         self.w_ntps, self.w_imitation = w_ntps, w_imitation
         self.register_buffer("class_weights", _class_weight_buffer(class_weights))
@@ -1305,6 +1455,7 @@ class PGSLoss(nn.Module):
             ego_size=self.ego_size,
             agent_modes=self.agent_modes,
             detach_agents=self.detach_agents,
+            mtps_normalize=self.mtps_normalize,
         )
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
@@ -1324,7 +1475,8 @@ class PGSLoss(nn.Module):
             f"label_horizon={self.label_horizon}, label_terminal={self.label_terminal}, "
             f"stps_radius={self.stps_radius}, stps_mode={self.stps_mode!r}, "
             f"ntps_margin={self.ntps_margin}, ego_size={self.ego_size}, "
-            f"agent_modes={self.agent_modes!r}, detach_agents={self.detach_agents}"
+            f"agent_modes={self.agent_modes!r}, detach_agents={self.detach_agents}, "
+            f"mtps_normalize={self.mtps_normalize!r}"
         )
 
 

@@ -35,6 +35,7 @@ from torch import Tensor, nn
 from . import _ops
 from . import diagnostics as _diagnostics
 from ._validation import (
+    NUMBERS,
     Dims,
     check_floating,
     check_index,
@@ -43,6 +44,7 @@ from ._validation import (
     check_same_device,
     check_tensor,
     compute_dtype,
+    is_finite,
 )
 
 __all__ = [
@@ -137,9 +139,9 @@ def _as_batch_param(
                 f"got {tuple(value.shape)}"
             )
         return value.to(like.dtype)
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
+    if not isinstance(value, NUMBERS) or isinstance(value, bool):
         raise TypeError(f"`{name}` must be a float or a tensor, got {type(value).__name__}")
-    if not math.isfinite(value) or (positive and value <= 0) or value < 0:
+    if not is_finite(value) or (positive and value <= 0) or value < 0:
         kind = "positive" if positive else "non-negative"
         raise ValueError(f"`{name}` must be a finite {kind} number, got {value}")
     return torch.full((batch,), float(value), dtype=like.dtype, device=like.device)
@@ -177,7 +179,7 @@ def _polyline_nearest(
     """
     lead, num_queries, num_points = query.shape[:-2], query.shape[-2], poly.shape[-2]
     rows = math.prod(lead)
-    dist2, loc = _ops.polyline_nearest(
+    dist2, loc = _ops.OP["polyline_nearest"](
         query.reshape(rows, num_queries, 2),
         poly.reshape(rows, num_points, 2),
         poly_mask.reshape(rows, num_points),
@@ -224,7 +226,8 @@ def filter_relevant_lanes(
             (central difference of the neighbouring valid points) differs from the ego
             heading by more than this angle, so oncoming or crossing lanes at junctions
             cannot be taken as LEFT/RIGHT. A lane with a single valid point has no
-            direction and is not rejected. ``None`` (paper): no check.
+            direction and is not rejected. ``None`` (paper): no check. In ``[0, pi]``: a
+            larger value (``45``: degrees, not radians) raises ValueError.
 
     Returns:
         :class:`RelevantLanes`, slots ``(CURRENT, LEFT, RIGHT)``; ``points`` in the
@@ -280,6 +283,12 @@ def _filter_relevant_lanes(
     _check_filter_inputs(centerlines, ego_xy, ego_heading, lane_mask, point_mask)
     if max_heading_diff is not None:
         max_heading_diff = check_number("max_heading_diff", max_heading_diff)
+        if max_heading_diff > math.pi:  # every difference is <= pi: a value in degrees
+            value = max_heading_diff
+            raise ValueError(
+                f"`max_heading_diff` is an angle in radians in [0, pi], got {value} "
+                f"(degrees? math.radians({value}) = {math.radians(value):.4f})"
+            )
     batch, _, num_points, _ = centerlines.shape
     dtype = compute_dtype(centerlines, ego_xy, ego_heading)
     dev = centerlines.device
@@ -300,15 +309,15 @@ def _filter_relevant_lanes(
     candidate = None
     if max_heading_diff is not None and num_points > 0:
         # The opt-in direction check needs each lane's nearest point first (``lane_nearest``).
-        valid, _, arg, _ = _ops.lane_nearest(pts, point_mask, lane_mask, ego)
+        valid, _, arg, _ = _ops.OP["lane_nearest"](pts, point_mask, lane_mask, ego)
         candidate = _heading_ok(pts, valid, arg, heading, float(max_heading_diff))
     # One pass over the (B, L, P) points: nearest valid point per lane, the slot rule and
     # the gather of the chosen lanes (the ``lane_slots`` op); labels, so no gradient.
-    index, slot_valid, slot_d2, slot_pts, slot_pmask = _ops.lane_slots(
+    index, slot_valid, slot_d2, slot_pts, slot_pmask = _ops.OP["lane_slots"](
         pts.detach(), point_mask, lane_mask, candidate, ego, cos_h, sin_h, half_w
     )
     if _diagnostics.lanes_due():  # the points' validity only when the check runs
-        valid = _ops.lane_nearest(pts, point_mask, lane_mask, ego)[0]
+        valid = _ops.OP["lane_nearest"](pts, point_mask, lane_mask, ego)[0]
         _diagnostics.check_lanes(pts, valid, ego, heading, width, slot_valid[:, 0])
     return RelevantLanes(index, slot_valid, slot_d2.sqrt(), slot_pts, slot_pmask)
 
@@ -346,6 +355,10 @@ def gather_lane_features(features: Tensor, lanes: RelevantLanes) -> Tensor:
     Returns:
         (B, 3, D) features of the CURRENT, LEFT and RIGHT slots; zeros for empty slots.
 
+    Raises:
+        ValueError: ``features`` has fewer lanes than ``lanes`` selects from (on CPU; the
+            lane indices are values, so on CUDA an index past L is a device-side assert).
+
     Shape:
         - features: (B, L, D)
         - output: (B, 3, D)
@@ -358,7 +371,16 @@ def gather_lane_features(features: Tensor, lanes: RelevantLanes) -> Tensor:
     if num_lanes == 0:
         return features.new_zeros(batch, NUM_SLOTS, feat_dim) + 0.0 * features.sum()
     idx = lanes.index.clamp(min=0)[..., None].expand(batch, NUM_SLOTS, feat_dim)
-    picked = features.gather(1, idx)
+    try:
+        picked = features.gather(1, idx)
+    except (IndexError, RuntimeError) as err:  # a slot's lane index is not below L
+        largest = int(lanes.index.max())  # the error path only: no host read otherwise
+        raise ValueError(
+            f"`lanes` selects lane {largest} but `features` has L = {num_lanes} lanes: "
+            "`features` must be the (B, L, D) features of the L centerlines given to "
+            f"filter_relevant_lanes, got features {tuple(features.shape)} for lanes.index "
+            f"{tuple(lanes.index.shape)}"
+        ) from err
     return torch.where(lanes.valid.unsqueeze(-1), picked, torch.zeros_like(picked))
 
 
