@@ -4,11 +4,19 @@ Everything else about the package is in ``pyproject.toml``. The kernels are plai
 Python or torch headers), loaded by ``pgs_supervision._cpu`` with ctypes, so one build
 serves every torch version. The extension is optional: without a working C compiler the
 package installs anyway and runs its eager reference (with one warning at first use).
+
+``PGS_CPU_VARIANT`` (read here, at install time) picks the x86-64 code the kernels are
+built for: ``all`` (the default) compiles every kernel for x86-64-v4 (AVX-512),
+x86-64-v3 (AVX2 + FMA) and baseline x86-64 and picks one when the library is loaded
+(``target_clones``); ``baseline``, ``x86-64-v3`` or ``x86-64-v4`` compiles that one alone,
+so one machine can time each variant natively (a build for a level the CPU lacks stops
+with SIGILL).
 """
 
 from __future__ import annotations
 
 import os
+import platform
 import sys
 
 from setuptools import Extension, setup
@@ -18,6 +26,25 @@ from setuptools.command.build_ext import build_ext
 _FLAGS = ["-O3", "-std=gnu11", "-ffp-contract=fast", "-fno-math-errno", "-Wno-psabi"]
 #: Dropped, in order, by the retries when the compiler rejects them.
 _OPTIONAL = ["-fopenmp-simd"]
+#: PGS_CPU_VARIANT: the flags of each single-variant build (PGS_CPU_VARIANT in the C source
+#: is the x86-64 level, 0 for all levels in one library).
+_VARIANTS = {
+    "all": ["-DPGS_CPU_VARIANT=0"],
+    "baseline": ["-march=x86-64", "-mtune=generic", "-DPGS_CPU_VARIANT=1"],
+    "x86-64-v3": ["-march=x86-64-v3", "-mtune=generic", "-DPGS_CPU_VARIANT=3"],
+    "x86-64-v4": ["-march=x86-64-v4", "-mtune=generic", "-DPGS_CPU_VARIANT=4"],
+}
+
+
+def _variant_flags() -> list[str]:
+    """The compiler flags of ``PGS_CPU_VARIANT`` (default ``all``); exits on a bad value."""
+    variant = os.environ.get("PGS_CPU_VARIANT", "all") or "all"
+    if variant not in _VARIANTS:
+        choices = ", ".join(_VARIANTS)
+        sys.exit(f"pgs_supervision: PGS_CPU_VARIANT must be one of {choices}; got {variant!r}")
+    if variant != "all" and platform.machine().lower() not in ("x86_64", "amd64"):
+        sys.exit(f"pgs_supervision: PGS_CPU_VARIANT={variant} needs an x86-64 machine")
+    return _VARIANTS[variant]
 
 
 class BuildKernels(build_ext):
@@ -46,7 +73,7 @@ setup(
         Extension(
             "pgs_supervision._cpu_kernels",
             sources=["src/pgs_supervision/_cpu_kernels.c"],
-            extra_compile_args=_FLAGS,
+            extra_compile_args=_FLAGS + _variant_flags(),
             extra_link_args=["-pthread", "-lm"],
         )
     ],

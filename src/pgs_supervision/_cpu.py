@@ -40,6 +40,7 @@ _I32, _I64 = ctypes.c_int32, ctypes.c_int64
 _SIGNATURES = {
     "pgs_abi_version": (ctypes.c_int, []),
     "pgs_cpu_dispatch": (ctypes.c_int, []),
+    "pgs_cpu_variant": (ctypes.c_char_p, []),
     "pgs_box_pairs": (ctypes.c_int, [_P, _P, _P, _I32, _P, _P, _P, _I32, _I32]),
     "pgs_box_grad": (ctypes.c_int, [_P, _P, _P, _P, _P, _I32, _P, _P, _P, _P, _I32]),
     "pgs_trajectory_overlap": (

@@ -50,13 +50,41 @@
 #define MAX_DIMS 8
 #define MAX_THREADS 256
 
-#if defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && !defined(__clang__) &&  \
-    __GNUC__ >= 11
+/* PGS_CPU_VARIANT (set by setup.py from the environment variable of that name): 0 builds
+ * every x86-64 level below into one library (target_clones); 1, 3 or 4 builds only the
+ * level -march names (baseline x86-64, x86-64-v3, x86-64-v4), to time it natively. */
+#ifndef PGS_CPU_VARIANT
+#define PGS_CPU_VARIANT 0
+#endif
+#if PGS_CPU_VARIANT == 0 && defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && \
+    !defined(__clang__) && __GNUC__ >= 11
 #define CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
 #define PGS_CLONES 1
 #else
 #define CLONES
 #define PGS_CLONES 0
+#endif
+
+/* Floats per vector register of the code that runs: 16 (AVX-512), 8 (AVX2) or 4 (SSE2,
+ * NEON). The box tiles' shuffles are written for each width (a 16-float shuffle on AVX2
+ * became one scalar move per float: box_overlap at 0.7x of the build before, measured);
+ * in a target_clones build every clone holds all three and runs the one of its level, the
+ * level the clones' resolver picks (the same two tests). */
+#if PGS_CLONES
+static int tile_width(void) {
+    return __builtin_cpu_supports("x86-64-v4") ? 16 : __builtin_cpu_supports("x86-64-v3") ? 8 : 4;
+}
+#define TILE_WIDTH(p) ((p)->width)
+#else
+#if defined(__AVX512F__)
+#define PGS_FIXED_WIDTH 16
+#elif defined(__AVX2__)
+#define PGS_FIXED_WIDTH 8
+#else
+#define PGS_FIXED_WIDTH 4
+#endif
+static int tile_width(void) { return PGS_FIXED_WIDTH; }
+#define TILE_WIDTH(p) PGS_FIXED_WIDTH
 #endif
 
 /* Cody-Waite split of pi / 2 (the first two parts have trailing zero bits, so k * part is
@@ -78,6 +106,17 @@ int pgs_abi_version(void) { return PGS_ABI_VERSION; }
 
 /* 1 if the kernels were compiled per CPU feature level (target_clones). */
 int pgs_cpu_dispatch(void) { return PGS_CLONES; }
+
+/* The variant that runs: "x86-64-v4", "x86-64-v3" or "baseline" on x86-64 (with
+ * target_clones: the one picked for this CPU), else "generic". */
+const char *pgs_cpu_variant(void) {
+#if defined(__x86_64__)
+    int width = tile_width();
+    return width == 16 ? "x86-64-v4" : (width == 8 ? "x86-64-v3" : "baseline");
+#else
+    return "generic";
+#endif
+}
 
 /* --------------------------------------------------------------------------- maths */
 
