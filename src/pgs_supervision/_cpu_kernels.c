@@ -347,12 +347,28 @@ HOT void gather(const float *p, int64_t i, int64_t count, int32_t ndim,
 
 #if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
 typedef float v16 __attribute__((vector_size(64)));
+typedef float vec8 __attribute__((vector_size(32)));
+typedef float vec4 __attribute__((vector_size(16)));
 
 HOT v16 load16(const float *p) {
     v16 v;
     memcpy(&v, p, sizeof v);
     return v;
 }
+
+HOT vec8 load8(const float *p) {
+    vec8 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+HOT vec4 load4(const float *p) {
+    vec4 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+/* 16 floats per vector (AVX-512): two-source permutes. */
 
 /* Lane j of field F is float 5 j + F of the 80: from v0|v1 (< 32), v2|v3 (< 64), v4. */
 #define LO(J, F) ((5 * (J) + (F)) & 31)
@@ -371,7 +387,7 @@ HOT v16 load16(const float *p) {
     } while (0)
 
 /* Rows of TILE consecutive interleaved boxes, 16 at a time in vector registers. */
-HOT void transpose(const float *p, rows_t rows) {
+HOT void transpose16(const float *p, rows_t rows) {
     for (int t = 0; t < TILE; t += 16) {
         const float *q = p + 5 * t;
         v16 v0 = load16(q), v1 = load16(q + 16), v2 = load16(q + 32);
@@ -412,25 +428,110 @@ HOT void transpose(const float *p, rows_t rows) {
         INTERLEAVE(3, STORE);                                                            \
         INTERLEAVE(4, STORE);                                                            \
     }
+
+/* 8 (AVX2) or 4 (SSE2, NEON) floats per vector: blends and one-source permutes, the
+ * instructions those have (AVX2's permute crosses its two 128-bit halves; SSE2's
+ * shuffles stay in one register). Lane j of field F of W boxes, float 5 j + F of their 5 W,
+ * sits at position (5 j + F) % W of vector (5 j + F) / W; as 5 and W are coprime, the W
+ * lanes of a field sit at W different positions. So four blends (position P from its
+ * vector) and one permute (lane j from position (5 j + F) % W) make a field's row, and
+ * the inverse permutes each row, then blends the five. TJ: the lane at position P (INV:
+ * the inverse of 5 modulo W), TV: its vector. */
+#define TJ(W, INV, P, F) (((((P) - (F)) * (INV)) % (W) + (W)) % (W))
+#define TV(W, INV, P, F) ((5 * TJ(W, INV, P, F) + (F)) / (W))
+#define EACH4(M, W, INV, A, B) M(0, W, INV, A, B), M(1, W, INV, A, B), M(2, W, INV, A, B),   \
+    M(3, W, INV, A, B)
+#define EACH8(M, W, INV, A, B) EACH4(M, W, INV, A, B), M(4, W, INV, A, B),                 \
+    M(5, W, INV, A, B), M(6, W, INV, A, B), M(7, W, INV, A, B)
+/* Gather: position P from vector K (field F). Permute: lane J from position (5 J + F) % W. */
+#define GB(P, W, INV, F, K) (TV(W, INV, P, F) == (K) ? (W) + (P) : (P))
+#define GP(J, W, INV, F, K) ((5 * (J) + (F)) % (W))
+/* Scatter: position P of row F from lane TJ. Blend: position P of output vector K (float
+ * W K + P, field (W K + P) % 5) from the permuted row F. */
+#define SP(P, W, INV, F, K) TJ(W, INV, P, F)
+#define SB(P, W, INV, K, F) ((((W) * (K) + (P)) % 5) == (F) ? (W) + (P) : (P))
+
+#define FIELD_W(T, EACH, W, INV, F)                                                      \
+    do {                                                                                 \
+        T u = __builtin_shufflevector(v0, v1, EACH(GB, W, INV, F, 1));                   \
+        u = __builtin_shufflevector(u, v2, EACH(GB, W, INV, F, 2));                      \
+        u = __builtin_shufflevector(u, v3, EACH(GB, W, INV, F, 3));                      \
+        u = __builtin_shufflevector(u, v4, EACH(GB, W, INV, F, 4));                      \
+        u = __builtin_shufflevector(u, u, EACH(GP, W, INV, F, 0));                       \
+        memcpy(&rows[F][t], &u, sizeof u);                                               \
+    } while (0)
+#define TRANSPOSE_W(T, LOAD, EACH, W, INV)                                               \
+    for (int t = 0; t < TILE; t += (W)) {                                                \
+        const float *q = p + 5 * t;                                                      \
+        T v0 = LOAD(q), v1 = LOAD(q + (W)), v2 = LOAD(q + 2 * (W));                      \
+        T v3 = LOAD(q + 3 * (W)), v4 = LOAD(q + 4 * (W));                                \
+        FIELD_W(T, EACH, W, INV, 0);                                                     \
+        FIELD_W(T, EACH, W, INV, 1);                                                     \
+        FIELD_W(T, EACH, W, INV, 2);                                                     \
+        FIELD_W(T, EACH, W, INV, 3);                                                     \
+        FIELD_W(T, EACH, W, INV, 4);                                                     \
+    }
+#define INTERLEAVE_W(T, EACH, W, INV, K, STORE)                                          \
+    do {                                                                                 \
+        T w = __builtin_shufflevector(u0, u1, EACH(SB, W, INV, K, 1));                   \
+        w = __builtin_shufflevector(w, u2, EACH(SB, W, INV, K, 2));                      \
+        w = __builtin_shufflevector(w, u3, EACH(SB, W, INV, K, 3));                      \
+        w = __builtin_shufflevector(w, u4, EACH(SB, W, INV, K, 4));                      \
+        STORE(q + (W) * (K), w);                                                         \
+    } while (0)
+#define ROW_W(T, LOAD, EACH, W, INV, F)                                                  \
+    __builtin_shufflevector(LOAD(&rows[F][t]), LOAD(&rows[F][t]), EACH(SP, W, INV, F, 0))
+#define UNTRANSPOSE_W(T, LOAD, EACH, W, INV, STORE)                                      \
+    for (int t = 0; t < TILE; t += (W)) {                                                \
+        float *q = p + 5 * t;                                                            \
+        T u0 = ROW_W(T, LOAD, EACH, W, INV, 0), u1 = ROW_W(T, LOAD, EACH, W, INV, 1);    \
+        T u2 = ROW_W(T, LOAD, EACH, W, INV, 2), u3 = ROW_W(T, LOAD, EACH, W, INV, 3);    \
+        T u4 = ROW_W(T, LOAD, EACH, W, INV, 4);                                          \
+        INTERLEAVE_W(T, EACH, W, INV, 0, STORE);                                         \
+        INTERLEAVE_W(T, EACH, W, INV, 1, STORE);                                         \
+        INTERLEAVE_W(T, EACH, W, INV, 2, STORE);                                         \
+        INTERLEAVE_W(T, EACH, W, INV, 3, STORE);                                         \
+        INTERLEAVE_W(T, EACH, W, INV, 4, STORE);                                         \
+    }
+
+HOT void transpose8(const float *p, rows_t rows) { TRANSPOSE_W(vec8, load8, EACH8, 8, 5) }
+HOT void transpose4(const float *p, rows_t rows) { TRANSPOSE_W(vec4, load4, EACH4, 4, 1) }
+
+/* Rows of TILE consecutive interleaved boxes, `width` floats (tile_width) at a time. */
+HOT void transpose(const float *p, rows_t rows, int width) {
+    if (width == 16)
+        transpose16(p, rows);
+    else if (width == 8)
+        transpose8(p, rows);
+    else
+        transpose4(p, rows);
+}
+
 #define STORE_PLAIN(P, W) memcpy((P), &(W), sizeof(W))
-#define STORE_STREAM(P, W) stream16((P), (W))
 
 #if defined(__x86_64__)
 #define PGS_STREAM 1
-typedef float v4f __attribute__((vector_size(16)));
 
-/* 16 floats to p (16-byte aligned) with non-temporal stores (SSE movntps: every clone has
- * it; the write-combining buffers join the four into whole lines). A gradient is written
- * once and not read back by the kernel, so its lines need not be read for ownership nor
- * take cache space (into resident pages only: see resident()). */
+/* 16, 8 or 4 floats to p (16-byte aligned) with non-temporal stores (SSE movntps: every
+ * clone has it; the write-combining buffers join the four into whole lines). A gradient is
+ * written once and not read back by the kernel, so its lines need not be read for
+ * ownership nor take cache space (into resident pages only: see resident()). */
 HOT void stream16(float *p, v16 w) {
     __builtin_ia32_movntps(p, __builtin_shufflevector(w, w, 0, 1, 2, 3));
     __builtin_ia32_movntps(p + 4, __builtin_shufflevector(w, w, 4, 5, 6, 7));
     __builtin_ia32_movntps(p + 8, __builtin_shufflevector(w, w, 8, 9, 10, 11));
     __builtin_ia32_movntps(p + 12, __builtin_shufflevector(w, w, 12, 13, 14, 15));
 }
+HOT void stream8(float *p, vec8 w) {
+    __builtin_ia32_movntps(p, __builtin_shufflevector(w, w, 0, 1, 2, 3));
+    __builtin_ia32_movntps(p + 4, __builtin_shufflevector(w, w, 4, 5, 6, 7));
+}
+HOT void stream4(float *p, vec4 w) { __builtin_ia32_movntps(p, w); }
+#define STORE_STREAM(P, W) stream16((P), (W))
+#define STORE_STREAM8(P, W) stream8((P), (W))
+#define STORE_STREAM4(P, W) stream4((P), (W))
 
-#if PGS_CLONES
+#if PGS_CLONES || defined(__AVX512F__)
 #define PGS_STREAM512 1
 #define STORE_STREAM512(P, W) __builtin_ia32_movntps512((P), (W))
 
@@ -445,45 +546,65 @@ __attribute__((target("avx512f"))) static void untranspose_stream512(const rows_
 #endif
 #else
 #define PGS_STREAM 0
-HOT void stream16(float *p, v16 w) { memcpy(p, &w, sizeof w); }
+#define STORE_STREAM(P, W) STORE_PLAIN(P, W)
+#define STORE_STREAM8(P, W) STORE_PLAIN(P, W)
+#define STORE_STREAM4(P, W) STORE_PLAIN(P, W)
 #endif
 #ifndef PGS_STREAM512
 #define PGS_STREAM512 0
 #endif
 
-/* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes); stream 1:
- * with SSE non-temporal stores (p 16-byte aligned), 2: AVX-512 ones (64-byte aligned). */
-HOT void untranspose(const rows_t rows, float *p, int stream) {
+/* TILE boxes' rows to TILE interleaved boxes at p, `width` floats (tile_width) at a time;
+ * stream 1: with SSE non-temporal stores (p 16-byte aligned), 2: AVX-512 ones (64-byte
+ * aligned, width 16 only). */
+HOT void untranspose(const rows_t rows, float *p, int stream, int width) {
 #if PGS_STREAM512
     if (stream == 2) {
         untranspose_stream512(rows, p);
         return;
     }
 #endif
-    if (stream) {
-        UNTRANSPOSE(STORE_STREAM)
+    if (width == 16) {
+        if (stream) {
+            UNTRANSPOSE(STORE_STREAM)
+        } else {
+            UNTRANSPOSE(STORE_PLAIN)
+        }
+    } else if (width == 8) {
+        if (stream) {
+            UNTRANSPOSE_W(vec8, load8, EACH8, 8, 5, STORE_STREAM8)
+        } else {
+            UNTRANSPOSE_W(vec8, load8, EACH8, 8, 5, STORE_PLAIN)
+        }
     } else {
-        UNTRANSPOSE(STORE_PLAIN)
+        if (stream) {
+            UNTRANSPOSE_W(vec4, load4, EACH4, 4, 1, STORE_STREAM4)
+        } else {
+            UNTRANSPOSE_W(vec4, load4, EACH4, 4, 1, STORE_PLAIN)
+        }
     }
 }
 #else
-HOT void transpose(const float *p, rows_t rows) {
+HOT void transpose(const float *p, rows_t rows, int width) {
+    (void)width;
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) rows[f][t] = p[5 * t + f];
 }
 
 #define PGS_STREAM 0
-HOT void untranspose(const rows_t rows, float *p, int stream) {
+#define PGS_STREAM512 0
+HOT void untranspose(const rows_t rows, float *p, int stream, int width) {
     (void)stream;
+    (void)width;
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) p[5 * t + f] = rows[f][t];
 }
 #endif
 
 /* Rows of `count` boxes to interleaved boxes at p (streamed: see untranspose). */
-HOT void store_boxes(const rows_t rows, float *p, int64_t count, int stream) {
+HOT void store_boxes(const rows_t rows, float *p, int64_t count, int stream, int width) {
     if (count == TILE) {
-        untranspose(rows, p, stream);
+        untranspose(rows, p, stream, width);
         return;
     }
     for (int64_t t = 0; t < count; t++)
@@ -499,6 +620,7 @@ typedef struct {
     int32_t grad_step; /* 0: grad is one value; 1: contiguous; -1: strided (sg) */
     int32_t stream;    /* gradient outputs: 0 plain stores, 1 or 2 non-temporal (untranspose) */
     int32_t prefetch;  /* 1: load_tile prefetches (see PREFETCH_TILES) */
+    int32_t width;     /* tile_width(): which shuffles transpose the tiles */
 } pairs_t;
 
 /* Whether load_tile prefetches for a grid of n pairs (see PREFETCH_TILES). */
@@ -520,11 +642,11 @@ HOT void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
         if (p->sb[0] == 5) prefetch_boxes(p->b + 5 * (i + PREFETCH_TILES * TILE));
     }
     if (p->ndim == 1 && p->sa[0] == 5 && count == TILE)
-        transpose(p->a + 5 * i, ra);
+        transpose(p->a + 5 * i, ra, TILE_WIDTH(p));
     else
         gather(p->a, i, count, p->ndim, p->shape, p->sa, 5, ra);
     if (p->ndim == 1 && p->sb[0] == 5 && count == TILE)
-        transpose(p->b + 5 * i, rb);
+        transpose(p->b + 5 * i, rb, TILE_WIDTH(p));
     else
         gather(p->b, i, count, p->ndim, p->shape, p->sb, 5, rb);
 }
@@ -583,7 +705,7 @@ int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
     pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1, 0,
-                 wants_prefetch(ndim, n)};
+                 wants_prefetch(ndim, n), tile_width()};
     advise_huge(out, (size_t)n * (mask ? 1 : sizeof(float)));
     parallel_for(box_pairs_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
@@ -625,8 +747,8 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
                     box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
                                   ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
                 }
-        store_boxes(ga, (float *)p->out + 5 * i, count, p->stream);
-        store_boxes(gb, (float *)p->out_b + 5 * i, count, p->stream);
+        store_boxes(ga, (float *)p->out + 5 * i, count, p->stream, TILE_WIDTH(p));
+        store_boxes(gb, (float *)p->out_b + 5 * i, count, p->stream, TILE_WIDTH(p));
     }
 #if PGS_STREAM
     if (p->stream) __builtin_ia32_sfence(); /* the streamed stores before the thread's end */
@@ -655,7 +777,7 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
     if (stream && (align & 63) == 0 && __builtin_cpu_supports("avx512f")) stream = 2;
 #endif
     pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step, stream,
-                 wants_prefetch(ndim, n)};
+                 wants_prefetch(ndim, n), tile_width()};
     advise_huge(out_a, bytes);
     advise_huge(out_b, bytes);
     parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
