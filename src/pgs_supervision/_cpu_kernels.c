@@ -122,17 +122,41 @@ const char *pgs_cpu_variant(void) {
 
 typedef float rows_t[5][TILE];
 
+/* rint(x) (round half to even) for |x| < 2**22, and NaN for NaN (+-inf for +-inf): x + 1.5 *
+ * 2**23 lies in [2**23, 2**24), where the spacing of floats is 1. SSE2 has no rounding
+ * instruction, and a loop with rintf stays scalar there (baseline box_overlap: 266
+ * instructions per pair, measured); the larger values this gets wrong are the headings
+ * beyond PGS_POLY_MAX_HEADING, which take libm. Its one difference from rintf, +0 where
+ * rintf gives -0 (x in [-0.5, -0]), leaves r = h - k * part with h's own sign of zero. */
+static inline float rint_small(float x) {
+    const float shift = 12582912.0f; /* 1.5 * 2**23 */
+    return (x + shift) - shift;
+}
+
+/* c ? a : b, through the bits. A ternary that may keep a stored value becomes a
+ * conditional store, which GCC vectorises only with masked stores (AVX-512), not AVX2; and
+ * a ternary whose arms GCC turns into branches (it sinks a multiply into one) keeps a loop
+ * from vectorising on AVX2 at all (the box gradient: 360 scalar instructions per pair). */
+static inline float pick(int c, float a, float b) {
+    uint32_t m = 0u - (uint32_t)(c != 0), ua, ub;
+    memcpy(&ua, &a, sizeof ua);
+    memcpy(&ub, &b, sizeof ub);
+    ua = (ua & m) | (ub & ~m);
+    memcpy(&a, &ua, sizeof a);
+    return a;
+}
+
 /* (cos h, sin h) up to a common sign (every formula below is even in the sign of a
  * box's axis: a box is unchanged by a half turn): k = rint(2 h / pi) quarter turns, odd
  * k swaps. Valid for |h| <= PGS_POLY_MAX_HEADING; NaN for non-finite h. */
 static inline void axis_poly(float h, float *c, float *s) {
-    float k = __builtin_rintf(h * TWO_OVER_PI);
+    float k = rint_small(h * TWO_OVER_PI);
     float r = h - k * PIO2_A - k * PIO2_B - k * PIO2_C;
     float r2 = r * r;
     float sin_r = r + r * r2 * (SIN_0 + r2 * (SIN_1 + r2 * SIN_2));
     float cos_r = 1.0f - 0.5f * r2 + r2 * r2 * (COS_0 + r2 * (COS_1 + r2 * COS_2));
     float half = 0.5f * k;
-    int odd = __builtin_rintf(half) != half; /* NaN counts as odd: NaN either way */
+    int odd = rint_small(half) != half; /* NaN counts as odd: NaN either way */
     *c = odd ? -sin_r : cos_r;
     *s = odd ? cos_r : sin_r;
 }
@@ -188,7 +212,7 @@ static inline float times_sign(float w, float x) {
     memcpy(&ux, &x, sizeof ux);
     uw ^= ux & 0x80000000u;
     memcpy(&w, &uw, sizeof w);
-    return __builtin_islessgreater(x, 0.0f) ? w : 0.0f;
+    return pick((x < 0.0f) | (x > 0.0f), w, 0.0f);
 }
 
 /* Gradient of g * box_sep_dirs with respect to both boxes' five fields. The gradient
@@ -210,7 +234,8 @@ static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float
     int s2 = !s1 & (g2 >= g3) & (g2 >= g4);
     int s3 = !s1 & !s2 & (g3 >= g4);
     int s4 = !(s1 | s2 | s3);
-    float w1 = s1 ? g : 0.0f, w2 = s2 ? g : 0.0f, w3 = s3 ? g : 0.0f, w4 = s4 ? g : 0.0f;
+    float w1 = pick(s1, g, 0.0f), w2 = pick(s2, g, 0.0f);
+    float w3 = pick(s3, g, 0.0f), w4 = pick(s4, g, 0.0f);
     float q1 = times_sign(w1, p1), q2 = times_sign(w2, p2);
     float q3 = times_sign(w3, p3), q4 = times_sign(w4, p4);
     float gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb;
@@ -788,17 +813,6 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
 
 /* x is finite (no NaN, no infinity), without -ffinite-math-only folding it away. */
 static inline int is_finite(float x) { return (x - x) == 0.0f; }
-
-/* c ? a : b, through the bits. A ternary that may keep a stored value becomes a
- * conditional store, which GCC vectorises only with masked stores (AVX-512), not AVX2. */
-static inline float pick(int c, float a, float b) {
-    uint32_t m = 0u - (uint32_t)(c != 0), ua, ub;
-    memcpy(&ua, &a, sizeof ua);
-    memcpy(&ub, &b, sizeof ub);
-    ua = (ua & m) | (ub & ~m);
-    memcpy(&a, &ua, sizeof a);
-    return a;
-}
 
 /* torch.nan_to_num: NaN -> 0, +-inf -> +-FLT_MAX. */
 static inline float nan_to_num(float x) {
