@@ -22,8 +22,12 @@ import sys
 from setuptools import Extension, setup
 from setuptools.command.build_ext import build_ext
 
-#: No -ffast-math: the NaN tests of the kernels must survive; they vectorise without it.
-_FLAGS = ["-O3", "-std=gnu11", "-ffp-contract=fast", "-fno-math-errno", "-Wno-psabi"]
+#: No -ffast-math: the NaN tests of the kernels must survive; they vectorise without it. No
+#: multiply-add contraction either: every product rounds as in the eager reference, so NaN
+#: lands where the reference's does (a fused ``ca * sb - sa * cb`` is not 0 for equal
+#: headings, and an infinite width times it was finite), and every CPU variant gives the
+#: same bits. It costs ~10 % more instructions in the box kernels (callgrind, AVX2).
+_FLAGS = ["-O3", "-std=gnu11", "-ffp-contract=off", "-fno-math-errno", "-Wno-psabi"]
 #: Dropped, in order, by the retries when the compiler rejects them.
 _OPTIONAL = ["-fopenmp-simd"]
 #: PGS_CPU_VARIANT: the flags of each single-variant build (PGS_CPU_VARIANT in the C source

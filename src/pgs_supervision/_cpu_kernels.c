@@ -133,6 +133,9 @@ static inline float rint_small(float x) {
     return (x + shift) - shift;
 }
 
+/* x is finite (no NaN, no infinity), without -ffinite-math-only folding it away. */
+static inline int is_finite(float x) { return (x - x) == 0.0f; }
+
 /* c ? a : b, through the bits. A ternary that may keep a stored value becomes a
  * conditional store, which GCC vectorises only with masked stores (AVX-512), not AVX2; and
  * a ternary whose arms GCC turns into branches (it sinks a multiply into one) keeps a loop
@@ -203,10 +206,16 @@ static inline float box_sep_dirs(float dx, float dy, float la, float wa, float c
     return nan ? __builtin_nanf("") : m;
 }
 
-/* w * sign(x) (sign: 1, -1, or 0 at 0 and NaN) without the multiply: w with x's sign bit
- * flipped in, or 0 (fewer vector instructions than the two compares, two blends and a
- * multiply of the product; the same value, up to the sign of a zero). */
+/* w * sign(x), sign as torch.sign: 1, -1, or 0 at 0 and NaN; so an infinite or NaN w gives
+ * NaN there, as in the reference's autograd (abs' gradient is grad * sign(x)). */
 static inline float times_sign(float w, float x) {
+    return w * pick(x > 0.0f, 1.0f, pick(x < 0.0f, -1.0f, 0.0f));
+}
+
+/* times_sign(w, x) for a finite w without the multiply: w with x's sign bit flipped in, or
+ * 0 (fewer vector instructions than the two compares, two blends and a multiply; the same
+ * value, up to the sign of a zero). */
+static inline float times_sign_finite(float w, float x) {
     uint32_t uw, ux;
     memcpy(&uw, &w, sizeof uw);
     memcpy(&ux, &x, sizeof ux);
@@ -215,12 +224,29 @@ static inline float times_sign(float w, float x) {
     return pick((x < 0.0f) | (x > 0.0f), w, 0.0f);
 }
 
-/* Gradient of g * box_sep_dirs with respect to both boxes' five fields. The gradient
- * flows through the first axis attaining the maximum gap (g1 before g2, g3, g4), and
- * d|x|/dx = sign(x) (0 at 0), as torch's autograd of the reference. */
-static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
-                                 float lb_, float wb_, float cb, float sb, float g, rows_t ga,
-                                 rows_t gb, int t) {
+/* The gradients g1 .. g4 of the maximum of two gaps get from g, as torch.maximum's
+ * backward: the larger one g, the other 0, both g / 2 on a tie, and both g where either is
+ * NaN (no comparison holds). */
+static inline void max_grads(float a, float b, float g, float *ga, float *gb) {
+    float tie = pick(a == b, 0.5f * g, g);
+    *ga = pick(a < b, 0.0f, tie);
+    *gb = pick(a > b, 0.0f, tie);
+}
+
+/* Gradient of g * box_sep_dirs with respect to both boxes' five fields, as torch's autograd
+ * of the reference: the gradient flows through the first axis attaining the maximum gap
+ * (g1 before g2, g3, g4), and d|x|/dx = sign(x) (0 at 0 and NaN). Where a gap is NaN (the
+ * separation is NaN) the reference's gradient flows through the maximum of the four
+ * instead, each node as torch.maximum's backward has it (max_grads), and where g is not
+ * finite its products with the zero signs and weights are NaN. `exact` (a constant)
+ * computes those cases so; without it (the vectorised pass: AVX2 keeps no loop vectorised
+ * whose selects GCC can turn into branches) the result is the same wherever the function
+ * returns 0, and it returns 1 where a gap is NaN or g is not finite. (With g finite and no
+ * gap NaN, -g_c and g_s are finite or cs and ss are not 0: an infinite extent times a zero
+ * |cos| or |sin| makes a gap NaN.) */
+static inline int box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
+                                float lb_, float wb_, float cb, float sb, float g, rows_t ga,
+                                rows_t gb, int t, int exact) {
     float cs = ca * cb + sa * sb, ss = ca * sb - sa * cb;
     float c = __builtin_fabsf(cs), s = __builtin_fabsf(ss);
     float la = 0.5f * la_, wa = 0.5f * wa_, lb = 0.5f * lb_, wb = 0.5f * wb_;
@@ -234,25 +260,51 @@ static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float
     int s2 = !s1 & (g2 >= g3) & (g2 >= g4);
     int s3 = !s1 & !s2 & (g3 >= g4);
     int s4 = !(s1 | s2 | s3);
+    int nan = (g1 != g1) | (g2 != g2) | (g3 != g3) | (g4 != g4);
     float w1 = pick(s1, g, 0.0f), w2 = pick(s2, g, 0.0f);
     float w3 = pick(s3, g, 0.0f), w4 = pick(s4, g, 0.0f);
-    float q1 = times_sign(w1, p1), q2 = times_sign(w2, p2);
-    float q3 = times_sign(w3, p3), q4 = times_sign(w4, p4);
-    float gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb;
-    float gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb;
+    if (exact) { /* NaN: max(max(g1, g2), max(g3, g4)) passes g to both halves */
+        float n1, n2, n3, n4;
+        max_grads(g1, g2, g, &n1, &n2);
+        max_grads(g3, g4, g, &n3, &n4);
+        w1 = pick(nan, n1, w1);
+        w2 = pick(nan, n2, w2);
+        w3 = pick(nan, n3, w3);
+        w4 = pick(nan, n4, w4);
+    }
+    float q1, q2, q3, q4, g_ha, g_hb;
     float g_c = -(w1 * lb + w2 * wb + w3 * la + w4 * wa);
     float g_s = -(w1 * wb + w2 * lb + w3 * wa + w4 * la);
-    float g_phi = times_sign(-g_c, cs) * ss + times_sign(g_s, ss) * cs; /* d / d(hb - ha) */
+    if (exact) { /* the reference's chain through cs, ss and the four axis components */
+        q1 = times_sign(w1, p1), q2 = times_sign(w2, p2);
+        q3 = times_sign(w3, p3), q4 = times_sign(w4, p4);
+        float g_cs = times_sign(g_c, cs), g_ss = times_sign(g_s, ss);
+        float g_ca = q1 * dx + q2 * dy + g_cs * cb + g_ss * sb;
+        float g_sa = q1 * dy - q2 * dx + g_cs * sb - g_ss * cb;
+        float g_cb = q3 * dx + q4 * dy + g_cs * ca - g_ss * sa;
+        float g_sb = q3 * dy - q4 * dx + g_cs * sa + g_ss * ca;
+        g_ha = g_ca * -sa + g_sa * ca;
+        g_hb = g_cb * -sb + g_sb * cb;
+    } else { /* the same for finite values, simplified (cs' and ss' derivatives: ss, -cs) */
+        q1 = times_sign_finite(w1, p1), q2 = times_sign_finite(w2, p2);
+        q3 = times_sign_finite(w3, p3), q4 = times_sign_finite(w4, p4);
+        float g_phi = times_sign_finite(-g_c, cs) * ss + times_sign_finite(g_s, ss) * cs;
+        g_ha = q1 * p2 - q2 * p1 - g_phi; /* g_phi: d / d(hb - ha) */
+        g_hb = q3 * p4 - q4 * p3 + g_phi;
+    }
+    float gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb;
+    float gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb;
     ga[0][t] = -gdx;
     ga[1][t] = -gdy;
     ga[2][t] = -0.5f * (w1 + w3 * c + w4 * s);
     ga[3][t] = -0.5f * (w2 + w3 * s + w4 * c);
-    ga[4][t] = q1 * p2 - q2 * p1 - g_phi;
+    ga[4][t] = g_ha;
     gb[0][t] = gdx;
     gb[1][t] = gdy;
     gb[2][t] = -0.5f * (w1 * c + w2 * s + w3);
     gb[3][t] = -0.5f * (w1 * s + w2 * c + w4);
-    gb[4][t] = q3 * p4 - q4 * p3 + g_phi;
+    gb[4][t] = g_hb;
+    return nan | !is_finite(g);
 }
 
 /* --------------------------------------------------------------------------- threads */
@@ -753,25 +805,26 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
             memcpy(rg[0], p->grad + i, sizeof rg[0]);
         else
             gather(p->grad, i, count, p->ndim, p->shape, p->sg, 1, rg);
-        int big = 0;
-#pragma omp simd reduction(| : big)
+        int redo = 0; /* a heading beyond the polynomial's range, a NaN gap or grad */
+#pragma omp simd reduction(| : redo)
         for (int t = 0; t < TILE; t++) {
             float ca, sa, cb, sb;
             axis_poly(ra[4][t], &ca, &sa);
             axis_poly(rb[4][t], &cb, &sb);
-            box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t], ca, sa,
-                          rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
-            big |= big_heading(ra[4][t]) | big_heading(rb[4][t]);
+            redo |= box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
+                                  ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t, 0);
+            redo |= big_heading(ra[4][t]) | big_heading(rb[4][t]);
         }
-        if (__builtin_expect(big, 0))
-            for (int t = 0; t < TILE; t++)
-                if (big_heading(ra[4][t]) | big_heading(rb[4][t])) {
-                    float ca, sa, cb, sb;
-                    axis_any(ra[4][t], &ca, &sa);
-                    axis_any(rb[4][t], &cb, &sb);
-                    box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
-                                  ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
-                }
+        if (__builtin_expect(redo, 0)) /* rare: those pairs again, one by one */
+            for (int t = 0; t < TILE; t++) {
+                float ca, sa, cb, sb, dx = rb[0][t] - ra[0][t], dy = rb[1][t] - ra[1][t];
+                axis_any(ra[4][t], &ca, &sa); /* libm's beyond the polynomial's range */
+                axis_any(rb[4][t], &cb, &sb);
+                if (box_grad_dirs(dx, dy, ra[2][t], ra[3][t], ca, sa, rb[2][t], rb[3][t], cb, sb,
+                                  rg[0][t], ga, gb, t, 0))
+                    box_grad_dirs(dx, dy, ra[2][t], ra[3][t], ca, sa, rb[2][t], rb[3][t], cb, sb,
+                                  rg[0][t], ga, gb, t, 1);
+            }
         store_boxes(ga, (float *)p->out + 5 * i, count, p->stream, TILE_WIDTH(p));
         store_boxes(gb, (float *)p->out_b + 5 * i, count, p->stream, TILE_WIDTH(p));
     }
@@ -811,8 +864,6 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
 
 /* --------------------------------------------------------------------------- NTPS mask */
 
-/* x is finite (no NaN, no infinity), without -ffinite-math-only folding it away. */
-static inline int is_finite(float x) { return (x - x) == 0.0f; }
 
 /* torch.nan_to_num: NaN -> 0, +-inf -> +-FLT_MAX. */
 static inline float nan_to_num(float x) {
@@ -1301,28 +1352,41 @@ typedef struct {
     int64_t steps, batch, modes, agents;
 } hinge_t;
 
-/* Offset agent - ego of one pair, the agent's non-finite coordinates zeroed (as
- * torch.nan_to_num(..., 0, 0, 0)), its length (0 at 0) and the hinge beta - length. */
-static inline float pair_gap(float x, float y, float ex, float ey, float *dx, float *dy) {
-    *dx = (is_finite(x) ? x : 0.0f) - ex;
-    *dy = (is_finite(y) ? y : 0.0f) - ey;
-    float d2 = *dx * *dx + *dy * *dy;
-    return d2 > 0.0f ? sqrtf(d2) : 0.0f;
+/* One pair's hinge term as _reference.ntps_hinge_sum computes it, operation for operation,
+ * so that its NaN (and infinite) results land where the reference's do: the offset agent -
+ * ego (the agent's non-finite coordinates taken as 0, as torch.nan_to_num(..., 0, 0, 0)),
+ * its squared length d2, the length d (the losses' safe sqrt: sqrt where d2 > 0, else d2
+ * itself, 0 or NaN), h = relu(beta - d) (NaN stays NaN) and the term, h where the boxes
+ * overlap, else 0. */
+static inline float hinge_term(float x, float y, float ex, float ey, float beta, int overlap,
+                               float *dx, float *dy, float *d2, float *d, float *h) {
+    *dx = pick(is_finite(x), x, 0.0f) - ex;
+    *dy = pick(is_finite(y), y, 0.0f) - ey;
+    *d2 = *dx * *dx + *dy * *dy;
+    *d = pick(*d2 > 0.0f, sqrtf(*d2), *d2);
+    float v = beta - *d;
+    *h = pick(v < 0.0f, 0.0f, v);
+    return pick(overlap, *h, 0.0f);
 }
 
 CLONES static void hinge_range(const void *ctx, int64_t b0, int64_t b1) {
     const hinge_t *p = (const hinge_t *)ctx;
-    int64_t row = p->modes * p->agents, plane = p->batch * row;
+    int64_t agents = p->agents, row = p->modes * agents, plane = p->batch * row;
     for (int64_t b = b0; b < b1; b++) {
+        const float *beta = p->beta + b * agents;
         float acc = 0.0f;
         for (int64_t t = 0; t < p->steps; t++) {
             float ex = p->ex[t * p->batch + b], ey = p->ey[t * p->batch + b];
-            int64_t base = t * plane + b * row;
-            for (int64_t j = 0; j < row; j++) {
-                if (!p->overlap[base + j]) continue;
-                float dx, dy, d = pair_gap(p->ax[base + j], p->ay[base + j], ex, ey, &dx, &dy);
-                float h = p->beta[b * p->agents + j % p->agents] - d;
-                acc += h > 0.0f ? h * p->weight[b * row + j] : 0.0f;
+            for (int64_t m = 0; m < p->modes; m++) {
+                int64_t base = t * plane + b * row + m * agents;
+                const float *x = p->ax + base, *y = p->ay + base, *w = p->weight + b * row + m * agents;
+                const uint8_t *o = p->overlap + base;
+#pragma omp simd reduction(+ : acc)
+                for (int64_t a = 0; a < agents; a++) {
+                    float dx, dy, d2, d, h;
+                    float term = hinge_term(x[a], y[a], ex, ey, beta[a], o[a], &dx, &dy, &d2, &d, &h);
+                    acc += term * w[a]; /* every pair: 0 * a non-finite weight is NaN there too */
+                }
             }
         }
         p->out[b] = acc;
@@ -1330,10 +1394,11 @@ CLONES static void hinge_range(const void *ctx, int64_t b0, int64_t b1) {
 }
 
 /*
- * NTPS's hinge sums (paper Eq. 15): out[b] = sum over (t, m, a) with overlap of
- * weight[b, m, a] * max(0, beta[b, a] - |agent - ego|), the agent's non-finite
- * coordinates taken as 0. ax, ay, overlap (T, B, M, A); ex, ey (T, B); beta (B, A);
- * weight (B, M, A); out (B,). All contiguous. Returns 0.
+ * NTPS's hinge sums (paper Eq. 15): out[b] = sum over (t, m, a) of weight[b, m, a] times
+ * max(0, beta[b, a] - |agent - ego|) where the boxes overlap and 0 elsewhere, the agent's
+ * non-finite coordinates taken as 0 (see hinge_term: NaN where the reference has it). ax,
+ * ay, overlap (T, B, M, A); ex, ey (T, B); beta (B, A); weight (B, M, A); out (B,). All
+ * contiguous. Returns 0.
  */
 int pgs_ntps_hinge(const float *ax, const float *ay, const float *ex, const float *ey,
                    const uint8_t *overlap, const float *beta, const float *weight, float *out,
@@ -1346,33 +1411,37 @@ int pgs_ntps_hinge(const float *ax, const float *ay, const float *ex, const floa
 
 CLONES static void hinge_grad_range(const void *ctx, int64_t b0, int64_t b1) {
     const hinge_t *p = (const hinge_t *)ctx;
-    int64_t row = p->modes * p->agents, plane = p->batch * row;
+    int64_t agents = p->agents, row = p->modes * agents, plane = p->batch * row;
     for (int64_t b = b0; b < b1; b++) {
-        float g = p->grad[b];
-        for (int64_t j = 0; j < row; j++) p->g_w[b * row + j] = 0.0f;
+        const float *beta = p->beta + b * agents;
+        float g = p->grad[b], *g_w = p->g_w + b * row;
+        for (int64_t j = 0; j < row; j++) g_w[j] = 0.0f;
         for (int64_t t = 0; t < p->steps; t++) {
             float ex = p->ex[t * p->batch + b], ey = p->ey[t * p->batch + b];
             float sx = 0.0f, sy = 0.0f;
-            int64_t base = t * plane + b * row;
-            for (int64_t j = 0; j < row; j++) {
-                float x = p->ax[base + j], y = p->ay[base + j], gx = 0.0f, gy = 0.0f;
-                if (p->overlap[base + j]) {
-                    float dx, dy, d = pair_gap(x, y, ex, ey, &dx, &dy);
-                    float h = p->beta[b * p->agents + j % p->agents] - d;
-                    if (h > 0.0f) {
-                        float w = p->weight[b * row + j];
-                        p->g_w[b * row + j] += g * h;
-                        if (d > 0.0f) { /* d h / d(agent) = -(agent - ego) / d */
-                            gx = -g * w * dx / d;
-                            gy = -g * w * dy / d;
-                        }
-                    }
+            for (int64_t m = 0; m < p->modes; m++) {
+                int64_t base = t * plane + b * row + m * agents;
+                const float *x = p->ax + base, *y = p->ay + base, *w = p->weight + b * row + m * agents;
+                const uint8_t *o = p->overlap + base;
+                float *gx = p->g_ax + base, *gy = p->g_ay + base, *gw = g_w + m * agents;
+#pragma omp simd reduction(+ : sx, sy)
+                for (int64_t a = 0; a < agents; a++) {
+                    float dx, dy, d2, d, h;
+                    float term = hinge_term(x[a], y[a], ex, ey, beta[a], o[a], &dx, &dy, &d2, &d, &h);
+                    /* Back through the reference's graph, each node's rule as torch's autograd
+                     * has it: relu passes the gradient where its result is not <= 0 (NaN
+                     * included), safe sqrt's gradient is g / (2 d) where d2 > 0 and g itself
+                     * else, nan_to_num's is g * isfinite(x) (NaN * 0 is NaN). */
+                    float g_h = pick(o[a], g * w[a], 0.0f);
+                    float g_d = -pick(h <= 0.0f, 0.0f, g_h);
+                    float g_d2 = pick(d2 > 0.0f, g_d / (2.0f * d), g_d);
+                    float g_dx = g_d2 * dx + g_d2 * dx, g_dy = g_d2 * dy + g_d2 * dy;
+                    gx[a] = g_dx * (is_finite(x[a]) ? 1.0f : 0.0f);
+                    gy[a] = g_dy * (is_finite(y[a]) ? 1.0f : 0.0f);
+                    sx += -g_dx;
+                    sy += -g_dy;
+                    gw[a] += g * term;
                 }
-                sx -= gx;
-                sy -= gy;
-                /* nan_to_num passes no gradient to a non-finite coordinate */
-                p->g_ax[base + j] = is_finite(x) ? gx : 0.0f;
-                p->g_ay[base + j] = is_finite(y) ? gy : 0.0f;
             }
             p->g_ex[t * p->batch + b] = sx;
             p->g_ey[t * p->batch + b] = sy;
@@ -1382,8 +1451,9 @@ CLONES static void hinge_grad_range(const void *ctx, int64_t b0, int64_t b1) {
 
 /*
  * Gradients of sum_b grad[b] * out[b] of pgs_ntps_hinge with respect to ax, ay (T, B, M, A),
- * ex, ey (T, B) and weight (B, M, A) (beta and the mask carry none; the hinge's and the
- * distance's subgradients at 0 are 0, as torch's relu and the losses' safe sqrt). Returns 0.
+ * ex, ey (T, B) and weight (B, M, A) (beta and the mask carry none), as torch's autograd of
+ * _reference.ntps_hinge_sum gives them (see hinge_grad_range: NaN where it has NaN; the
+ * hinge's and the distance's subgradients at 0 are 0). Returns 0.
  */
 int pgs_ntps_hinge_grad(const float *ax, const float *ay, const float *ex, const float *ey,
                         const uint8_t *overlap, const float *beta, const float *weight,
