@@ -50,13 +50,41 @@
 #define MAX_DIMS 8
 #define MAX_THREADS 256
 
-#if defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && !defined(__clang__) &&  \
-    __GNUC__ >= 11
+/* PGS_CPU_VARIANT (set by setup.py from the environment variable of that name): 0 builds
+ * every x86-64 level below into one library (target_clones); 1, 3 or 4 builds only the
+ * level -march names (baseline x86-64, x86-64-v3, x86-64-v4), to time it natively. */
+#ifndef PGS_CPU_VARIANT
+#define PGS_CPU_VARIANT 0
+#endif
+#if PGS_CPU_VARIANT == 0 && defined(__x86_64__) && defined(__linux__) && defined(__GNUC__) && \
+    !defined(__clang__) && __GNUC__ >= 11
 #define CLONES __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
 #define PGS_CLONES 1
 #else
 #define CLONES
 #define PGS_CLONES 0
+#endif
+
+/* Floats per vector register of the code that runs: 16 (AVX-512), 8 (AVX2) or 4 (SSE2,
+ * NEON). The box tiles' shuffles are written for each width (a 16-float shuffle on AVX2
+ * became one scalar move per float: box_overlap at 0.7x of the build before, measured);
+ * in a target_clones build every clone holds all three and runs the one of its level, the
+ * level the clones' resolver picks (the same two tests). */
+#if PGS_CLONES
+static int tile_width(void) {
+    return __builtin_cpu_supports("x86-64-v4") ? 16 : __builtin_cpu_supports("x86-64-v3") ? 8 : 4;
+}
+#define TILE_WIDTH(p) ((p)->width)
+#else
+#if defined(__AVX512F__)
+#define PGS_FIXED_WIDTH 16
+#elif defined(__AVX2__)
+#define PGS_FIXED_WIDTH 8
+#else
+#define PGS_FIXED_WIDTH 4
+#endif
+static int tile_width(void) { return PGS_FIXED_WIDTH; }
+#define TILE_WIDTH(p) PGS_FIXED_WIDTH
 #endif
 
 /* Cody-Waite split of pi / 2 (the first two parts have trailing zero bits, so k * part is
@@ -79,21 +107,59 @@ int pgs_abi_version(void) { return PGS_ABI_VERSION; }
 /* 1 if the kernels were compiled per CPU feature level (target_clones). */
 int pgs_cpu_dispatch(void) { return PGS_CLONES; }
 
+/* The variant that runs: "x86-64-v4", "x86-64-v3" or "baseline" on x86-64 (with
+ * target_clones: the one picked for this CPU), else "generic". */
+const char *pgs_cpu_variant(void) {
+#if defined(__x86_64__)
+    int width = tile_width();
+    return width == 16 ? "x86-64-v4" : (width == 8 ? "x86-64-v3" : "baseline");
+#else
+    return "generic";
+#endif
+}
+
 /* --------------------------------------------------------------------------- maths */
 
 typedef float rows_t[5][TILE];
+
+/* rint(x) (round half to even) for |x| < 2**22, and NaN for NaN (+-inf for +-inf): x + 1.5 *
+ * 2**23 lies in [2**23, 2**24), where the spacing of floats is 1. SSE2 has no rounding
+ * instruction, and a loop with rintf stays scalar there (baseline box_overlap: 266
+ * instructions per pair, measured); the larger values this gets wrong are the headings
+ * beyond PGS_POLY_MAX_HEADING, which take libm. Its one difference from rintf, +0 where
+ * rintf gives -0 (x in [-0.5, -0]), leaves r = h - k * part with h's own sign of zero. */
+static inline float rint_small(float x) {
+    const float shift = 12582912.0f; /* 1.5 * 2**23 */
+    return (x + shift) - shift;
+}
+
+/* x is finite (no NaN, no infinity), without -ffinite-math-only folding it away. */
+static inline int is_finite(float x) { return (x - x) == 0.0f; }
+
+/* c ? a : b, through the bits. A ternary that may keep a stored value becomes a
+ * conditional store, which GCC vectorises only with masked stores (AVX-512), not AVX2; and
+ * a ternary whose arms GCC turns into branches (it sinks a multiply into one) keeps a loop
+ * from vectorising on AVX2 at all (the box gradient: 360 scalar instructions per pair). */
+static inline float pick(int c, float a, float b) {
+    uint32_t m = 0u - (uint32_t)(c != 0), ua, ub;
+    memcpy(&ua, &a, sizeof ua);
+    memcpy(&ub, &b, sizeof ub);
+    ua = (ua & m) | (ub & ~m);
+    memcpy(&a, &ua, sizeof a);
+    return a;
+}
 
 /* (cos h, sin h) up to a common sign (every formula below is even in the sign of a
  * box's axis: a box is unchanged by a half turn): k = rint(2 h / pi) quarter turns, odd
  * k swaps. Valid for |h| <= PGS_POLY_MAX_HEADING; NaN for non-finite h. */
 static inline void axis_poly(float h, float *c, float *s) {
-    float k = __builtin_rintf(h * TWO_OVER_PI);
+    float k = rint_small(h * TWO_OVER_PI);
     float r = h - k * PIO2_A - k * PIO2_B - k * PIO2_C;
     float r2 = r * r;
     float sin_r = r + r * r2 * (SIN_0 + r2 * (SIN_1 + r2 * SIN_2));
     float cos_r = 1.0f - 0.5f * r2 + r2 * r2 * (COS_0 + r2 * (COS_1 + r2 * COS_2));
     float half = 0.5f * k;
-    int odd = __builtin_rintf(half) != half; /* NaN counts as odd: NaN either way */
+    int odd = rint_small(half) != half; /* NaN counts as odd: NaN either way */
     *c = odd ? -sin_r : cos_r;
     *s = odd ? cos_r : sin_r;
 }
@@ -140,24 +206,47 @@ static inline float box_sep_dirs(float dx, float dy, float la, float wa, float c
     return nan ? __builtin_nanf("") : m;
 }
 
-/* w * sign(x) (sign: 1, -1, or 0 at 0 and NaN) without the multiply: w with x's sign bit
- * flipped in, or 0 (fewer vector instructions than the two compares, two blends and a
- * multiply of the product; the same value, up to the sign of a zero). */
+/* w * sign(x), sign as torch.sign: 1, -1, or 0 at 0 and NaN; so an infinite or NaN w gives
+ * NaN there, as in the reference's autograd (abs' gradient is grad * sign(x)). */
 static inline float times_sign(float w, float x) {
+    return w * pick(x > 0.0f, 1.0f, pick(x < 0.0f, -1.0f, 0.0f));
+}
+
+/* times_sign(w, x) for a finite w without the multiply: w with x's sign bit flipped in, or
+ * 0 (fewer vector instructions than the two compares, two blends and a multiply; the same
+ * value, up to the sign of a zero). */
+static inline float times_sign_finite(float w, float x) {
     uint32_t uw, ux;
     memcpy(&uw, &w, sizeof uw);
     memcpy(&ux, &x, sizeof ux);
     uw ^= ux & 0x80000000u;
     memcpy(&w, &uw, sizeof w);
-    return __builtin_islessgreater(x, 0.0f) ? w : 0.0f;
+    return pick((x < 0.0f) | (x > 0.0f), w, 0.0f);
 }
 
-/* Gradient of g * box_sep_dirs with respect to both boxes' five fields. The gradient
- * flows through the first axis attaining the maximum gap (g1 before g2, g3, g4), and
- * d|x|/dx = sign(x) (0 at 0), as torch's autograd of the reference. */
-static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
-                                 float lb_, float wb_, float cb, float sb, float g, rows_t ga,
-                                 rows_t gb, int t) {
+/* The gradients g1 .. g4 of the maximum of two gaps get from g, as torch.maximum's
+ * backward: the larger one g, the other 0, both g / 2 on a tie, and both g where either is
+ * NaN (no comparison holds). */
+static inline void max_grads(float a, float b, float g, float *ga, float *gb) {
+    float tie = pick(a == b, 0.5f * g, g);
+    *ga = pick(a < b, 0.0f, tie);
+    *gb = pick(a > b, 0.0f, tie);
+}
+
+/* Gradient of g * box_sep_dirs with respect to both boxes' five fields, as torch's autograd
+ * of the reference: the gradient flows through the first axis attaining the maximum gap
+ * (g1 before g2, g3, g4), and d|x|/dx = sign(x) (0 at 0 and NaN). Where a gap is NaN (the
+ * separation is NaN) the reference's gradient flows through the maximum of the four
+ * instead, each node as torch.maximum's backward has it (max_grads), and where g is not
+ * finite its products with the zero signs and weights are NaN. `exact` (a constant)
+ * computes those cases so; without it (the vectorised pass: AVX2 keeps no loop vectorised
+ * whose selects GCC can turn into branches) the result is the same wherever the function
+ * returns 0, and it returns 1 where a gap is NaN or g is not finite. (With g finite and no
+ * gap NaN, -g_c and g_s are finite or cs and ss are not 0: an infinite extent times a zero
+ * |cos| or |sin| makes a gap NaN.) */
+static inline int box_grad_dirs(float dx, float dy, float la_, float wa_, float ca, float sa,
+                                float lb_, float wb_, float cb, float sb, float g, rows_t ga,
+                                rows_t gb, int t, int exact) {
     float cs = ca * cb + sa * sb, ss = ca * sb - sa * cb;
     float c = __builtin_fabsf(cs), s = __builtin_fabsf(ss);
     float la = 0.5f * la_, wa = 0.5f * wa_, lb = 0.5f * lb_, wb = 0.5f * wb_;
@@ -171,24 +260,51 @@ static inline void box_grad_dirs(float dx, float dy, float la_, float wa_, float
     int s2 = !s1 & (g2 >= g3) & (g2 >= g4);
     int s3 = !s1 & !s2 & (g3 >= g4);
     int s4 = !(s1 | s2 | s3);
-    float w1 = s1 ? g : 0.0f, w2 = s2 ? g : 0.0f, w3 = s3 ? g : 0.0f, w4 = s4 ? g : 0.0f;
-    float q1 = times_sign(w1, p1), q2 = times_sign(w2, p2);
-    float q3 = times_sign(w3, p3), q4 = times_sign(w4, p4);
-    float gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb;
-    float gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb;
+    int nan = (g1 != g1) | (g2 != g2) | (g3 != g3) | (g4 != g4);
+    float w1 = pick(s1, g, 0.0f), w2 = pick(s2, g, 0.0f);
+    float w3 = pick(s3, g, 0.0f), w4 = pick(s4, g, 0.0f);
+    if (exact) { /* NaN: max(max(g1, g2), max(g3, g4)) passes g to both halves */
+        float n1, n2, n3, n4;
+        max_grads(g1, g2, g, &n1, &n2);
+        max_grads(g3, g4, g, &n3, &n4);
+        w1 = pick(nan, n1, w1);
+        w2 = pick(nan, n2, w2);
+        w3 = pick(nan, n3, w3);
+        w4 = pick(nan, n4, w4);
+    }
+    float q1, q2, q3, q4, g_ha, g_hb;
     float g_c = -(w1 * lb + w2 * wb + w3 * la + w4 * wa);
     float g_s = -(w1 * wb + w2 * lb + w3 * wa + w4 * la);
-    float g_phi = times_sign(-g_c, cs) * ss + times_sign(g_s, ss) * cs; /* d / d(hb - ha) */
+    if (exact) { /* the reference's chain through cs, ss and the four axis components */
+        q1 = times_sign(w1, p1), q2 = times_sign(w2, p2);
+        q3 = times_sign(w3, p3), q4 = times_sign(w4, p4);
+        float g_cs = times_sign(g_c, cs), g_ss = times_sign(g_s, ss);
+        float g_ca = q1 * dx + q2 * dy + g_cs * cb + g_ss * sb;
+        float g_sa = q1 * dy - q2 * dx + g_cs * sb - g_ss * cb;
+        float g_cb = q3 * dx + q4 * dy + g_cs * ca - g_ss * sa;
+        float g_sb = q3 * dy - q4 * dx + g_cs * sa + g_ss * ca;
+        g_ha = g_ca * -sa + g_sa * ca;
+        g_hb = g_cb * -sb + g_sb * cb;
+    } else { /* the same for finite values, simplified (cs' and ss' derivatives: ss, -cs) */
+        q1 = times_sign_finite(w1, p1), q2 = times_sign_finite(w2, p2);
+        q3 = times_sign_finite(w3, p3), q4 = times_sign_finite(w4, p4);
+        float g_phi = times_sign_finite(-g_c, cs) * ss + times_sign_finite(g_s, ss) * cs;
+        g_ha = q1 * p2 - q2 * p1 - g_phi; /* g_phi: d / d(hb - ha) */
+        g_hb = q3 * p4 - q4 * p3 + g_phi;
+    }
+    float gdx = q1 * ca - q2 * sa + q3 * cb - q4 * sb;
+    float gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb;
     ga[0][t] = -gdx;
     ga[1][t] = -gdy;
     ga[2][t] = -0.5f * (w1 + w3 * c + w4 * s);
     ga[3][t] = -0.5f * (w2 + w3 * s + w4 * c);
-    ga[4][t] = q1 * p2 - q2 * p1 - g_phi;
+    ga[4][t] = g_ha;
     gb[0][t] = gdx;
     gb[1][t] = gdy;
     gb[2][t] = -0.5f * (w1 * c + w2 * s + w3);
     gb[3][t] = -0.5f * (w1 * s + w2 * c + w4);
-    gb[4][t] = q3 * p4 - q4 * p3 + g_phi;
+    gb[4][t] = g_hb;
+    return nan | !is_finite(g);
 }
 
 /* --------------------------------------------------------------------------- threads */
@@ -308,12 +424,28 @@ HOT void gather(const float *p, int64_t i, int64_t count, int32_t ndim,
 
 #if defined(__clang__) || (defined(__GNUC__) && __GNUC__ >= 12)
 typedef float v16 __attribute__((vector_size(64)));
+typedef float vec8 __attribute__((vector_size(32)));
+typedef float vec4 __attribute__((vector_size(16)));
 
 HOT v16 load16(const float *p) {
     v16 v;
     memcpy(&v, p, sizeof v);
     return v;
 }
+
+HOT vec8 load8(const float *p) {
+    vec8 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+HOT vec4 load4(const float *p) {
+    vec4 v;
+    memcpy(&v, p, sizeof v);
+    return v;
+}
+
+/* 16 floats per vector (AVX-512): two-source permutes. */
 
 /* Lane j of field F is float 5 j + F of the 80: from v0|v1 (< 32), v2|v3 (< 64), v4. */
 #define LO(J, F) ((5 * (J) + (F)) & 31)
@@ -332,7 +464,7 @@ HOT v16 load16(const float *p) {
     } while (0)
 
 /* Rows of TILE consecutive interleaved boxes, 16 at a time in vector registers. */
-HOT void transpose(const float *p, rows_t rows) {
+HOT void transpose16(const float *p, rows_t rows) {
     for (int t = 0; t < TILE; t += 16) {
         const float *q = p + 5 * t;
         v16 v0 = load16(q), v1 = load16(q + 16), v2 = load16(q + 32);
@@ -373,25 +505,110 @@ HOT void transpose(const float *p, rows_t rows) {
         INTERLEAVE(3, STORE);                                                            \
         INTERLEAVE(4, STORE);                                                            \
     }
+
+/* 8 (AVX2) or 4 (SSE2, NEON) floats per vector: blends and one-source permutes, the
+ * instructions those have (AVX2's permute crosses its two 128-bit halves; SSE2's
+ * shuffles stay in one register). Lane j of field F of W boxes, float 5 j + F of their 5 W,
+ * sits at position (5 j + F) % W of vector (5 j + F) / W; as 5 and W are coprime, the W
+ * lanes of a field sit at W different positions. So four blends (position P from its
+ * vector) and one permute (lane j from position (5 j + F) % W) make a field's row, and
+ * the inverse permutes each row, then blends the five. TJ: the lane at position P (INV:
+ * the inverse of 5 modulo W), TV: its vector. */
+#define TJ(W, INV, P, F) (((((P) - (F)) * (INV)) % (W) + (W)) % (W))
+#define TV(W, INV, P, F) ((5 * TJ(W, INV, P, F) + (F)) / (W))
+#define EACH4(M, W, INV, A, B) M(0, W, INV, A, B), M(1, W, INV, A, B), M(2, W, INV, A, B),   \
+    M(3, W, INV, A, B)
+#define EACH8(M, W, INV, A, B) EACH4(M, W, INV, A, B), M(4, W, INV, A, B),                 \
+    M(5, W, INV, A, B), M(6, W, INV, A, B), M(7, W, INV, A, B)
+/* Gather: position P from vector K (field F). Permute: lane J from position (5 J + F) % W. */
+#define GB(P, W, INV, F, K) (TV(W, INV, P, F) == (K) ? (W) + (P) : (P))
+#define GP(J, W, INV, F, K) ((5 * (J) + (F)) % (W))
+/* Scatter: position P of row F from lane TJ. Blend: position P of output vector K (float
+ * W K + P, field (W K + P) % 5) from the permuted row F. */
+#define SP(P, W, INV, F, K) TJ(W, INV, P, F)
+#define SB(P, W, INV, K, F) ((((W) * (K) + (P)) % 5) == (F) ? (W) + (P) : (P))
+
+#define FIELD_W(T, EACH, W, INV, F)                                                      \
+    do {                                                                                 \
+        T u = __builtin_shufflevector(v0, v1, EACH(GB, W, INV, F, 1));                   \
+        u = __builtin_shufflevector(u, v2, EACH(GB, W, INV, F, 2));                      \
+        u = __builtin_shufflevector(u, v3, EACH(GB, W, INV, F, 3));                      \
+        u = __builtin_shufflevector(u, v4, EACH(GB, W, INV, F, 4));                      \
+        u = __builtin_shufflevector(u, u, EACH(GP, W, INV, F, 0));                       \
+        memcpy(&rows[F][t], &u, sizeof u);                                               \
+    } while (0)
+#define TRANSPOSE_W(T, LOAD, EACH, W, INV)                                               \
+    for (int t = 0; t < TILE; t += (W)) {                                                \
+        const float *q = p + 5 * t;                                                      \
+        T v0 = LOAD(q), v1 = LOAD(q + (W)), v2 = LOAD(q + 2 * (W));                      \
+        T v3 = LOAD(q + 3 * (W)), v4 = LOAD(q + 4 * (W));                                \
+        FIELD_W(T, EACH, W, INV, 0);                                                     \
+        FIELD_W(T, EACH, W, INV, 1);                                                     \
+        FIELD_W(T, EACH, W, INV, 2);                                                     \
+        FIELD_W(T, EACH, W, INV, 3);                                                     \
+        FIELD_W(T, EACH, W, INV, 4);                                                     \
+    }
+#define INTERLEAVE_W(T, EACH, W, INV, K, STORE)                                          \
+    do {                                                                                 \
+        T w = __builtin_shufflevector(u0, u1, EACH(SB, W, INV, K, 1));                   \
+        w = __builtin_shufflevector(w, u2, EACH(SB, W, INV, K, 2));                      \
+        w = __builtin_shufflevector(w, u3, EACH(SB, W, INV, K, 3));                      \
+        w = __builtin_shufflevector(w, u4, EACH(SB, W, INV, K, 4));                      \
+        STORE(q + (W) * (K), w);                                                         \
+    } while (0)
+#define ROW_W(T, LOAD, EACH, W, INV, F)                                                  \
+    __builtin_shufflevector(LOAD(&rows[F][t]), LOAD(&rows[F][t]), EACH(SP, W, INV, F, 0))
+#define UNTRANSPOSE_W(T, LOAD, EACH, W, INV, STORE)                                      \
+    for (int t = 0; t < TILE; t += (W)) {                                                \
+        float *q = p + 5 * t;                                                            \
+        T u0 = ROW_W(T, LOAD, EACH, W, INV, 0), u1 = ROW_W(T, LOAD, EACH, W, INV, 1);    \
+        T u2 = ROW_W(T, LOAD, EACH, W, INV, 2), u3 = ROW_W(T, LOAD, EACH, W, INV, 3);    \
+        T u4 = ROW_W(T, LOAD, EACH, W, INV, 4);                                          \
+        INTERLEAVE_W(T, EACH, W, INV, 0, STORE);                                         \
+        INTERLEAVE_W(T, EACH, W, INV, 1, STORE);                                         \
+        INTERLEAVE_W(T, EACH, W, INV, 2, STORE);                                         \
+        INTERLEAVE_W(T, EACH, W, INV, 3, STORE);                                         \
+        INTERLEAVE_W(T, EACH, W, INV, 4, STORE);                                         \
+    }
+
+HOT void transpose8(const float *p, rows_t rows) { TRANSPOSE_W(vec8, load8, EACH8, 8, 5) }
+HOT void transpose4(const float *p, rows_t rows) { TRANSPOSE_W(vec4, load4, EACH4, 4, 1) }
+
+/* Rows of TILE consecutive interleaved boxes, `width` floats (tile_width) at a time. */
+HOT void transpose(const float *p, rows_t rows, int width) {
+    if (width == 16)
+        transpose16(p, rows);
+    else if (width == 8)
+        transpose8(p, rows);
+    else
+        transpose4(p, rows);
+}
+
 #define STORE_PLAIN(P, W) memcpy((P), &(W), sizeof(W))
-#define STORE_STREAM(P, W) stream16((P), (W))
 
 #if defined(__x86_64__)
 #define PGS_STREAM 1
-typedef float v4f __attribute__((vector_size(16)));
 
-/* 16 floats to p (16-byte aligned) with non-temporal stores (SSE movntps: every clone has
- * it; the write-combining buffers join the four into whole lines). A gradient is written
- * once and not read back by the kernel, so its lines need not be read for ownership nor
- * take cache space (into resident pages only: see resident()). */
+/* 16, 8 or 4 floats to p (16-byte aligned) with non-temporal stores (SSE movntps: every
+ * clone has it; the write-combining buffers join the four into whole lines). A gradient is
+ * written once and not read back by the kernel, so its lines need not be read for
+ * ownership nor take cache space (into resident pages only: see resident()). */
 HOT void stream16(float *p, v16 w) {
     __builtin_ia32_movntps(p, __builtin_shufflevector(w, w, 0, 1, 2, 3));
     __builtin_ia32_movntps(p + 4, __builtin_shufflevector(w, w, 4, 5, 6, 7));
     __builtin_ia32_movntps(p + 8, __builtin_shufflevector(w, w, 8, 9, 10, 11));
     __builtin_ia32_movntps(p + 12, __builtin_shufflevector(w, w, 12, 13, 14, 15));
 }
+HOT void stream8(float *p, vec8 w) {
+    __builtin_ia32_movntps(p, __builtin_shufflevector(w, w, 0, 1, 2, 3));
+    __builtin_ia32_movntps(p + 4, __builtin_shufflevector(w, w, 4, 5, 6, 7));
+}
+HOT void stream4(float *p, vec4 w) { __builtin_ia32_movntps(p, w); }
+#define STORE_STREAM(P, W) stream16((P), (W))
+#define STORE_STREAM8(P, W) stream8((P), (W))
+#define STORE_STREAM4(P, W) stream4((P), (W))
 
-#if PGS_CLONES
+#if PGS_CLONES || defined(__AVX512F__)
 #define PGS_STREAM512 1
 #define STORE_STREAM512(P, W) __builtin_ia32_movntps512((P), (W))
 
@@ -406,45 +623,65 @@ __attribute__((target("avx512f"))) static void untranspose_stream512(const rows_
 #endif
 #else
 #define PGS_STREAM 0
-HOT void stream16(float *p, v16 w) { memcpy(p, &w, sizeof w); }
+#define STORE_STREAM(P, W) STORE_PLAIN(P, W)
+#define STORE_STREAM8(P, W) STORE_PLAIN(P, W)
+#define STORE_STREAM4(P, W) STORE_PLAIN(P, W)
 #endif
 #ifndef PGS_STREAM512
 #define PGS_STREAM512 0
 #endif
 
-/* TILE boxes' rows to TILE interleaved boxes at p (80 floats per 16 boxes); stream 1:
- * with SSE non-temporal stores (p 16-byte aligned), 2: AVX-512 ones (64-byte aligned). */
-HOT void untranspose(const rows_t rows, float *p, int stream) {
+/* TILE boxes' rows to TILE interleaved boxes at p, `width` floats (tile_width) at a time;
+ * stream 1: with SSE non-temporal stores (p 16-byte aligned), 2: AVX-512 ones (64-byte
+ * aligned, width 16 only). */
+HOT void untranspose(const rows_t rows, float *p, int stream, int width) {
 #if PGS_STREAM512
     if (stream == 2) {
         untranspose_stream512(rows, p);
         return;
     }
 #endif
-    if (stream) {
-        UNTRANSPOSE(STORE_STREAM)
+    if (width == 16) {
+        if (stream) {
+            UNTRANSPOSE(STORE_STREAM)
+        } else {
+            UNTRANSPOSE(STORE_PLAIN)
+        }
+    } else if (width == 8) {
+        if (stream) {
+            UNTRANSPOSE_W(vec8, load8, EACH8, 8, 5, STORE_STREAM8)
+        } else {
+            UNTRANSPOSE_W(vec8, load8, EACH8, 8, 5, STORE_PLAIN)
+        }
     } else {
-        UNTRANSPOSE(STORE_PLAIN)
+        if (stream) {
+            UNTRANSPOSE_W(vec4, load4, EACH4, 4, 1, STORE_STREAM4)
+        } else {
+            UNTRANSPOSE_W(vec4, load4, EACH4, 4, 1, STORE_PLAIN)
+        }
     }
 }
 #else
-HOT void transpose(const float *p, rows_t rows) {
+HOT void transpose(const float *p, rows_t rows, int width) {
+    (void)width;
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) rows[f][t] = p[5 * t + f];
 }
 
 #define PGS_STREAM 0
-HOT void untranspose(const rows_t rows, float *p, int stream) {
+#define PGS_STREAM512 0
+HOT void untranspose(const rows_t rows, float *p, int stream, int width) {
     (void)stream;
+    (void)width;
     for (int t = 0; t < TILE; t++)
         for (int f = 0; f < 5; f++) p[5 * t + f] = rows[f][t];
 }
 #endif
 
 /* Rows of `count` boxes to interleaved boxes at p (streamed: see untranspose). */
-HOT void store_boxes(const rows_t rows, float *p, int64_t count, int stream) {
+HOT void store_boxes(const rows_t rows, float *p, int64_t count, int stream, int width) {
     if (count == TILE) {
-        untranspose(rows, p, stream);
+        untranspose(rows, p, stream, width);
         return;
     }
     for (int64_t t = 0; t < count; t++)
@@ -460,6 +697,7 @@ typedef struct {
     int32_t grad_step; /* 0: grad is one value; 1: contiguous; -1: strided (sg) */
     int32_t stream;    /* gradient outputs: 0 plain stores, 1 or 2 non-temporal (untranspose) */
     int32_t prefetch;  /* 1: load_tile prefetches (see PREFETCH_TILES) */
+    int32_t width;     /* tile_width(): which shuffles transpose the tiles */
 } pairs_t;
 
 /* Whether load_tile prefetches for a grid of n pairs (see PREFETCH_TILES). */
@@ -481,11 +719,11 @@ HOT void load_tile(const pairs_t *p, int64_t i, int64_t count, rows_t ra,
         if (p->sb[0] == 5) prefetch_boxes(p->b + 5 * (i + PREFETCH_TILES * TILE));
     }
     if (p->ndim == 1 && p->sa[0] == 5 && count == TILE)
-        transpose(p->a + 5 * i, ra);
+        transpose(p->a + 5 * i, ra, TILE_WIDTH(p));
     else
         gather(p->a, i, count, p->ndim, p->shape, p->sa, 5, ra);
     if (p->ndim == 1 && p->sb[0] == 5 && count == TILE)
-        transpose(p->b + 5 * i, rb);
+        transpose(p->b + 5 * i, rb, TILE_WIDTH(p));
     else
         gather(p->b, i, count, p->ndim, p->shape, p->sb, 5, rb);
 }
@@ -544,7 +782,7 @@ int pgs_box_pairs(const float *a, const float *b, void *out, int32_t ndim,
     int64_t n = 1;
     for (int32_t d = 0; d < ndim; d++) n *= shape[d];
     pairs_t p = {a, b, NULL, out, NULL, n, ndim, mask, shape, sa, sb, NULL, -1, 0,
-                 wants_prefetch(ndim, n)};
+                 wants_prefetch(ndim, n), tile_width()};
     advise_huge(out, (size_t)n * (mask ? 1 : sizeof(float)));
     parallel_for(box_pairs_range, &p, (n + TILE - 1) / TILE, threads);
     return 0;
@@ -567,27 +805,28 @@ CLONES static void box_grad_range(const void *ctx, int64_t q0, int64_t q1) {
             memcpy(rg[0], p->grad + i, sizeof rg[0]);
         else
             gather(p->grad, i, count, p->ndim, p->shape, p->sg, 1, rg);
-        int big = 0;
-#pragma omp simd reduction(| : big)
+        int redo = 0; /* a heading beyond the polynomial's range, a NaN gap or grad */
+#pragma omp simd reduction(| : redo)
         for (int t = 0; t < TILE; t++) {
             float ca, sa, cb, sb;
             axis_poly(ra[4][t], &ca, &sa);
             axis_poly(rb[4][t], &cb, &sb);
-            box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t], ca, sa,
-                          rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
-            big |= big_heading(ra[4][t]) | big_heading(rb[4][t]);
+            redo |= box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
+                                  ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t, 0);
+            redo |= big_heading(ra[4][t]) | big_heading(rb[4][t]);
         }
-        if (__builtin_expect(big, 0))
-            for (int t = 0; t < TILE; t++)
-                if (big_heading(ra[4][t]) | big_heading(rb[4][t])) {
-                    float ca, sa, cb, sb;
-                    axis_any(ra[4][t], &ca, &sa);
-                    axis_any(rb[4][t], &cb, &sb);
-                    box_grad_dirs(rb[0][t] - ra[0][t], rb[1][t] - ra[1][t], ra[2][t], ra[3][t],
-                                  ca, sa, rb[2][t], rb[3][t], cb, sb, rg[0][t], ga, gb, t);
-                }
-        store_boxes(ga, (float *)p->out + 5 * i, count, p->stream);
-        store_boxes(gb, (float *)p->out_b + 5 * i, count, p->stream);
+        if (__builtin_expect(redo, 0)) /* rare: those pairs again, one by one */
+            for (int t = 0; t < TILE; t++) {
+                float ca, sa, cb, sb, dx = rb[0][t] - ra[0][t], dy = rb[1][t] - ra[1][t];
+                axis_any(ra[4][t], &ca, &sa); /* libm's beyond the polynomial's range */
+                axis_any(rb[4][t], &cb, &sb);
+                if (box_grad_dirs(dx, dy, ra[2][t], ra[3][t], ca, sa, rb[2][t], rb[3][t], cb, sb,
+                                  rg[0][t], ga, gb, t, 0))
+                    box_grad_dirs(dx, dy, ra[2][t], ra[3][t], ca, sa, rb[2][t], rb[3][t], cb, sb,
+                                  rg[0][t], ga, gb, t, 1);
+            }
+        store_boxes(ga, (float *)p->out + 5 * i, count, p->stream, TILE_WIDTH(p));
+        store_boxes(gb, (float *)p->out_b + 5 * i, count, p->stream, TILE_WIDTH(p));
     }
 #if PGS_STREAM
     if (p->stream) __builtin_ia32_sfence(); /* the streamed stores before the thread's end */
@@ -616,7 +855,7 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
     if (stream && (align & 63) == 0 && __builtin_cpu_supports("avx512f")) stream = 2;
 #endif
     pairs_t p = {a, b, grad, out_a, out_b, n, ndim, 0, shape, sa, sb, sg, step, stream,
-                 wants_prefetch(ndim, n)};
+                 wants_prefetch(ndim, n), tile_width()};
     advise_huge(out_a, bytes);
     advise_huge(out_b, bytes);
     parallel_for(box_grad_range, &p, (n + TILE - 1) / TILE, threads);
@@ -625,19 +864,6 @@ int pgs_box_grad(const float *a, const float *b, const float *grad, float *out_a
 
 /* --------------------------------------------------------------------------- NTPS mask */
 
-/* x is finite (no NaN, no infinity), without -ffinite-math-only folding it away. */
-static inline int is_finite(float x) { return (x - x) == 0.0f; }
-
-/* c ? a : b, through the bits. A ternary that may keep a stored value becomes a
- * conditional store, which GCC vectorises only with masked stores (AVX-512), not AVX2. */
-static inline float pick(int c, float a, float b) {
-    uint32_t m = 0u - (uint32_t)(c != 0), ua, ub;
-    memcpy(&ua, &a, sizeof ua);
-    memcpy(&ub, &b, sizeof ub);
-    ua = (ua & m) | (ub & ~m);
-    memcpy(&a, &ua, sizeof a);
-    return a;
-}
 
 /* torch.nan_to_num: NaN -> 0, +-inf -> +-FLT_MAX. */
 static inline float nan_to_num(float x) {
@@ -1126,28 +1352,41 @@ typedef struct {
     int64_t steps, batch, modes, agents;
 } hinge_t;
 
-/* Offset agent - ego of one pair, the agent's non-finite coordinates zeroed (as
- * torch.nan_to_num(..., 0, 0, 0)), its length (0 at 0) and the hinge beta - length. */
-static inline float pair_gap(float x, float y, float ex, float ey, float *dx, float *dy) {
-    *dx = (is_finite(x) ? x : 0.0f) - ex;
-    *dy = (is_finite(y) ? y : 0.0f) - ey;
-    float d2 = *dx * *dx + *dy * *dy;
-    return d2 > 0.0f ? sqrtf(d2) : 0.0f;
+/* One pair's hinge term as _reference.ntps_hinge_sum computes it, operation for operation,
+ * so that its NaN (and infinite) results land where the reference's do: the offset agent -
+ * ego (the agent's non-finite coordinates taken as 0, as torch.nan_to_num(..., 0, 0, 0)),
+ * its squared length d2, the length d (the losses' safe sqrt: sqrt where d2 > 0, else d2
+ * itself, 0 or NaN), h = relu(beta - d) (NaN stays NaN) and the term, h where the boxes
+ * overlap, else 0. */
+static inline float hinge_term(float x, float y, float ex, float ey, float beta, int overlap,
+                               float *dx, float *dy, float *d2, float *d, float *h) {
+    *dx = pick(is_finite(x), x, 0.0f) - ex;
+    *dy = pick(is_finite(y), y, 0.0f) - ey;
+    *d2 = *dx * *dx + *dy * *dy;
+    *d = pick(*d2 > 0.0f, sqrtf(*d2), *d2);
+    float v = beta - *d;
+    *h = pick(v < 0.0f, 0.0f, v);
+    return pick(overlap, *h, 0.0f);
 }
 
 CLONES static void hinge_range(const void *ctx, int64_t b0, int64_t b1) {
     const hinge_t *p = (const hinge_t *)ctx;
-    int64_t row = p->modes * p->agents, plane = p->batch * row;
+    int64_t agents = p->agents, row = p->modes * agents, plane = p->batch * row;
     for (int64_t b = b0; b < b1; b++) {
+        const float *beta = p->beta + b * agents;
         float acc = 0.0f;
         for (int64_t t = 0; t < p->steps; t++) {
             float ex = p->ex[t * p->batch + b], ey = p->ey[t * p->batch + b];
-            int64_t base = t * plane + b * row;
-            for (int64_t j = 0; j < row; j++) {
-                if (!p->overlap[base + j]) continue;
-                float dx, dy, d = pair_gap(p->ax[base + j], p->ay[base + j], ex, ey, &dx, &dy);
-                float h = p->beta[b * p->agents + j % p->agents] - d;
-                acc += h > 0.0f ? h * p->weight[b * row + j] : 0.0f;
+            for (int64_t m = 0; m < p->modes; m++) {
+                int64_t base = t * plane + b * row + m * agents;
+                const float *x = p->ax + base, *y = p->ay + base, *w = p->weight + b * row + m * agents;
+                const uint8_t *o = p->overlap + base;
+#pragma omp simd reduction(+ : acc)
+                for (int64_t a = 0; a < agents; a++) {
+                    float dx, dy, d2, d, h;
+                    float term = hinge_term(x[a], y[a], ex, ey, beta[a], o[a], &dx, &dy, &d2, &d, &h);
+                    acc += term * w[a]; /* every pair: 0 * a non-finite weight is NaN there too */
+                }
             }
         }
         p->out[b] = acc;
@@ -1155,10 +1394,11 @@ CLONES static void hinge_range(const void *ctx, int64_t b0, int64_t b1) {
 }
 
 /*
- * NTPS's hinge sums (paper Eq. 15): out[b] = sum over (t, m, a) with overlap of
- * weight[b, m, a] * max(0, beta[b, a] - |agent - ego|), the agent's non-finite
- * coordinates taken as 0. ax, ay, overlap (T, B, M, A); ex, ey (T, B); beta (B, A);
- * weight (B, M, A); out (B,). All contiguous. Returns 0.
+ * NTPS's hinge sums (paper Eq. 15): out[b] = sum over (t, m, a) of weight[b, m, a] times
+ * max(0, beta[b, a] - |agent - ego|) where the boxes overlap and 0 elsewhere, the agent's
+ * non-finite coordinates taken as 0 (see hinge_term: NaN where the reference has it). ax,
+ * ay, overlap (T, B, M, A); ex, ey (T, B); beta (B, A); weight (B, M, A); out (B,). All
+ * contiguous. Returns 0.
  */
 int pgs_ntps_hinge(const float *ax, const float *ay, const float *ex, const float *ey,
                    const uint8_t *overlap, const float *beta, const float *weight, float *out,
@@ -1171,33 +1411,37 @@ int pgs_ntps_hinge(const float *ax, const float *ay, const float *ex, const floa
 
 CLONES static void hinge_grad_range(const void *ctx, int64_t b0, int64_t b1) {
     const hinge_t *p = (const hinge_t *)ctx;
-    int64_t row = p->modes * p->agents, plane = p->batch * row;
+    int64_t agents = p->agents, row = p->modes * agents, plane = p->batch * row;
     for (int64_t b = b0; b < b1; b++) {
-        float g = p->grad[b];
-        for (int64_t j = 0; j < row; j++) p->g_w[b * row + j] = 0.0f;
+        const float *beta = p->beta + b * agents;
+        float g = p->grad[b], *g_w = p->g_w + b * row;
+        for (int64_t j = 0; j < row; j++) g_w[j] = 0.0f;
         for (int64_t t = 0; t < p->steps; t++) {
             float ex = p->ex[t * p->batch + b], ey = p->ey[t * p->batch + b];
             float sx = 0.0f, sy = 0.0f;
-            int64_t base = t * plane + b * row;
-            for (int64_t j = 0; j < row; j++) {
-                float x = p->ax[base + j], y = p->ay[base + j], gx = 0.0f, gy = 0.0f;
-                if (p->overlap[base + j]) {
-                    float dx, dy, d = pair_gap(x, y, ex, ey, &dx, &dy);
-                    float h = p->beta[b * p->agents + j % p->agents] - d;
-                    if (h > 0.0f) {
-                        float w = p->weight[b * row + j];
-                        p->g_w[b * row + j] += g * h;
-                        if (d > 0.0f) { /* d h / d(agent) = -(agent - ego) / d */
-                            gx = -g * w * dx / d;
-                            gy = -g * w * dy / d;
-                        }
-                    }
+            for (int64_t m = 0; m < p->modes; m++) {
+                int64_t base = t * plane + b * row + m * agents;
+                const float *x = p->ax + base, *y = p->ay + base, *w = p->weight + b * row + m * agents;
+                const uint8_t *o = p->overlap + base;
+                float *gx = p->g_ax + base, *gy = p->g_ay + base, *gw = g_w + m * agents;
+#pragma omp simd reduction(+ : sx, sy)
+                for (int64_t a = 0; a < agents; a++) {
+                    float dx, dy, d2, d, h;
+                    float term = hinge_term(x[a], y[a], ex, ey, beta[a], o[a], &dx, &dy, &d2, &d, &h);
+                    /* Back through the reference's graph, each node's rule as torch's autograd
+                     * has it: relu passes the gradient where its result is not <= 0 (NaN
+                     * included), safe sqrt's gradient is g / (2 d) where d2 > 0 and g itself
+                     * else, nan_to_num's is g * isfinite(x) (NaN * 0 is NaN). */
+                    float g_h = pick(o[a], g * w[a], 0.0f);
+                    float g_d = -pick(h <= 0.0f, 0.0f, g_h);
+                    float g_d2 = pick(d2 > 0.0f, g_d / (2.0f * d), g_d);
+                    float g_dx = g_d2 * dx + g_d2 * dx, g_dy = g_d2 * dy + g_d2 * dy;
+                    gx[a] = g_dx * (is_finite(x[a]) ? 1.0f : 0.0f);
+                    gy[a] = g_dy * (is_finite(y[a]) ? 1.0f : 0.0f);
+                    sx += -g_dx;
+                    sy += -g_dy;
+                    gw[a] += g * term;
                 }
-                sx -= gx;
-                sy -= gy;
-                /* nan_to_num passes no gradient to a non-finite coordinate */
-                p->g_ax[base + j] = is_finite(x) ? gx : 0.0f;
-                p->g_ay[base + j] = is_finite(y) ? gy : 0.0f;
             }
             p->g_ex[t * p->batch + b] = sx;
             p->g_ey[t * p->batch + b] = sy;
@@ -1207,8 +1451,9 @@ CLONES static void hinge_grad_range(const void *ctx, int64_t b0, int64_t b1) {
 
 /*
  * Gradients of sum_b grad[b] * out[b] of pgs_ntps_hinge with respect to ax, ay (T, B, M, A),
- * ex, ey (T, B) and weight (B, M, A) (beta and the mask carry none; the hinge's and the
- * distance's subgradients at 0 are 0, as torch's relu and the losses' safe sqrt). Returns 0.
+ * ex, ey (T, B) and weight (B, M, A) (beta and the mask carry none), as torch's autograd of
+ * _reference.ntps_hinge_sum gives them (see hinge_grad_range: NaN where it has NaN; the
+ * hinge's and the distance's subgradients at 0 are 0). Returns 0.
  */
 int pgs_ntps_hinge_grad(const float *ax, const float *ay, const float *ex, const float *ey,
                         const uint8_t *overlap, const float *beta, const float *weight,
