@@ -52,7 +52,17 @@ def _variant_flags() -> list[str]:
 
 
 class BuildKernels(build_ext):
-    """``build_ext`` that retries without optional flags and never fails the install."""
+    """``build_ext`` that retries without optional flags and never fails the install.
+
+    It always compiles: setuptools would keep a library already in ``build/`` that is
+    newer than the source, whatever ``PGS_CPU_VARIANT`` it was built for (a reinstall
+    with another variant silently kept the first one).
+    """
+
+    def finalize_options(self) -> None:
+        """Set ``force``: the flags, not only the source's time stamp, decide the build."""
+        super().finalize_options()
+        self.force = True
 
     def build_extension(self, ext: Extension) -> None:
         """Build ``ext``; warn instead of failing (unless ``PGS_REQUIRE_KERNELS=1``)."""

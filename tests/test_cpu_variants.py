@@ -105,3 +105,34 @@ def test_an_unknown_variant_stops_the_build() -> None:
     )
     assert res.returncode != 0
     assert "PGS_CPU_VARIANT must be one of" in res.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not X86_LINUX, reason="the variants are x86-64 Linux builds")
+@pytest.mark.skipif(not (ROOT / "setup.py").is_file(), reason="needs the source tree")
+@pytest.mark.skipif(
+    not LEVEL_FLAGS["x86-64-v3"] <= _cpu_flags() if X86_LINUX else True,
+    reason="needs an AVX2 CPU to load the x86-64-v3 build",
+)
+def test_a_rebuild_with_another_variant_replaces_the_library(tmp_path: Path) -> None:
+    """Two builds into the same build folders: the second variant is the one built."""
+    import ctypes
+
+    lib_dir, temp_dir = tmp_path / "lib", tmp_path / "temp"
+    dirs = ["--build-lib", str(lib_dir), "--build-temp", str(temp_dir)]
+    for variant in ("baseline", "x86-64-v3"):
+        res = subprocess.run(
+            [sys.executable, "setup.py", "-q", "build_ext", *dirs],
+            cwd=ROOT,
+            env={**os.environ, "PGS_CPU_VARIANT": variant, "PGS_REQUIRE_KERNELS": "1"},
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        assert res.returncode == 0, res.stderr[-2000:]
+        (built,) = lib_dir.glob("pgs_supervision/_cpu_kernels*.so")
+        copy = tmp_path / f"{variant}.so"  # a fresh path: dlopen would reuse a loaded one
+        shutil.copyfile(built, copy)
+        lib = ctypes.CDLL(str(copy))
+        lib.pgs_cpu_variant.restype = ctypes.c_char_p
+        assert lib.pgs_cpu_variant().decode() == variant
