@@ -79,21 +79,14 @@ RELEASED_SCHEMAS = {
 
 #: Where a kernel's NaN results differ from the reference's. Strict: each turns into a
 #: failure when its kernel is fixed, and its mark goes.
-C_NAN_FIX = (
-    "the C kernel's NaN rule: ntps_hinge with NaN ex/ey/beta/weight differs from the "
-    "reference (fixed in _cpu_kernels.c on the kperf branch, tests/test_kernel_nan_rule.py)"
-)
 GRAD_AT_NONFINITE = (
-    "the box gradient kernels (C and Triton) give 0 or a finite value for some fields of a "
-    "pair with a NaN/inf box where the reference's autograd gives NaN (not in the C NaN fix)"
+    "the Triton box gradient kernel gives 0 or a finite value for some fields of a pair "
+    "with a NaN/inf box where the reference's autograd gives NaN (the C kernels follow the "
+    "reference since the NaN-rule fix, tests/test_kernel_nan_rule.py; Triton does not yet)"
 )
 KNOWN_NAN_DIFFERENCES = {
-    ("ntps_hinge_sum", "cpu", "float32", "nonfinite"): C_NAN_FIX,
-    ("ntps_hinge_sum_backward", "cpu", "float32", "nonfinite"): C_NAN_FIX,
-    ("box_separation_grads", "cpu", "float32", "nonfinite"): GRAD_AT_NONFINITE,
     ("box_separation_grads", "triton", "float32", "nonfinite"): GRAD_AT_NONFINITE,
     ("box_separation_grads", "triton", "float64", "nonfinite"): GRAD_AT_NONFINITE,
-    ("box_separation_backward", "cpu", "float32", "nonfinite"): GRAD_AT_NONFINITE,
 }
 
 
