@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -659,3 +660,33 @@ def test_static_objects_are_perceived_and_sensed_in_range() -> None:
     assert sim._SensingRoad(u.road, gap + 1.0).neighbour_vehicles(ego, ego.lane_index)[0] is front
     assert sim._SensingRoad(u.road, gap - 1.0).neighbour_vehicles(ego, ego.lane_index)[0] is None
     env.close()
+
+
+def test_the_committed_report_and_readme_paragraph_re_derive_from_the_committed_bundle() -> None:
+    """RESULTS.md and the README's study paragraph are what the committed results give.
+
+    The text is regenerated from ``results/study.json`` and ``results/diagnosis.json``
+    (what ``--report-only`` reads without the runs) and compared byte for byte, so a
+    hand edit of either, or a bundle committed without its report, fails.
+    """
+    from examples.vad_like.study.analysis import analyse
+    from examples.vad_like.study.report import (
+        README_END,
+        README_START,
+        readme_paragraph,
+        results_md,
+    )
+
+    root = Path(__file__).resolve().parents[2]
+    here = root / "examples" / "vad_like"
+    bundle_path = here / "results" / "study.json"
+    if not bundle_path.exists():
+        pytest.skip("no study results committed yet")
+    bundle = json.loads(bundle_path.read_text())
+    res = analyse(bundle)
+    diag_path = here / "results" / "diagnosis.json"
+    diag = json.loads(diag_path.read_text()) if diag_path.exists() else None
+    assert (here / "RESULTS.md").read_text() == results_md(bundle, res, diag)
+    readme = (root / "README.md").read_text()
+    inside = readme.split(README_START, 1)[1].split(README_END, 1)[0]
+    assert inside == f"\n{readme_paragraph(bundle, res)}\n"
