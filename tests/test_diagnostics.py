@@ -264,11 +264,9 @@ def test_hypothesis_correct_scenes_never_warn(
 @pytest.mark.parametrize("name", ["highway", "merge", "roundabout", "intersection"])
 def test_reference_planner_data_never_warns(name: str) -> None:
     pytest.importorskip("highway_env")
-    from examples.vad_like import dataset
-    from examples.vad_like.scenarios import scenario_by_name
+    from examples.vad_like.worlds.highway.data import generate_episode
 
-    ep = {k: torch.as_tensor(v) for k, v in dataset.generate_episode(scenario_by_name(name), 0)
-          .items()}  # fmt: skip
+    ep = {k: torch.as_tensor(v) for k, v in generate_episode(name, 0).items()}
     states = ep["agent_states"]
     with warnings.catch_warnings():
         warnings.simplefilter("error", diag.InputWarning)

@@ -24,11 +24,15 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import torch
 
 from .model import PlannerConfig, VADLikePlanner, model_inputs
-from .train import VARIANTS, TrainConfig, build_loss, compute_losses, load_data, make_loader
+from .samples import load_data
+from .study import FULL
+from .study.runner import load_data as load_study_data
+from .train import VARIANTS, TrainConfig, build_loss, compute_losses, make_loader
 
 SETTINGS = {
     "old": {"num_modes": 6, "trim": False, "pack": False},
@@ -72,11 +76,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     if args.study:
-        from pathlib import Path
-
-        from .study import FULL
-        from .study.runner import load_data as load_study_data
-
         data = load_study_data(FULL, Path(args.study))[0]
     else:
         parts = [load_data(path) for path in args.data]

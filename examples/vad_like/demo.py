@@ -5,8 +5,9 @@ On a fresh machine (two CPU cores, no GPU)::
     python -m examples.vad_like.demo            # ~6-9 minutes
     python -m examples.vad_like.demo --quick    # ~1 minute smoke run
 
-1. simulates highway-env episodes of every scenario (train and validation seeds are
-   disjoint; cached, see :func:`examples.vad_like.dataset.generate`);
+1. simulates expert episodes of every scenario of a world (``--world``, highway-env by
+   default; train and validation seeds are disjoint; cached, see
+   :func:`examples.vad_like.data.generate`);
 2. trains the VAD-like planner twice, ``base`` (imitation only, single trajectory head)
    and ``all`` (PGS: MTPS + STPS + NTPS + imitation, Road-Topology-Guided head);
 3. prints the open-loop Markdown table (L2, target-lane accuracy and recall, collision
@@ -25,8 +26,11 @@ from typing import Any
 
 import torch
 
+from .data import generate
+from .episodes import split_seeds
 from .evaluate import evaluate_model, expert_result, format_table, save_figures
 from .train import VARIANTS, TrainConfig, train
+from .worlds import WORLDS, get_world
 
 __all__ = ["main", "run_demo"]
 
@@ -34,12 +38,12 @@ __all__ = ["main", "run_demo"]
 def _data(
     args: argparse.Namespace,
 ) -> tuple[dict[str, dict[str, torch.Tensor]], dict[str, Any]]:
-    from .dataset import generate
-    from .scenarios import SCENARIOS, split_seeds
-
     t0 = time.perf_counter()
-    train_data = generate(SCENARIOS, split_seeds("train", args.train_seeds), workers=args.workers)
-    val_data = generate(SCENARIOS, split_seeds("val", args.val_seeds), workers=args.workers)
+    names = get_world(args.world).SCENARIO_NAMES
+    train_data = generate(
+        args.world, names, split_seeds("train", args.train_seeds), workers=args.workers
+    )
+    val_data = generate(args.world, names, split_seeds("val", args.val_seeds), workers=args.workers)
     info = {
         "data_s": round(time.perf_counter() - t0, 1),
         "train_samples": int(train_data["centerlines"].shape[0]),
@@ -52,6 +56,7 @@ def run_demo(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the demo; return the table, timings and written paths."""
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     p.add_argument("--out", default="outputs", help="directory for runs, table and pictures")
+    p.add_argument("--world", choices=tuple(WORLDS), default="highway", help="the world")
     p.add_argument("--quick", action="store_true", help="~1 minute smoke run")
     p.add_argument("--variants", default="base,all", help="comma-separated variants")
     p.add_argument("--train-seeds", type=int, default=None, help="episodes per scenario")

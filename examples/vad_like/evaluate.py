@@ -36,8 +36,12 @@ from pgs_supervision import (
     stps_targets,
 )
 from pgs_supervision.sat import box_overlap, trajectory_boxes
+from pgs_supervision.viz import save_scene_png
 
-from .model import VADLikePlanner, model_inputs, relevant_lanes
+from .data import simulate_split
+from .model import VADLikePlanner, load_checkpoint, model_inputs, relevant_lanes
+from .samples import load_data
+from .worlds import WORLDS
 
 __all__ = [
     "EvalResult",
@@ -266,8 +270,6 @@ def save_figures(
     Returns:
         The written paths.
     """
-    from pgs_supervision.viz import save_scene_png
-
     model.eval()
     n = min(int(data["centerlines"].shape[0]), max_samples)
     batch = {k: v[:n] for k, v in data.items()}
@@ -323,8 +325,6 @@ def save_figures(
 
 def main(argv: Sequence[str] | None = None) -> str:
     """Evaluate checkpoints on a dataset and print the Markdown table."""
-    from .train import load_checkpoint, load_data, simulate_split
-
     p = argparse.ArgumentParser(description="Open-loop evaluation of VAD-like checkpoints")
     p.add_argument("checkpoints", nargs="+", help="checkpoint.pt files written by train.py")
     src = p.add_mutually_exclusive_group(required=True)
@@ -333,13 +333,14 @@ def main(argv: Sequence[str] | None = None) -> str:
     src.add_argument("--test-seeds", type=int, help="simulate N test episodes per scenario")
     p.add_argument("--figures", default=None, help="directory for PNG scenes")
     p.add_argument("--expert", action="store_true", help="add the expert reference row")
+    p.add_argument("--world", choices=tuple(WORLDS), default="highway", help="for --*-seeds")
     args = p.parse_args(argv)
     if args.data:
         data = load_data(args.data)
     elif args.val_seeds:
-        data = simulate_split("val", args.val_seeds)
+        data = simulate_split("val", args.val_seeds, world=args.world)
     else:
-        data = simulate_split("test", args.test_seeds)
+        data = simulate_split("test", args.test_seeds, world=args.world)
     rows = []
     for path in args.checkpoints:
         model, ckpt = load_checkpoint(path)

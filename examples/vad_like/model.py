@@ -33,6 +33,7 @@ Glossary: B batch, L lanes, P points per polyline, A agents, K agent modes, T st
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
 from typing import Any, NamedTuple
@@ -50,6 +51,7 @@ __all__ = [
     "PlannerOutput",
     "VADLikePlanner",
     "agent_motion_loss",
+    "load_checkpoint",
     "model_inputs",
     "relevant_lanes",
     "synthetic_batch",
@@ -557,6 +559,19 @@ def model_inputs(batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
     return {key: batch[key] for key in MODEL_INPUTS}
 
 
+def load_checkpoint(path: str | os.PathLike[str]) -> tuple[VADLikePlanner, dict[str, Any]]:
+    """Rebuild a trained planner (in eval mode) and return it with the checkpoint dict.
+
+    The checkpoint is the one :func:`examples.vad_like.train.train` writes: the state dict
+    (``model``), the :class:`PlannerConfig` (``config``) and the training configuration.
+    """
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    model = VADLikePlanner(PlannerConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, ckpt
+
+
 class AgentMotionLoss(NamedTuple):
     """Agent motion losses: ``regression`` (winner-takes-all L1) and ``classification``."""
 
@@ -625,7 +640,7 @@ def synthetic_batch(
     it), and an expert trajectory with lateral noise.
 
     Returns:
-        The dict of stacked tensors described in ``examples/vad_like/dataset.py``.
+        The dict of stacked tensors described in ``examples/vad_like/samples.py``.
     """
     g = torch.Generator().manual_seed(seed)
     b, lmax, p, a, t = batch_size, num_lanes, num_points, num_agents, horizon

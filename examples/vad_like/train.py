@@ -79,23 +79,29 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+from tqdm.auto import tqdm
 
-from pgs_supervision import LaneClassCounter, PGSLoss, label_target_lane
+from pgs_supervision import LaneClassCounter, PGSLoss, label_target_lane, stps_loss
 
+from .data import simulate_split
 from .evaluate import EvalResult, predicted_lane
 from .model import (
     PlannerConfig,
     PlannerOutput,
     VADLikePlanner,
     agent_motion_loss,
+    load_checkpoint,
     model_inputs,
     relevant_lanes,
     synthetic_batch,
 )
+from .samples import load_data
+from .worlds import WORLDS
 
 __all__ = [
     "LABELS",
@@ -209,7 +215,7 @@ def with_label(data: Mapping[str, Tensor], label: str) -> Mapping[str, Tensor]:
     """``data`` with ``label``'s trajectories as ``ego_future`` (what the losses read).
 
     Args:
-        data: stacked samples (:mod:`examples.vad_like.dataset` keys).
+        data: stacked samples (:mod:`examples.vad_like.samples` keys).
         label: one of :data:`LABELS`.
 
     Returns:
@@ -396,28 +402,6 @@ def _batch_lane_labels(batch: Mapping[str, Tensor], default_lane_width: float) -
     )
 
 
-def load_data(path: str | os.PathLike[str]) -> dict[str, Tensor]:
-    """Load a dataset dict saved with ``torch.save`` (e.g. a ``generate`` cache file)."""
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    if not isinstance(data, dict) or "centerlines" not in data:
-        raise ValueError(f"{path} does not hold a dataset dict with `centerlines`")
-    return data
-
-
-def simulate_split(
-    split: str, episodes: int, *, workers: int = 2, progress: bool = True
-) -> dict[str, Tensor]:
-    """``episodes`` highway-env episodes per scenario of a seed split (cached on disk).
-
-    See :func:`examples.vad_like.dataset.generate`; the cache makes a second call with the
-    same arguments (in this or another process) a file read.
-    """
-    from .dataset import generate
-    from .scenarios import SCENARIOS, split_seeds
-
-    return generate(SCENARIOS, split_seeds(split, episodes), workers=workers, progress=progress)
-
-
 # --------------------------------------------------------------------------- losses
 
 
@@ -474,8 +458,6 @@ def weighted_imitation(
     ``sum_b w_b sum_t ||plan_bt - gt_bt||_1 / sum_b w_b n_b`` with ``n_b`` the valid steps:
     the :func:`pgs_supervision.stps_loss` mean with every sample counted ``w_b`` times.
     """
-    from pgs_supervision import stps_loss
-
     per_step = stps_loss(plan, gt, gt_mask, reduction="none")
     ok = (target_lane >= 0) & (target_lane < class_weights.numel())
     w = torch.where(
@@ -585,20 +567,11 @@ def count_lane_classes(
 def _seed_everything(seed: int) -> None:
     random.seed(seed)
     torch.manual_seed(seed)
-    try:
-        import numpy as np
-
-        np.random.seed(seed)
-    except ImportError:  # pragma: no cover - numpy is a dependency
-        pass
+    np.random.seed(seed)
 
 
 def _progress(iterable: Any, enabled: bool, **kwargs: Any) -> Any:
     if not enabled:
-        return iterable
-    try:
-        from tqdm.auto import tqdm
-    except ImportError:  # pragma: no cover - tqdm is in the examples extra
         return iterable
     return tqdm(iterable, **kwargs)
 
@@ -837,21 +810,13 @@ def validation_loss(
     return total / max(count, 1)
 
 
-def load_checkpoint(path: str | os.PathLike[str]) -> tuple[VADLikePlanner, dict[str, Any]]:
-    """Rebuild a trained planner (in eval mode) and return it with the checkpoint dict."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    model = VADLikePlanner(PlannerConfig.from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["model"])
-    model.eval()
-    return model, ckpt
-
-
 # --------------------------------------------------------------------------- CLI
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     p.add_argument("--variant", choices=tuple(VARIANTS), default="all")
+    p.add_argument("--world", choices=tuple(WORLDS), default="highway", help="for --train-seeds")
     p.add_argument("--data", help="training set saved with torch.save (dict of tensors)")
     p.add_argument("--val-data", help="validation set for per-epoch metrics (rank 0)")
     p.add_argument(
@@ -893,18 +858,22 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         # the others wait for it at the barrier and read it.
         distributed, rank, _ = _dist_info()
         if rank == 0:
-            train_data = simulate_split("train", args.train_seeds, workers=args.workers)
+            train_data = simulate_split(
+                "train", args.train_seeds, world=args.world, workers=args.workers
+            )
             val_data = (
-                simulate_split("val", args.val_seeds, workers=args.workers)
+                simulate_split("val", args.val_seeds, world=args.world, workers=args.workers)
                 if args.val_seeds
                 else None
             )
         if distributed:
             dist.barrier()
         if rank != 0:
-            train_data = simulate_split("train", args.train_seeds, progress=False)
+            train_data = simulate_split("train", args.train_seeds, world=args.world, progress=False)
             val_data = (
-                simulate_split("val", args.val_seeds, progress=False) if args.val_seeds else None
+                simulate_split("val", args.val_seeds, world=args.world, progress=False)
+                if args.val_seeds
+                else None
             )
     else:
         raise SystemExit("give --train-seeds N, --data PATH or --synthetic N")

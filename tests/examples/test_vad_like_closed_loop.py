@@ -12,20 +12,19 @@ pytest.importorskip("highway_env")
 
 import torch
 from examples.vad_like.closed_loop import (
-    EpisodeConfig,
-    EpisodeResult,
-    LaneKeepPolicy,
     ModelPolicy,
     PolicySpec,
-    ego_to_world,
     evaluate,
     run_episode,
     run_expert,
 )
+from examples.vad_like.episodes import EpisodeConfig, EpisodeResult, split_seeds
 from examples.vad_like.metrics import EpisodeLog
 from examples.vad_like.model import PlannerConfig, VADLikePlanner
-from examples.vad_like.scenarios import SCENARIO_NAMES, scenario_by_name, split_seeds
-from examples.vad_like.sim import make_env, world_to_ego
+from examples.vad_like.worlds.highway.episode import LaneKeepPolicy
+from examples.vad_like.worlds.highway.frames import ego_to_world, world_to_ego
+from examples.vad_like.worlds.highway.scenarios import SCENARIO_NAMES, scenario_by_name
+from examples.vad_like.worlds.highway.sim import expert_branch, make_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -92,8 +91,6 @@ def test_policy_episode_is_deterministic_by_seed() -> None:
 
 @pytest.mark.parametrize("scenario", ["merge", "overtake", "highway", "roundabout"])
 def test_expert_branch_from_the_control_start_is_the_experts_own_future(scenario: str) -> None:
-    from examples.vad_like.sim import expert_branch
-
     sc = scenario_by_name(scenario)
     expert = make_env(sc, 4).unwrapped
     control = make_env(sc, 4, for_control=True)
@@ -109,8 +106,6 @@ def test_expert_branch_from_the_control_start_is_the_experts_own_future(scenario
 
 
 def test_expert_branches_leave_a_closed_loop_episode_alone() -> None:
-    from examples.vad_like.sim import expert_branch
-
     class Branching(LaneKeepPolicy):
         """Lane keeping that also branches the expert at every frame (DAgger labels)."""
 

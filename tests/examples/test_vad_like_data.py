@@ -13,15 +13,14 @@ import torch
 pytest.importorskip("highway_env")
 warnings.filterwarnings("ignore", category=DeprecationWarning, module="gymnasium.*")
 
-from examples.vad_like import dataset, sim  # noqa: E402
-from examples.vad_like.scenarios import (  # noqa: E402
-    SCENARIOS,
-    SPLITS,
-    ExpertNoise,
-    apply_expert_noise,
-    scenario_by_name,
-    split_seeds,
-)
+from examples.vad_like import data, samples  # noqa: E402
+from examples.vad_like.episodes import SPLITS, split_seeds  # noqa: E402
+from examples.vad_like.noise import ExpertNoise, apply_expert_noise  # noqa: E402
+from examples.vad_like.worlds import highway  # noqa: E402
+from examples.vad_like.worlds.highway import data as hdata  # noqa: E402
+from examples.vad_like.worlds.highway import frames, perception, sim  # noqa: E402
+from examples.vad_like.worlds.highway.episode import LaneKeepPolicy  # noqa: E402
+from examples.vad_like.worlds.highway.scenarios import SCENARIOS, scenario_by_name  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -36,12 +35,12 @@ def test_world_to_ego_known_points() -> None:
     # faces -y, so the point 3 m further down is ahead and x - 1 is on its right.
     ego_xy, heading = np.array([10.0, 5.0]), math.pi / 2
     pts = np.array([[10.0, 8.0], [9.0, 5.0], [11.0, 5.0], [10.0, 5.0]])
-    out = sim.world_to_ego(pts, ego_xy, heading)
+    out = frames.world_to_ego(pts, ego_xy, heading)
     np.testing.assert_allclose(out, [[3.0, 0.0], [0.0, -1.0], [0.0, 1.0], [0.0, 0.0]], atol=1e-12)
     np.testing.assert_allclose(
-        sim.vector_to_ego(np.array([0.0, 2.0]), heading), [2.0, 0.0], atol=1e-12
+        frames.vector_to_ego(np.array([0.0, 2.0]), heading), [2.0, 0.0], atol=1e-12
     )
-    assert sim.heading_to_ego(math.pi / 2 + 0.3, heading) == pytest.approx(-0.3)
+    assert frames.heading_to_ego(math.pi / 2 + 0.3, heading) == pytest.approx(-0.3)
 
 
 @pytest.mark.parametrize("angle", [0.0, 0.7, -2.0, 3.0])
@@ -54,10 +53,10 @@ def test_world_to_ego_lane_geometry(angle: float) -> None:
     ego_xy, ego_h = lane.position(s, 0.0), lane.heading_at(s)
     # highway-env's positive lateral offset is right of travel: negative y in the ego frame.
     np.testing.assert_allclose(
-        sim.world_to_ego(lane.position(s, 2.0), ego_xy, ego_h), [0.0, -2.0], atol=1e-9
+        frames.world_to_ego(lane.position(s, 2.0), ego_xy, ego_h), [0.0, -2.0], atol=1e-9
     )
     np.testing.assert_allclose(
-        sim.world_to_ego(lane.position(s + 5.0, -1.0), ego_xy, ego_h), [5.0, 1.0], atol=1e-9
+        frames.world_to_ego(lane.position(s + 5.0, -1.0), ego_xy, ego_h), [5.0, 1.0], atol=1e-9
     )
 
 
@@ -76,11 +75,11 @@ def test_splits_disjoint() -> None:
 @pytest.mark.parametrize("name", [s.name for s in SCENARIOS])
 def test_episode_format(name: str) -> None:
     scenario = short(name)
-    data = dataset.generate_episode(scenario, 1, relabel=True)
+    data = hdata.generate_episode(scenario, 1, relabel=True)
     n = len(data["frame"])
     assert n == 4
-    assert set(data) == set(dataset.keys(relabel=True)) == set(dataset._SHAPES)
-    for key, (shape, dtype) in dataset._SHAPES.items():
+    assert set(data) == set(samples.keys(relabel=True)) == set(samples.SHAPES)
+    for key, (shape, dtype) in samples.SHAPES.items():
         assert data[key].shape == (n, *shape), key
         assert data[key].dtype == np.dtype(dtype), key
         if data[key].dtype.kind == "f":
@@ -103,7 +102,7 @@ def test_episode_format(name: str) -> None:
         k = int(np.flatnonzero(data["agent_future_mask"][:, 0, 0])[0])
         st = data["agent_states"][k, 0]
         moved = data["agent_future"][k, 0, 0] - st[:2]
-        assert np.linalg.norm(moved - st[5:7] * dataset.DT) < 0.5 * np.linalg.norm(st[5:7]) + 1.0
+        assert np.linalg.norm(moved - st[5:7] * samples.DT) < 0.5 * np.linalg.norm(st[5:7]) + 1.0
     expected = {"roundabout", "intersection"}
     assert (data["command"] > 0).all() == (name in expected)
     assert (data["scenario"] == SCENARIOS.index(scenario_by_name(name))).all()
@@ -122,7 +121,7 @@ def test_filter_agrees_with_side_lanes() -> None:
             index = network.get_closest_lane_index(ego.position, ego.heading)
             lat = network.get_lane(index).local_coordinates(ego.position)[1]
             if abs(lat) < 0.5 and abs(ego.heading) < 0.05:
-                lanes = sim.perceive_lanes(env, sim.Perception.exact())
+                lanes = perception.perceive_lanes(env, perception.Perception.exact())
                 pts = torch.from_numpy(lanes.points).float()[None]
                 pmask = torch.from_numpy(lanes.point_mask)[None]
                 rel = targets.filter_relevant_lanes(pts, lane_width=4.0, point_mask=pmask)
@@ -162,7 +161,7 @@ def _lane_offsets(noise: ExpertNoise, frames: int = 12) -> np.ndarray:
     env = sim.make_env(scenario_by_name("highway"), 3, noise=noise, config={"vehicles_count": 1})
     out = []
     for _ in range(frames):
-        obs = sim.observe(env, sim.Perception.exact())
+        obs = perception.observe(env, perception.Perception.exact())
         pts, mask = obs["centerlines"][0], obs["point_mask"][0]
         i = int(np.argmin(np.where(mask, np.abs(pts[:, 0]), np.inf)))
         out.append(float(pts[i, 1]))
@@ -185,11 +184,11 @@ def test_executed_noise_shows_up_in_later_inputs() -> None:
 @pytest.mark.slow
 def test_noisy_labels_deterministic_and_clean_reference() -> None:
     scenario = short("merge")
-    clean = dataset.generate_episode(scenario, 2, noise=ExpertNoise())
+    clean = hdata.generate_episode(scenario, 2, noise=ExpertNoise())
     np.testing.assert_array_equal(clean["ego_future"], clean["ego_future_clean"])
     noise = ExpertNoise(amplitude=0.3, period=2.0, turn_drift=1.0)
-    a = dataset.generate_episode(scenario, 2, noise=noise)
-    b = dataset.generate_episode(scenario, 2, noise=noise)
+    a = hdata.generate_episode(scenario, 2, noise=noise)
+    b = hdata.generate_episode(scenario, 2, noise=noise)
     np.testing.assert_array_equal(a["ego_future"], b["ego_future"])
     offset = np.linalg.norm(a["ego_future"] - a["ego_future_clean"], axis=-1)
     assert offset.max() > 0.05
@@ -205,10 +204,10 @@ def test_clean_branch_labels_reproduce_the_clean_experts_logged_future() -> None
     Every frame's branch of the clean expert drives exactly the future it logged.
     """
     scenario = short("overtake", 6.0)
-    plain = dataset.generate_episode(scenario, 4, noise=ExpertNoise())
-    data = dataset.generate_episode(scenario, 4, noise=ExpertNoise(), relabel=True)
-    assert set(data) == set(dataset.keys(relabel=True)) == {*dataset.KEYS, "ego_future_expert"}
-    assert set(plain) == set(dataset.KEYS)
+    plain = hdata.generate_episode(scenario, 4, noise=ExpertNoise())
+    data = hdata.generate_episode(scenario, 4, noise=ExpertNoise(), relabel=True)
+    assert set(data) == set(samples.keys(relabel=True)) == {*samples.KEYS, "ego_future_expert"}
+    assert set(plain) == set(samples.KEYS)
     assert len(data["frame"]) == len(plain["frame"]) > 0
     np.testing.assert_array_equal(data["ego_future_expert"], data["ego_future"])
 
@@ -217,11 +216,11 @@ def test_clean_branch_labels_reproduce_the_clean_experts_logged_future() -> None
 def test_branch_labels_leave_the_episode_alone_and_recover_from_the_noise() -> None:
     scenario = short("merge", 8.0)
     noise = ExpertNoise(amplitude=1.0, period=4.0, turn_drift=2.5)
-    plain = dataset.generate_episode(scenario, 3, noise=noise)
-    data = dataset.generate_episode(scenario, 3, noise=noise, relabel=True)
+    plain = hdata.generate_episode(scenario, 3, noise=noise)
+    data = hdata.generate_episode(scenario, 3, noise=noise, relabel=True)
     # The branches do not touch the simulated episode (no frame's branch crashed here).
     assert len(data["frame"]) == len(plain["frame"]) > 0
-    for key in dataset.KEYS:
+    for key in samples.KEYS:
         np.testing.assert_array_equal(data[key], plain[key], err_msg=key)
     expert, noisy, centre = data["ego_future_expert"], data["ego_future"], data["ego_future_clean"]
     assert np.abs(expert - noisy).max() > 0.1  # the clean expert drives another future
@@ -240,15 +239,13 @@ def test_policy_episode_frame_zero_is_the_experts_and_labels_follow_the_expert()
     At the start the policy and the expert are in the same state, so perception and label
     of frame 0 agree bit for bit.
     """
-    from examples.vad_like.closed_loop import LaneKeepPolicy
-
     scenario = short("merge", 5.0)
-    data = dataset.generate_policy_episode(LaneKeepPolicy(), scenario, 4)
-    expert = dataset.generate_episode(scenario, 4, noise=ExpertNoise())
-    assert set(data) == set(dataset.keys(relabel=True))
+    data = hdata.generate_policy_episode(LaneKeepPolicy(), scenario, 4)
+    expert = hdata.generate_episode(scenario, 4, noise=ExpertNoise())
+    assert set(data) == set(samples.keys(relabel=True))
     assert len(data["frame"]) == 10
     np.testing.assert_array_equal(data["frame"], np.arange(10))
-    for key in dataset.KEYS:
+    for key in samples.KEYS:
         if key not in ("agent_future", "agent_future_mask", "decision"):
             np.testing.assert_array_equal(data[key][0], expert[key][0], err_msg=key)
     np.testing.assert_array_equal(data["ego_future"], data["ego_future_expert"])
@@ -261,9 +258,11 @@ def test_policy_episode_frame_zero_is_the_experts_and_labels_follow_the_expert()
 
 def test_branch_labels_have_their_own_cache_file(tmp_path) -> None:
     scenario = short("merge", 1.0)
-    plain = dataset.cache_path([scenario], [0, 1], directory=tmp_path)
-    assert dataset.cache_path([scenario], [0, 1], relabel=False, directory=tmp_path) == plain
-    assert dataset.cache_path([scenario], [0, 1], relabel=True, directory=tmp_path) != plain
+    plain = data.cache_path("highway", [scenario], [0, 1], directory=tmp_path)
+    assert (
+        data.cache_path("highway", [scenario], [0, 1], relabel=False, directory=tmp_path) == plain
+    )
+    assert data.cache_path("highway", [scenario], [0, 1], relabel=True, directory=tmp_path) != plain
 
 
 # ------------------------------------------------------------------------------ cache
@@ -271,27 +270,27 @@ def test_branch_labels_have_their_own_cache_file(tmp_path) -> None:
 def test_cache_round_trip(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:
     scenario = short("merge", 1.0)
     kwargs = {"workers": 0, "progress": False, "directory": tmp_path}
-    first = dataset.generate([scenario], [0, 1], **kwargs)
-    path = dataset.cache_path([scenario], [0, 1], directory=tmp_path)
+    first = data.generate("highway", [scenario], [0, 1], **kwargs)
+    path = data.cache_path("highway", [scenario], [0, 1], directory=tmp_path)
     assert path.exists()
     assert first["frame"].shape == (4,)
 
     def fail(*args, **kw):
         raise AssertionError("regenerated instead of reading the cache")
 
-    monkeypatch.setattr(dataset, "generate_episode", fail)
-    second = dataset.generate([scenario], [0, 1], **kwargs)
+    monkeypatch.setattr(highway, "generate_episode", fail)
+    second = data.generate("highway", [scenario], [0, 1], **kwargs)
     assert second.keys() == first.keys()
     for key in first:
         assert torch.equal(first[key], second[key]), key
-    assert dataset.cache_path([scenario], [0, 2], directory=tmp_path) != path
+    assert data.cache_path("highway", [scenario], [0, 2], directory=tmp_path) != path
     with pytest.raises(AssertionError, match="regenerated"):
-        dataset.generate([scenario], [0, 1], noise=ExpertNoise(), **kwargs)
+        data.generate("highway", [scenario], [0, 1], noise=ExpertNoise(), **kwargs)
 
-    ds = dataset.DrivingDataset(first)
+    ds = samples.DrivingDataset(first)
     assert len(ds) == 4
-    batch = dataset.collate([ds[0], ds[3]])
-    assert batch["centerlines"].shape == (2, dataset.MAX_LANES, dataset.POINTS, 2)
+    batch = samples.collate([ds[0], ds[3]])
+    assert batch["centerlines"].shape == (2, samples.MAX_LANES, samples.POINTS, 2)
     assert batch["command"].dtype == torch.long
     assert torch.equal(batch["seed"], torch.tensor([0, 1]))
 
@@ -305,13 +304,16 @@ def test_control_env_matches_expert_start(name: str) -> None:
     ue, uc = expert.unwrapped, control.unwrapped
     np.testing.assert_allclose(uc.vehicle.position, ue.vehicle.position)
     assert uc.pgs_command == ue.pgs_command
-    a, b = sim.observe(expert, sim.Perception.exact()), sim.observe(control, sim.Perception.exact())
+    a, b = (
+        perception.observe(expert, perception.Perception.exact()),
+        perception.observe(control, perception.Perception.exact()),
+    )
     for key in ("centerlines", "lane_mask", "goal", "command"):
         np.testing.assert_allclose(a[key], b[key], atol=1e-5, err_msg=key)
     uc.step(np.array([0.5, 0.0], dtype=np.float32))
-    obs = sim.observe(control)
-    assert obs["centerlines"].shape == (dataset.MAX_LANES, dataset.POINTS, 2)
-    assert obs["agent_states"].shape == (dataset.MAX_AGENTS, 7)
+    obs = perception.observe(control)
+    assert obs["centerlines"].shape == (samples.MAX_LANES, samples.POINTS, 2)
+    assert obs["agent_states"].shape == (samples.MAX_AGENTS, 7)
     assert np.isfinite(obs["goal"]).all()
 
 
@@ -339,8 +341,8 @@ def test_dropping_the_env_observation_changes_no_episode(for_control: bool) -> N
 
 
 def test_to_tensors_keeps_scalar_shapes() -> None:
-    from examples.vad_like.dataset import to_tensors
-
-    out = to_tensors({"command": np.array(2, dtype=np.int64), "goal": np.zeros(2, np.float32)})
+    out = samples.to_tensors(
+        {"command": np.array(2, dtype=np.int64), "goal": np.zeros(2, np.float32)}
+    )
     assert out["command"].shape == ()
     assert out["goal"].shape == (2,)

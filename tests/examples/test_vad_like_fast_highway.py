@@ -12,10 +12,8 @@ import pytest
 pytest.importorskip("highway_env")
 
 import torch
-from examples.vad_like import fast_highway
+from examples.vad_like import closed_loop as cl
 from examples.vad_like.closed_loop import (
-    EpisodeConfig,
-    LaneKeepPolicy,
     ModelPolicy,
     PolicySpec,
     evaluate,
@@ -23,9 +21,14 @@ from examples.vad_like.closed_loop import (
     run_episodes,
     run_expert,
 )
+from examples.vad_like.episodes import EpisodeConfig, split_seeds
 from examples.vad_like.model import PlannerConfig, VADLikePlanner
-from examples.vad_like.scenarios import SCENARIO_NAMES, scenario_by_name, split_seeds
-from examples.vad_like.sim import make_env
+from examples.vad_like.samples import MAX_AGENTS, POINTS
+from examples.vad_like.worlds import highway
+from examples.vad_like.worlds.highway import fast_highway, frames, perception
+from examples.vad_like.worlds.highway.episode import LaneKeepPolicy
+from examples.vad_like.worlds.highway.scenarios import SCENARIO_NAMES, scenario_by_name
+from examples.vad_like.worlds.highway.sim import make_env
 from highway_env.road.lane import StraightLane
 from highway_env.vehicle.kinematics import Vehicle
 from hypothesis import given, settings
@@ -197,10 +200,10 @@ def test_lockstep_episodes_do_not_depend_on_their_group() -> None:
     cfg = EpisodeConfig(duration=3.0, controller="pure_pursuit")
     seeds = split_seeds("test", 3)
     policy = ModelPolicy(model)
-    envs = [make_env(scenario_by_name("overtake"), s, for_control=True) for s in seeds]
-    batched = policy.plan_batch(envs, seeds, [0, 0, 0])
-    for env, seed, plan in zip(envs, seeds, batched, strict=True):
-        alone = policy.plan_batch([env], [seed], [0])[0]
+    episodes = [highway.open_episode("overtake", s, cfg, reference_distance=30.0) for s in seeds]
+    batched = policy.plan_batch(episodes)
+    for episode, plan in zip(episodes, batched, strict=True):
+        alone = policy.plan_batch([episode])[0]
         np.testing.assert_allclose(plan, alone, atol=1e-4)
     group = run_episodes(policy, "overtake", seeds, cfg, reference_distances=[30.0] * 3)
     assert [r.metrics.seed for r in group] == seeds
@@ -223,8 +226,6 @@ def test_evaluate_groups_episodes_and_keeps_their_order() -> None:
     cfg = EpisodeConfig(duration=1.0, controller="pure_pursuit")
     path_model = model
     episodes = [("merge", SEEDS[0]), ("merge", SEEDS[1]), ("highway", SEEDS[0])]
-    import examples.vad_like.closed_loop as cl
-
     cl._MODELS["tiny"] = (path_model, {"variant": "tiny"})
     try:
         results = evaluate(
@@ -245,9 +246,7 @@ def test_evaluate_groups_episodes_and_keeps_their_order() -> None:
 
 # ----------------------------------------------------------------------- perception
 def _naive_crop(network: Any, chain: list[Any], xy: np.ndarray, back: float, ahead: float):
-    # sim._crop_chain as it was, one lane.position call per point (the oracle)
-    from examples.vad_like.sim import POINTS
-
+    # perception._crop_chain as it was, one lane.position call per point (the oracle)
     segs = [network.get_lane(k) for k in chain]
     lengths = np.array([ln.length for ln in segs])
     offsets = np.concatenate([[0.0], np.cumsum(lengths)])
@@ -263,39 +262,37 @@ def _naive_crop(network: Any, chain: list[Any], xy: np.ndarray, back: float, ahe
 
 
 def _naive_agents(env: Any) -> np.ndarray:
-    # the per-agent loop of sim._observe as it was (the oracle)
-    from examples.vad_like import sim
-
+    # the per-agent loop of perception.observe_frame as it was (the oracle)
     u = env.unwrapped
     ego = u.vehicle
-    others = sim.perceivable(u.road, ego)
+    others = perception.perceivable(u.road, ego)
     dist = np.array([np.linalg.norm(v.position - ego.position) for v in others])
-    order = [i for i in np.argsort(dist, kind="stable") if dist[i] <= sim.Perception().agent_range]
-    out = np.zeros((sim.MAX_AGENTS, 7), dtype=np.float32)
-    for slot, i in enumerate(order[: sim.MAX_AGENTS]):
+    order = [
+        i for i in np.argsort(dist, kind="stable") if dist[i] <= perception.Perception().agent_range
+    ]
+    out = np.zeros((MAX_AGENTS, 7), dtype=np.float32)
+    for slot, i in enumerate(order[:MAX_AGENTS]):
         v = others[i]
-        xy = sim.world_to_ego(v.position, ego.position, ego.heading)
-        vel = sim.vector_to_ego(sim._velocity(v), ego.heading)
-        h = sim.heading_to_ego(v.heading, ego.heading)
+        xy = frames.world_to_ego(v.position, ego.position, ego.heading)
+        vel = frames.vector_to_ego(perception._velocity(v), ego.heading)
+        h = frames.heading_to_ego(v.heading, ego.heading)
         out[slot] = (xy[0], xy[1], h, v.LENGTH, v.WIDTH, vel[0], vel[1])
     return out
 
 
 @pytest.mark.parametrize("scenario", ["highway", "merge", "roundabout"])
 def test_perception_equals_the_per_point_and_per_agent_oracles(scenario: str) -> None:
-    from examples.vad_like import sim
-
     env = make_env(scenario_by_name(scenario), SEEDS[0])
     u = env.unwrapped
     for _ in range(6):  # a few frames into the episode: traffic around, curved lanes
         u.step(None)
         ego = u.vehicle
-        for chain in sim.lane_chains(u.road.network):
-            fast = sim._crop_chain(u.road.network, chain, ego.position, 15.0, 45.0)
+        for chain in perception.lane_chains(u.road.network):
+            fast = perception._crop_chain(u.road.network, chain, ego.position, 15.0, 45.0)
             slow = _naive_crop(u.road.network, chain, ego.position, 15.0, 45.0)
             assert fast[1] == slow[1]
             assert fast[0].tobytes() == slow[0].tobytes()
-        got = sim.observe(env, sim.Perception.exact())["agent_states"]
+        got = perception.observe(env, perception.Perception.exact())["agent_states"]
         assert got.tobytes() == _naive_agents(env).tobytes()
 
 

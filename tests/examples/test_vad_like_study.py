@@ -626,26 +626,26 @@ def test_training_with_the_balanced_sampler(tmp_path) -> None:
 def test_static_objects_are_perceived_and_sensed_in_range() -> None:
     pytest.importorskip("highway_env")
     warnings.filterwarnings("ignore", category=DeprecationWarning)
-    from examples.vad_like import sim
-    from examples.vad_like.scenarios import scenario_by_name
+    from examples.vad_like.worlds.highway import perception, sim
+    from examples.vad_like.worlds.highway.scenarios import scenario_by_name
 
     env = sim.make_env(scenario_by_name("merge"), 0)
     u = env.unwrapped
     ego = u.vehicle
     assert u.road.objects, "merge-v0 closes its ramp with an obstacle"
     obstacle = u.road.objects[0]
-    assert obstacle in sim.perceivable(u.road, ego)
+    assert obstacle in perception.perceivable(u.road, ego)
     # the obstacle is far at the start: not perceived, and the expert does not sense it
     far = np.linalg.norm(obstacle.position - ego.position)
     assert far > sim.EXPERT_RANGE
-    obs = sim.observe(env, sim.Perception.exact())
+    obs = perception.observe(env, perception.Perception.exact())
     sizes = obs["agent_states"][obs["agent_mask"]][:, 3:5]
     assert not np.any(np.all(np.isclose(sizes, [obstacle.LENGTH, obstacle.WIDTH]), axis=1))
     # moved 30 m straight ahead of the ego: an agent at (30, 0), at rest, of its size
     obstacle.position = ego.position + 30.0 * np.array(
         [math.cos(ego.heading), math.sin(ego.heading)]
     )
-    obs = sim.observe(env, sim.Perception.exact())
+    obs = perception.observe(env, perception.Perception.exact())
     states = obs["agent_states"][obs["agent_mask"]]
     hit = np.flatnonzero(np.linalg.norm(states[:, :2] - [30.0, 0.0], axis=1) < 1e-3)
     assert len(hit) == 1

@@ -33,8 +33,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from .config import CONTRASTS, FULL, PRIMARY, QUICK, RUNS, Contrast, RunSpec, StudyConfig
-from .runner import jobs, run_study
+from .report import report
+from .runner import jobs, log, run_study
 
 __all__ = [
     "CONTRASTS",
@@ -53,9 +56,6 @@ __all__ = [
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Command-line entry point (see the module docstring)."""
-    from .report import report
-    from .runner import log
-
     p = argparse.ArgumentParser(description="The causal-confusion study (closed loop)")
     p.add_argument("--quick", action="store_true", help="smoke-sized study (a few minutes)")
     p.add_argument("--out", default=None, help="output dir (outputs/study[_quick])")
@@ -68,8 +68,6 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "examples/vad_like for the full study, none for --quick)",
     )
     args = p.parse_args(argv)
-    import torch
-
     torch.set_num_threads(1)
     cfg = QUICK if args.quick else FULL
     out = Path(args.out or ("outputs/study_quick" if args.quick else "outputs/study"))

@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..scenarios import DEFAULT_NOISE, ExpertNoise
+from ..noise import DEFAULT_NOISE, ExpertNoise
 
 __all__ = [
     "ABILITY",
@@ -260,6 +260,7 @@ class StudyConfig:
     """Everything the study's results depend on (written to ``config.json``).
 
     Attributes:
+        world: the world every run trains and drives in (:mod:`examples.vad_like.worlds`).
         train_episodes: ``(scenario, episodes)`` of the training data (``train`` seeds).
         val_episodes: validation episodes per training scenario (early stopping, L2).
         test_episodes: ``(scenario, episodes)`` of the held-out closed-loop test set,
@@ -280,6 +281,7 @@ class StudyConfig:
         bootstrap: bootstrap replicates.
     """
 
+    world: str = "highway"
     train_episodes: tuple[tuple[str, int], ...] = (
         ("highway", 20),
         ("overtake", 100),

@@ -28,9 +28,11 @@ import torch
 
 from pgs_supervision import IGNORE_INDEX, stps_targets
 
-from ..scenarios import SCENARIO_NAMES
+from ..model import model_inputs, relevant_lanes
+from ..train import VARIANTS, TrainConfig, build_loss, load_checkpoint, sample_lane_labels
+from ..worlds import get_world
 from .config import NAMES, StudyConfig
-from .runner import eval_path, load_data, run_dir
+from .runner import episodes_of, eval_path, load_data, run_dir
 
 __all__ = ["RAMP_END", "SLOTS", "diagnose", "summary_lines", "tables"]
 
@@ -42,8 +44,6 @@ _BATCH = 256
 
 
 def _topology_runs(cfg: StudyConfig) -> list[Any]:
-    from ..train import VARIANTS
-
     return [r for r in cfg.runs if VARIANTS[r.variant].head == "topology"]
 
 
@@ -55,15 +55,19 @@ def _ramp_end(val: dict[str, torch.Tensor]) -> torch.Tensor:
     return (val["agent_mask"] & ahead & (speed < 0.5)).any(dim=1)
 
 
-def _groups(val: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+def _groups(val: dict[str, torch.Tensor], names: tuple[str, ...]) -> dict[str, torch.Tensor]:
     sc = val["scenario"]
-    merge = sc == SCENARIO_NAMES.index("merge")
+
+    def index(name: str) -> int:  # -1 (no frame) where the world has no such scenario
+        return names.index(name) if name in names else -1
+
+    merge = sc == index("merge")
     end = _ramp_end(val)
     return {
         "merge_ramp_end": merge & end,
         "merge_other": merge & ~end,
-        "overtake": sc == SCENARIO_NAMES.index("overtake"),
-        "highway": sc == SCENARIO_NAMES.index("highway"),
+        "overtake": sc == index("overtake"),
+        "highway": sc == index("highway"),
     }
 
 
@@ -75,8 +79,6 @@ def _batches(data: dict[str, torch.Tensor]) -> Any:
 
 def _confusion(model: Any, val: dict[str, torch.Tensor], labels: torch.Tensor) -> np.ndarray:
     """(4, 3) counts: rows the label (CURRENT, LEFT, RIGHT, IGNORE), columns the choice."""
-    from ..model import model_inputs
-
     preds = []
     with torch.no_grad():
         for batch in _batches(val):
@@ -91,13 +93,16 @@ def _confusion(model: Any, val: dict[str, torch.Tensor], labels: torch.Tensor) -
     return conf
 
 
-def _ntps(model: Any, variant: Any, val: dict[str, torch.Tensor], cfg_train: Any) -> dict[str, Any]:
+def _ntps(
+    model: Any,
+    variant: Any,
+    val: dict[str, torch.Tensor],
+    cfg_train: Any,
+    names: tuple[str, ...],
+) -> dict[str, Any]:
     """NTPS loss and its descent direction on the supervised plan, per frame group."""
-    from ..model import model_inputs
-    from ..train import build_loss
-
     loss_fn = build_loss(variant, cfg_train, None)
-    groups = _groups(val)
+    groups = _groups(val, names)
     acc = {g: {"frames": 0, "active": 0, "loss": 0.0, "dx": 0.0, "dy": 0.0} for g in groups}
     for start in range(0, len(val["frame"]), _BATCH):
         batch = {k: v[start : start + _BATCH] for k, v in val.items()}
@@ -141,10 +146,10 @@ def _ntps(model: Any, variant: Any, val: dict[str, torch.Tensor], cfg_train: Any
     return acc
 
 
-def _stps(val: dict[str, torch.Tensor], labels: torch.Tensor, radius: float) -> dict[str, Any]:
+def _stps(
+    val: dict[str, torch.Tensor], labels: torch.Tensor, radius: float, names: tuple[str, ...]
+) -> dict[str, Any]:
     """Mean displacement of the STPS target from the expert trajectory, per frame group."""
-    from ..model import relevant_lanes
-
     lanes = relevant_lanes(
         val["centerlines"], val["lane_mask"], val["point_mask"], val["ego_state"]
     )
@@ -152,7 +157,7 @@ def _stps(val: dict[str, torch.Tensor], labels: torch.Tensor, radius: float) -> 
     move = (snapped.points - val["ego_future"]).norm(dim=-1)  # (N, T)
     valid = val["ego_future_mask"].bool()
     res = {}
-    for g, mask in _groups(val).items():
+    for g, mask in _groups(val, names).items():
         m = mask[:, None] & valid
         res[g] = {
             "frames": int(mask.sum()),
@@ -165,8 +170,6 @@ def _stps(val: dict[str, torch.Tensor], labels: torch.Tensor, radius: float) -> 
 
 
 def _closed_loop_slots(cfg: StudyConfig, out: Path) -> dict[str, Any]:
-    from .runner import episodes_of
-
     scenarios = sorted({sc for sc, _ in episodes_of(cfg)})
     res: dict[str, Any] = {}
     for spec in _topology_runs(cfg):
@@ -194,8 +197,6 @@ def diagnose(cfg: StudyConfig, out: Path, *, workers: int = 1) -> dict[str, Any]
 
     Returns None when no topology-head model has finished.
     """
-    from ..train import VARIANTS, TrainConfig, load_checkpoint, sample_lane_labels
-
     runs = [
         (spec, seed)
         for spec in _topology_runs(cfg)
@@ -206,13 +207,14 @@ def diagnose(cfg: StudyConfig, out: Path, *, workers: int = 1) -> dict[str, Any]
         return None
     torch.set_num_threads(max(1, workers))
     _, val = load_data(cfg, out)
+    names = get_world(cfg.world).SCENARIO_NAMES
     labels = sample_lane_labels(val)
     cfg_train = TrainConfig()
     res: dict[str, Any] = {
         "ramp_end_m": RAMP_END,
         "confusion": {},
         "ntps": {},
-        "stps": _stps(val, labels, cfg_train.stps_radius),
+        "stps": _stps(val, labels, cfg_train.stps_radius, names),
         "closed_loop_slots": _closed_loop_slots(cfg, out),
         "class_counts": {},
     }
@@ -224,7 +226,7 @@ def diagnose(cfg: StudyConfig, out: Path, *, workers: int = 1) -> dict[str, Any]
         variant = VARIANTS[spec.variant]
         if variant.w_ntps > 0:
             model.train(False)
-            acc = _ntps(model, variant, val, cfg_train)
+            acc = _ntps(model, variant, val, cfg_train, names)
             res["ntps"].setdefault(spec.name, []).append(acc)
         summary = run_dir(out, spec, seed) / "summary.json"
         if summary.exists() and spec.name not in res["class_counts"]:

@@ -19,6 +19,9 @@ from typing import Any
 
 import numpy as np
 
+from ..closed_loop import ModelPolicy, run_episode
+from ..episodes import EpisodeConfig
+from ..model import load_checkpoint
 from .config import NAMES, StudyConfig
 from .runner import eval_path, run_dir, write_json
 
@@ -121,9 +124,6 @@ def _pick_episode(bundle: dict[str, Any]) -> int | None:
 
 def record_episode(cfg: StudyConfig, out: Path, bundle: dict[str, Any]) -> dict[str, Any] | None:
     """Drive the picked merge episode with each policy's seed-0 model, recorded."""
-    from ..closed_loop import EpisodeConfig, ModelPolicy, run_episode
-    from ..train import load_checkpoint
-
     seed = _pick_episode(bundle)
     specs = {r.name: r for r in cfg.runs}
     if seed is None or any(p not in specs for p in EPISODE_POLICIES):
@@ -138,7 +138,9 @@ def record_episode(cfg: StudyConfig, out: Path, bundle: dict[str, Any]) -> dict[
     )
     if ref is None:
         return None
-    episode_cfg = EpisodeConfig(duration=cfg.duration, controller=cfg.controller, record=True)
+    episode_cfg = EpisodeConfig(
+        duration=cfg.duration, controller=cfg.controller, record=True, world=cfg.world
+    )
     drives = {}
     for p in EPISODE_POLICIES:
         ckpt = run_dir(out, specs[p], 0) / "checkpoint.pt"

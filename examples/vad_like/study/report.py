@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from . import diagnosis, figures
 from .analysis import analyse, collect
 from .config import NAMES, OUTCOMES, PRIMARY, StudyConfig
 from .runner import jobs, log, missing, write_json
@@ -332,12 +333,10 @@ def discussion(bundle: dict[str, Any], res: dict[str, Any], diag: dict[str, Any]
         ]
         out.append(f"- {_name(pol)}, Merging+Overtaking: " + "; ".join(parts) + ".")
     if diag:
-        from .diagnosis import summary_lines
-
         out.append("")
         out.append("### Why PGS_All collides more")
         out.append("")
-        out.extend(summary_lines(diag, res))
+        out.extend(diagnosis.summary_lines(diag, res))
     return "\n".join(out)
 
 
@@ -437,9 +436,7 @@ def results_md(bundle: dict[str, Any], res: dict[str, Any], diag: dict[str, Any]
         tables(bundle, res),
     ]
     if diag:
-        from .diagnosis import tables as diagnosis_tables
-
-        parts += ["", "## Diagnosis tables", "", diagnosis_tables(diag)]
+        parts += ["", "## Diagnosis tables", "", diagnosis.tables(diag)]
     parts += [
         "",
         "## Wall time (written by the study code, `timings.json`)",
@@ -511,8 +508,6 @@ def report(
     read. The diagnosis needs the checkpoints and the data: it is recomputed when they
     are there, else read from ``results/diagnosis.json``.
     """
-    from . import diagnosis, figures
-
     bundle_path = results / "results" / "study.json" if results else None
     diag_path = results / "results" / "diagnosis.json" if results else None
     has_runs = any((out / "eval").glob("*_seed*.json")) if (out / "eval").exists() else False

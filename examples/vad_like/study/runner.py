@@ -16,9 +16,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
-from ..scenarios import split_seeds
-from .config import METRICS, RunSpec, StudyConfig
+from ..closed_loop import PolicySpec, evaluate
+from ..data import generate
+from ..episodes import EpisodeConfig, split_seeds
+from ..evaluate import evaluate_model
+from ..noise import StartPerturbation
+from ..train import TrainConfig, load_checkpoint, train
+from .config import METRICS, NOISE_LEVELS, RunSpec, StudyConfig
 
 __all__ = [
     "ROW_KEYS",
@@ -98,19 +104,13 @@ def episodes_of(cfg: StudyConfig) -> list[tuple[str, int]]:
 
 # ----------------------------------------------------------------------------- data
 def _split(cfg: StudyConfig, out: Path, split: str, workers: int) -> dict[str, Any]:
-    import torch
-
-    from ..dataset import generate
-    from ..scenarios import scenario_by_name
-    from ..sim import StartPerturbation
-    from .config import NOISE_LEVELS
-
     parts = []
     for name, n_train in cfg.train_episodes:
         n = n_train if split == "train" else cfg.val_episodes
         parts.append(
             generate(
-                [scenario_by_name(name)],
+                cfg.world,
+                [name],
                 split_seeds(split, n),
                 noise=NOISE_LEVELS[cfg.noise],
                 perturb=StartPerturbation() if cfg.perturb else None,
@@ -135,18 +135,16 @@ def _compact(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return [{k: r.get(k) for k in ROW_KEYS} for r in rows]
 
 
-def _episode_cfg(cfg: StudyConfig, record: bool = False) -> Any:
-    from ..closed_loop import EpisodeConfig
-
-    return EpisodeConfig(duration=cfg.duration, controller=cfg.controller, record=record)
+def _episode_cfg(cfg: StudyConfig, record: bool = False) -> EpisodeConfig:
+    return EpisodeConfig(
+        duration=cfg.duration, controller=cfg.controller, record=record, world=cfg.world
+    )
 
 
 def _references(
     cfg: StudyConfig, out: Path, workers: int, timer: Timer
 ) -> dict[tuple[str, int], float]:
     """The clean expert (the reference distance) and the lane keeper on every test episode."""
-    from ..closed_loop import PolicySpec, evaluate
-
     episodes = episodes_of(cfg)
     path = out / "eval" / "expert.json"
     if not path.exists():
@@ -182,9 +180,6 @@ def _references(
 
 # ----------------------------------------------------------------------------- one run
 def _train_one(cfg: StudyConfig, out: Path, spec: RunSpec, seed: int) -> dict[str, Any]:
-    from ..evaluate import evaluate_model
-    from ..train import TrainConfig, load_checkpoint, train
-
     train_data, val_data = _DATA["data"]
     directory = run_dir(out, spec, seed)
     model_cfg = {
@@ -245,10 +240,6 @@ def _train_one(cfg: StudyConfig, out: Path, spec: RunSpec, seed: int) -> dict[st
 
 def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[str, Any]:
     """Train one (run, seed) if needed, then drive its closed loop; returns its summary."""
-    import torch
-
-    from ..closed_loop import PolicySpec, evaluate
-
     cfg, out_s, spec, seed, refs_flat = args
     out = Path(out_s)
     torch.set_num_threads(1)
@@ -315,6 +306,8 @@ def _result_fields(cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]
     """
     schedule = ("runs", "seeds", "contrasts", "bootstrap", "lockstep")
     shared = {k: v for k, v in cfg.items() if k not in schedule}
+    # Studies written before there were worlds have no `world`: they drove highway-env.
+    shared.setdefault("world", "highway")
     runs = {
         r["name"]: json.dumps(
             {k: v for k, v in r.items() if k not in ("tier", "seeds")}, sort_keys=True

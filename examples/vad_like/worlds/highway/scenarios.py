@@ -1,11 +1,11 @@
-"""Driving scenarios of the reference VAD-like planner, their seed splits and expert noise.
+"""highway-env's driving scenarios of the reference VAD-like planner.
 
 A :class:`Scenario` is a small frozen description of one kind of episode in
 `highway-env <https://github.com/Farama-Foundation/HighwayEnv>`_: the environment id, the
 configuration overrides, how long frames are sampled, and the few extras the example adds
 on top of the stock environments (a slow or stopped obstacle in the ego lane, the ego on
-the merge ramp, the exit the ego takes). :mod:`examples.vad_like.sim` turns one into a
-live environment with :func:`~examples.vad_like.sim.make_env`.
+the merge ramp, the exit the ego takes). :mod:`.sim` turns one into a live environment with
+:func:`~.sim.make_env`.
 
 Scenarios (index = position in :data:`SCENARIOS`, stored as ``sample["scenario"]``):
 
@@ -20,49 +20,23 @@ id    name          env               what the expert (an IDM/MOBIL ego) does
 4     intersection  intersection-v0   the ego turns left or right or goes straight (seeded)
 ====  ============  ================  ==========================================================
 
-Seed splits (disjoint, the same for every scenario; ``reset(seed=s)`` is deterministic):
-``train`` = 0..99 999, ``val`` = 100 000..100 999, ``test`` = 101 000..101 999.
-
-Expert noise. The paper's point is that expert trajectories carry variation that
-perception does not explain ("unattributable" noise), which plain imitation learns as
-if it were signal. :class:`ExpertNoise` describes it, deterministically per seed; the
-expert ego (:class:`examples.vad_like.sim.ExpertIDM`) *executes* it: its lateral
-controller tracks the lane centre shifted by::
-
-    offset(t) = amplitude * sin(2 pi t / period + phase(seed))   # lateral wobble, m
-              - turn_drift * dheading(t)                         # swing wide on turns, m
-
-(:func:`executed_offset`; positive = left of travel), where ``t`` is the episode time and
-``dheading`` the lane's heading change (rad, counter-clockwise positive) over the next
-``drift_lookahead`` seconds of travel. Because it is driven, the noise is in the inputs of
-later frames (the ego's offset and heading relative to the perceived lanes), which is what
-lets an imitator copy it. All parameters 0 gives the clean expert.
-:func:`apply_expert_noise` is the older label-only form (the offset added to a logged
-future), kept for tests and comparisons.
+Seeds come from the splits of :mod:`examples.vad_like.episodes` (``reset(seed=s)`` is
+deterministic); the expert executes :class:`examples.vad_like.noise.ExpertNoise`.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 __all__ = [
-    "DEFAULT_NOISE",
+    "ABILITY",
     "SCENARIOS",
     "SCENARIO_NAMES",
-    "SPLITS",
-    "ExpertNoise",
     "Obstacle",
     "Scenario",
-    "apply_expert_noise",
-    "executed_offset",
-    "noise_phase",
     "scenario_by_name",
     "scenario_index",
-    "split_seeds",
 ]
 
 
@@ -168,12 +142,15 @@ SCENARIOS: tuple[Scenario, ...] = (
 
 SCENARIO_NAMES: tuple[str, ...] = tuple(s.name for s in SCENARIOS)
 
-SPLITS: dict[str, range] = {
-    "train": range(0, 100_000),
-    "val": range(100_000, 101_000),
-    "test": range(101_000, 102_000),
+ABILITY: dict[str, str | None] = {
+    "highway": None,
+    "overtake": "Overtaking",
+    "merge": "Merging",
+    "roundabout": None,
+    "intersection": "Give Way",
 }
-"""Disjoint seed ranges per split, shared by all scenarios."""
+"""Bench2Drive ability column of each scenario (None: no counterpart). There is no
+braking-lead-vehicle scenario here, so no Emergency Brake column."""
 
 
 def scenario_by_name(name: str) -> Scenario:
@@ -189,99 +166,3 @@ def scenario_index(scenario: Scenario | str) -> int:
     name = scenario if isinstance(scenario, str) else scenario.name
     scenario_by_name(name)
     return SCENARIO_NAMES.index(name)
-
-
-def split_seeds(split: str, count: int, *, start: int = 0) -> list[int]:
-    """The seeds ``start .. start + count - 1`` of ``split`` ("train", "val" or "test").
-
-    Raises:
-        ValueError: unknown split or more seeds than the split holds.
-    """
-    if split not in SPLITS:
-        raise ValueError(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
-    seeds = SPLITS[split]
-    if start < 0 or count < 0 or start + count > len(seeds):
-        raise ValueError(
-            f"split {split!r} holds {len(seeds)} seeds, asked for {start}..{start + count - 1}"
-        )
-    return list(seeds[start : start + count])
-
-
-@dataclass(frozen=True)
-class ExpertNoise:
-    """Unattributable noise added to the expert label (see the module docstring).
-
-    Attributes:
-        amplitude: lateral oscillation amplitude around the logged path, metres (0 = none).
-        period: oscillation period, seconds.
-        turn_drift: lateral drift to the outside of turns per radian of heading change,
-            metres/rad (negative cuts corners; 0 = none).
-        drift_lookahead: seconds of travel over which the executed drift reads the lane's
-            heading change.
-    """
-
-    amplitude: float = 0.0
-    period: float = 4.0
-    turn_drift: float = 0.0
-    drift_lookahead: float = 1.0
-
-    @property
-    def clean(self) -> bool:
-        """True when the noise leaves labels unchanged."""
-        return self.amplitude == 0.0 and self.turn_drift == 0.0
-
-
-DEFAULT_NOISE = ExpertNoise(amplitude=0.4, period=4.0, turn_drift=1.0)
-"""The noise used by default when generating data: 0.4 m wobble, 1 m per rad on turns."""
-
-
-def executed_offset(noise: ExpertNoise, time: float, phase: float, dheading: float) -> float:
-    """The lateral offset (metres, positive = left) the noisy expert steers for at ``time``.
-
-    Args:
-        noise: the noise parameters.
-        time: episode time, seconds.
-        phase: oscillation phase (:func:`noise_phase` of the episode seed).
-        dheading: the lane's counter-clockwise heading change ahead, rad.
-    """
-    if noise.clean:
-        return 0.0
-    wobble = noise.amplitude * math.sin(2.0 * math.pi * time / noise.period + phase)
-    return float(wobble - noise.turn_drift * dheading)
-
-
-def noise_phase(seed: int) -> float:
-    """The seeded oscillation phase of episode ``seed``, radians in [0, 2 pi)."""
-    return float(np.random.default_rng([int(seed), 0x5EED]).uniform(0.0, 2.0 * math.pi))
-
-
-def apply_expert_noise(
-    future: np.ndarray,
-    heading_change: np.ndarray,
-    times: np.ndarray,
-    noise: ExpertNoise,
-    phase: float,
-) -> np.ndarray:
-    """Adds :class:`ExpertNoise` to an expert future in the ego frame.
-
-    Args:
-        future: (T, 2) clean expert future, ego frame (x forward, y left), metres.
-        heading_change: (T,) expert heading at each future point minus the heading at the
-            sample time, radians, counter-clockwise positive.
-        times: (T,) absolute episode time of each future point, seconds.
-        noise: the noise parameters.
-        phase: oscillation phase, radians (:func:`noise_phase` of the episode seed).
-
-    Returns:
-        (T, 2) noisy future (a new array; ``future`` itself when the noise is clean).
-
-    Shape:
-        future (T, 2), heading_change (T,), times (T,) -> (T, 2).
-    """
-    if noise.clean:
-        return future
-    offset = -noise.turn_drift * heading_change
-    if noise.amplitude != 0.0:
-        offset = offset + noise.amplitude * np.sin(2.0 * math.pi * times / noise.period + phase)
-    normal = np.stack([-np.sin(heading_change), np.cos(heading_change)], axis=-1)
-    return (future + offset[:, None] * normal).astype(future.dtype)

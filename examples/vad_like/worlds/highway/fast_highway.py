@@ -12,7 +12,7 @@ difference can enter), so every episode is bit-for-bit the one stock highway-env
 (``tests/examples/test_vad_like_fast_highway.py`` checks whole episodes of every scenario
 with and without, expert and closed loop). Measured on a 2-core AMD EPYC (Zen 3), one
 thread, highway-env 1.12.2: the clean expert's 20 s episodes take about half the time
-(``python -m examples.vad_like.fast_highway`` prints the comparison).
+(``python -m examples.vad_like.worlds.highway.compare_fast`` prints the comparison).
 
 Replaced (each keeps its signature, return values and return types where anything could
 depend on them):
@@ -317,8 +317,8 @@ def install() -> bool:
         if not _State.warned:
             _State.warned = True
             warnings.warn(
-                f"examples.vad_like.fast_highway: highway-env {version} is not one of "
-                f"{SUPPORTED_VERSIONS}; running stock highway-env (slower, same results)",
+                f"examples.vad_like.worlds.highway.fast_highway: highway-env {version} is not "
+                f"one of {SUPPORTED_VERSIONS}; running stock highway-env (slower, same results)",
                 RuntimeWarning,
                 stacklevel=2,
             )
@@ -356,7 +356,7 @@ def disabled() -> Iterator[None]:
     """Run a block on stock highway-env (for A/B checks); restores the previous state.
 
     Inside the block :func:`install` does nothing, so environments built there (by
-    :func:`examples.vad_like.sim.make_env`, which installs) run stock highway-env too.
+    :func:`.sim.make_env`, which installs) run stock highway-env too.
     """
     was = installed()
     uninstall()
@@ -367,40 +367,3 @@ def disabled() -> Iterator[None]:
         _State.suppressed -= 1
         if was:
             install()
-
-
-def _compare(episodes: int = 3) -> None:
-    import time
-
-    from .closed_loop import EpisodeConfig, run_expert
-    from .scenarios import split_seeds
-
-    cfg = EpisodeConfig(duration=20.0, controller="pure_pursuit")
-    seeds = split_seeds("test", episodes)
-    run_expert("merge", seeds[0], cfg)  # warm-up
-    for scenario in ("highway", "merge", "overtake"):
-        times = {}
-        logs = {}
-        for mode in ("stock", "fast"):
-            t0 = time.process_time()  # CPU seconds: robust to a busy machine
-            if mode == "stock":
-                with disabled():
-                    logs[mode] = [
-                        run_expert(scenario, s, cfg).log.position.tobytes() for s in seeds
-                    ]
-            else:
-                install()
-                logs[mode] = [run_expert(scenario, s, cfg).log.position.tobytes() for s in seeds]
-            times[mode] = (time.process_time() - t0) / len(seeds)
-        same = logs["stock"] == logs["fast"]
-        print(
-            f"{scenario:9s} stock {times['stock']:.3f} CPU s/episode  fast {times['fast']:.3f} "
-            f"CPU s/episode  x{times['stock'] / times['fast']:.2f}  identical: {same}"
-        )
-
-
-if __name__ == "__main__":
-    # The package's module, not this __main__ copy: make_env installs that one.
-    from examples.vad_like import fast_highway
-
-    fast_highway._compare()
