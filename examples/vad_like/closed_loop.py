@@ -190,7 +190,8 @@ def run_episodes(
     planner instead of one per episode), and each episode drives its plan for 0.5 s. An
     episode reads and changes only its own state, and its perception errors are seeded by
     its own seed and frame, so its result is :func:`run_episode`'s up to the float rounding
-    of a batched forward pass (a batch of one is bit-identical; tested). One scenario per
+    of a batched forward pass (a batch of one is bit-identical; tested). A world with
+    ``apply_batch`` drives the round's plans in one batched simulation. One scenario per
     call (highway-env's ``intersection`` environment rewrites class attributes that other
     scenarios read).
 
@@ -223,6 +224,7 @@ def run_episodes(
         for s, r in zip(seeds, refs, strict=True)
     ]
     batched = hasattr(policy, "plan_batch")
+    apply_batch = getattr(world, "apply_batch", None)
     if not batched:
         if len(episodes) != 1:
             raise ValueError(
@@ -235,8 +237,11 @@ def run_episodes(
         live = [episodes[i] for i in running]
         plans = policy.plan_batch(live) if batched else [policy.plan(live[0].env, live[0].frame)]
         t0 = time.perf_counter()
-        for episode, plan in zip(live, plans, strict=True):
-            episode.apply(plan)
+        if apply_batch is not None:
+            apply_batch(live, plans)
+        else:
+            for episode, plan in zip(live, plans, strict=True):
+                episode.apply(plan)
         if stage_s is not None:
             stage_s["simulate"] = stage_s.get("simulate", 0.0) + time.perf_counter() - t0
         still = []

@@ -96,6 +96,8 @@ class EpisodeResult:
             frames without a valid slot; None otherwise.
         crash_with: what the first collision was with (``"vehicle"`` or ``"obstacle"``);
             None without a collision.
+        infractions: (worlds that count them) infraction events per kind, e.g. the CARLA
+            world's Bench2Drive infractions; None otherwise.
     """
 
     log: EpisodeLog
@@ -108,10 +110,14 @@ class EpisodeResult:
     lanes: list[np.ndarray] = field(default_factory=list)
     slots: list[int] | None = None
     crash_with: str | None = None
+    infractions: dict[str, float] | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        """JSON-friendly summary: metrics, b2d_success, policy, progress, wall time, slots."""
-        return {
+        """JSON-friendly summary: metrics, b2d_success, policy, progress, wall time, slots.
+
+        ``infractions`` is included only where the world counts them.
+        """
+        out = {
             **self.metrics.as_dict(),
             "b2d_success": self.b2d_success,
             "policy": self.policy,
@@ -120,3 +126,6 @@ class EpisodeResult:
             "slots": self.slots,
             "crash_with": self.crash_with,
         }
+        if self.infractions is not None:
+            out["infractions"] = dict(self.infractions)
+        return out

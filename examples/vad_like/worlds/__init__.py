@@ -22,6 +22,14 @@ Worlds:
 
 * ``highway`` (:mod:`.highway`): highway-env's roads (highway, overtake, merge,
   roundabout, intersection) and its IDM/MOBIL expert.
+* ``carla`` (:mod:`.carla`): CARLA's Town06 from the Lanelet2 maps shipped with
+  torchdrivesim (merge, overtake, cut-in, traffic light), an IDM/MOBIL expert with
+  merges and lights, torchdrivesim's batched bicycle model, Bench2Drive's scoring.
+
+A world may also supply ``apply_batch(episodes, plans)``: drive several of its episodes'
+plans for 0.5 s together (one batched simulation per step), with each episode's result
+what :meth:`Episode.apply` alone gives; :func:`..closed_loop.run_episodes` uses it where
+it exists.
 """
 
 from __future__ import annotations
@@ -154,6 +162,7 @@ class World(Protocol):
 
 WORLDS: dict[str, str] = {
     "highway": "examples.vad_like.worlds.highway",
+    "carla": "examples.vad_like.worlds.carla",
 }
 """World name -> the module that implements :class:`World`."""
 
