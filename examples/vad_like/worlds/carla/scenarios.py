@@ -49,7 +49,7 @@ from .town import (
     straight_on,
     turn,
 )
-from .world import CarlaWorld, light_controller
+from .world import CarlaWorld, light_controller, path_stops
 
 __all__ = [
     "ABILITY",
@@ -90,7 +90,7 @@ class CarlaScenario:
 
 
 SCENARIOS: tuple[CarlaScenario, ...] = (
-    CarlaScenario("merge", "Merging", "Town06", 22.0, 120.0, (9.0, 11.0), 5),
+    CarlaScenario("merge", "Merging", "Town06", 24.0, 120.0, (9.0, 11.0), 5),
     CarlaScenario("overtake", "Overtaking", "Town06", 20.0, 170.0, (11.0, 13.0), 4),
     CarlaScenario("cut_in", "Emergency_Brake", "Town06", 16.0, 150.0, (11.0, 13.0), 3),
     CarlaScenario("traffic_light", "Traffic_Signs", "Town06", 28.0, 110.0, (8.0, 10.0), 4),
@@ -315,6 +315,12 @@ def build_world(
     else:
         start = float(rng.uniform(5.0, 15.0))
     end = min(start + sc.route, route_path.length - 5.0)
+    if sc.name == "traffic_light":
+        # the route ends before the next junction's stop line (a queue there is another
+        # scenario)
+        beyond = [s for s, _ in path_stops(town, route_path) if s > site.key + 1.0]
+        if beyond:
+            end = min(end, beyond[0] - 25.0)
     ego_driver = Driver(
         Path(town, lanes),
         v0,
@@ -399,10 +405,10 @@ def build_world(
     )
     world.route_length = world.route.length - world.route_s
     if sc.name == "traffic_light" and world.lights is not None:
-        # the ego's light turns green between 4 s before and 6 s after the ego could
-        # reach the stop line: green on arrival, or red and a wait of up to about 6 s
+        # the ego's light turns green between 4 s before and 4 s after the ego could
+        # reach the stop line: green on arrival, or red and a wait of up to about 4 s
         arrive = (site.key - start) / max(v0, 1.0)
-        _green_at(world.lights, str(site.other), arrive + float(rng.uniform(-4.0, 6.0)))
+        _green_at(world.lights, str(site.other), arrive + float(rng.uniform(-4.0, 4.0)))
     return world
 
 

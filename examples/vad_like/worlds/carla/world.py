@@ -41,6 +41,7 @@ __all__ = [
     "StepRecord",
     "arrival_time",
     "light_controller",
+    "path_stops",
     "step_worlds",
 ]
 
@@ -139,20 +140,8 @@ class CarlaWorld:
         return self.lights.current_state.get(actor_id, TrafficLightState.none)
 
     def path_stops(self, path: Path) -> list[tuple[float, str]]:
-        """The traffic-light stop lines on ``path``: (arc length, light id), found once."""
-        if "stops" not in path.cache:
-            stops = []
-            for sl in self.town.stoplines:
-                hit = np.flatnonzero(path.lanelet == sl.lanelet)
-                if sl.kind != "traffic_light" or not len(hit):
-                    continue
-                # only a lanelet the path runs to its end (a trimmed route may stop short)
-                last = int(hit[-1])
-                end = self.town.centerlines[sl.lanelet][-1]
-                if np.linalg.norm(path.xy[min(last + 1, len(path.xy) - 1)] - end) < 1.5:
-                    stops.append((path.end_of(sl.lanelet) or 0.0, sl.actor_id))
-            path.cache["stops"] = sorted(stops)
-        return path.cache["stops"]
+        """The traffic-light stop lines on ``path`` (:func:`path_stops`)."""
+        return path_stops(self.town, path)
 
     # ---------------------------------------------------------------- decisions
     def _leader(self, i: int, path: Path, s: float) -> tuple[float, float, int]:
@@ -410,6 +399,26 @@ class CarlaWorld:
         hit = box_overlap(boxes[:, None], boxes[None, :]).numpy()
         np.fill_diagonal(hit, False)
         return hit
+
+
+def path_stops(town: Town, path: Path) -> list[tuple[float, str]]:
+    """The traffic-light stop lines on ``path``: (arc length, light id), found once.
+
+    Only those at the end of a lanelet the path runs to its end (a trimmed route may
+    stop short of one).
+    """
+    if "stops" not in path.cache:
+        stops = []
+        for sl in town.stoplines:
+            hit = np.flatnonzero(path.lanelet == sl.lanelet)
+            if sl.kind != "traffic_light" or not len(hit):
+                continue
+            last = int(hit[-1])
+            end = town.centerlines[sl.lanelet][-1]
+            if np.linalg.norm(path.xy[min(last + 1, len(path.xy) - 1)] - end) < 1.5:
+                stops.append((path.end_of(sl.lanelet) or 0.0, sl.actor_id))
+        path.cache["stops"] = sorted(stops)
+    return path.cache["stops"]
 
 
 def arrival_time(distance: float, v: float, v0: float, a: float) -> float:

@@ -1,0 +1,81 @@
+"""Tests of the CARLA world's expert: it drives every scenario, stops at red, executes noise."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torchdrivesim")
+pytest.importorskip("lanelet2")
+
+from examples.vad_like.episodes import EpisodeConfig, split_seeds
+from examples.vad_like.noise import DEFAULT_NOISE
+from examples.vad_like.worlds import get_world
+from examples.vad_like.worlds.carla.scenarios import SCENARIO_NAMES, build_world, sites
+from examples.vad_like.worlds.carla.world import path_stops, step_worlds
+from torchdrivesim.traffic_lights import TrafficLightState
+
+CFG = EpisodeConfig(world="carla", controller="pure_pursuit", duration=20.0)
+
+
+@pytest.mark.parametrize("scenario", SCENARIO_NAMES)
+def test_expert_completes_its_routes_without_infractions(scenario: str) -> None:
+    world = get_world("carla")
+    for seed in [*split_seeds("test", 2), *split_seeds("train", 1)]:
+        result = world.run_expert(scenario, seed, CFG)
+        assert result.infractions == {}, (seed, result.infractions)
+        assert result.b2d_success, (seed, result.metrics.route_completion)
+        assert result.metrics.driving_score == pytest.approx(100.0)
+        assert result.metrics.success
+        assert not result.log.collision.any()
+
+
+def test_every_scenario_has_sites() -> None:
+    for name in SCENARIO_NAMES:
+        assert len(sites("Town06", "overtake" if name == "cut_in" else name)) >= 3, name
+
+
+def _hold_red(world: object, actor: str) -> None:
+    lights = world.lights  # type: ignore[attr-defined]
+    for k, fsm in enumerate(lights.traffic_fsms):
+        reds = [
+            i
+            for i, st in enumerate(fsm.states)
+            if actor in st.actor_states and st.actor_states[actor] == TrafficLightState.red
+        ]
+        if reds:
+            machines = [
+                [m.current_state.sequence_number, m.time_remaining] for m in lights.traffic_fsms
+            ]
+            machines[k] = [reds[0], 1e6]
+            lights.set_to(machines)
+            return
+    raise AssertionError(f"light {actor} is never red")
+
+
+def test_expert_stops_at_a_red_light() -> None:
+    seed = split_seeds("test", 1)[0]
+    world = build_world("traffic_light", seed)
+    stops = [(s, a) for s, a in path_stops(world.town, world.route) if s > world.route_s + 5.0]
+    s_stop, actor = stops[0]
+    _hold_red(world, actor)
+    for _ in range(250):
+        step_worlds([world])
+    assert world.route_s < s_stop
+    assert world.v[0] < 0.2  # standing at the line
+    assert s_stop - world.route_s < 12.0
+    assert not any(r.red_light for r in world.records)
+
+
+def test_expert_executes_its_noise() -> None:
+    seed = split_seeds("test", 1)[0]
+    lateral = {}
+    for label, noise in (("clean", None), ("noisy", DEFAULT_NOISE)):
+        world = build_world("cut_in", seed, noise=noise)
+        lat = []
+        for _ in range(60):
+            step_worlds([world])
+            lat.append(world.ego.lat)
+        lateral[label] = np.array(lat)
+    assert np.abs(lateral["clean"]).max() < 0.15
+    assert 0.2 < np.abs(lateral["noisy"]).max() < 0.6
