@@ -1,4 +1,4 @@
-"""Tests of the CARLA world's expert: it drives every scenario, stops at red, executes noise."""
+"""Tests of the CARLA world's expert: every scenario, red lights, making way, executed noise."""
 
 from __future__ import annotations
 
@@ -8,9 +8,11 @@ import pytest
 pytest.importorskip("torchdrivesim")
 pytest.importorskip("lanelet2")
 
+from examples.vad_like.closed_loop import run_episode
 from examples.vad_like.episodes import EpisodeConfig, split_seeds
 from examples.vad_like.noise import DEFAULT_NOISE
 from examples.vad_like.worlds import get_world
+from examples.vad_like.worlds.carla.episode import LaneKeepPolicy
 from examples.vad_like.worlds.carla.scenarios import SCENARIO_NAMES, build_world, sites
 from examples.vad_like.worlds.carla.world import path_stops, step_worlds
 from torchdrivesim.traffic_lights import TrafficLightState
@@ -32,7 +34,7 @@ def test_expert_completes_its_routes_without_infractions(scenario: str) -> None:
 
 def test_every_scenario_has_sites() -> None:
     for name in SCENARIO_NAMES:
-        assert len(sites("Town06", "overtake" if name == "cut_in" else name)) >= 3, name
+        assert len(sites("Town06", name)) >= 3, name
 
 
 def _hold_red(world: object, actor: str) -> None:
@@ -79,3 +81,22 @@ def test_expert_executes_its_noise() -> None:
         lateral[label] = np.array(lat)
     assert np.abs(lateral["clean"]).max() < 0.15
     assert 0.2 < np.abs(lateral["noisy"]).max() < 0.6
+
+
+def test_expert_makes_way_for_an_emergency_vehicle() -> None:
+    seed = split_seeds("test", 1)[0]
+    world = build_world("give_way", seed)
+    rescue = next(j for j, d in enumerate(world.drivers) if d.emergency)
+    assert world._behind(0, rescue, 20.0)  # it starts well behind the ego
+    yielded = False
+    for _ in range(200):
+        step_worlds([world])
+        yielded |= world.ego.yielding
+    assert yielded
+    assert world._behind(rescue, 0, 0.0)  # it got past
+    assert sum(r.blocking for r in world.records) * 0.1 < 2.0
+    # a driver blind to it holds it up: Bench2Drive's yield infraction
+    result = run_episode(LaneKeepPolicy(), "give_way", seed, CFG, reference_distance=1.0)
+    assert result.infractions == {"yield_emergency_vehicle_infractions": 1}
+    assert result.metrics.driving_score == pytest.approx(70.0)
+    assert not result.b2d_success

@@ -151,6 +151,28 @@ def test_driving_score_hand_cases() -> None:
     assert many.infractions["outside_route_lanes"] == pytest.approx(5.0)
     assert many.driving_score == pytest.approx(100.0 * 0.60**3 * 0.95)
     assert many.completed and not many.success
+    # holding up an emergency vehicle for 2 s or more: one event, x 0.70
+    held = route_score(
+        route_length=100.0,
+        progress=100.0,
+        completed=True,
+        partners=[],
+        red_light=[],
+        outside_distance=0.0,
+        blocked_s=2.0,
+    )
+    assert held.infractions == {"yield_emergency_vehicle_infractions": 1}
+    assert held.driving_score == pytest.approx(70.0)
+    brief = route_score(
+        route_length=100.0,
+        progress=100.0,
+        completed=True,
+        partners=[],
+        red_light=[],
+        outside_distance=0.0,
+        blocked_s=1.9,
+    )
+    assert brief.success
     with pytest.raises(ValueError, match="route_length"):
         route_score(
             route_length=0.0,

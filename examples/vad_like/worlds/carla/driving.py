@@ -14,7 +14,9 @@ frame) and decides, every simulation step (0.1 s):
   vehicle on the other branch that will reach the merge point before it plus a time gap
   as a leader placed at its own distance to the merge point;
 * **lane changes with gap acceptance** (MOBIL's safety and incentive criteria, Kesting,
-  Treiber & Helbing 2007): to pass a slow or stopped leader, and back once past it;
+  Treiber & Helbing 2007): to pass a slow or stopped leader, and back once past it; and
+  (safety criterion only) out of the way of an emergency vehicle coming up behind in its
+  lane, and back once it has passed;
 * **lateral control** -- pure pursuit of the path, shifted sideways by the executed
   :class:`examples.vad_like.noise.ExpertNoise` offset (a wobble and a drift outwards in
   turns), so the noise is driven and shows in later frames' inputs.
@@ -237,6 +239,8 @@ class Driver:
         s, lat: its arc length and lateral offset (left positive) on ``path``.
         leader: the vehicle it followed at its last decision (-1: none); a driver does
             not give way at a merge to a vehicle that follows it.
+        emergency: an emergency vehicle (it ignores lights; others make way for it).
+        yielding: the driver left its lane to let the vehicle ``passing`` go by.
     """
 
     path: Path
@@ -254,6 +258,8 @@ class Driver:
     s: float = 0.0
     lat: float = 0.0
     leader: int = -1
+    emergency: bool = False
+    yielding: bool = False
 
     def offset(self, time: float, speed: float) -> float:
         """The executed noise offset now, metres, positive = left of travel."""

@@ -227,6 +227,7 @@ class CarlaEpisode:
                 "_xy": xy.copy(),
                 "_partners": frozenset(rec.partners) if rec is not None else frozenset(),
                 "_red": bool(rec.red_light) if rec is not None else False,
+                "_blocking": bool(rec.blocking) if rec is not None else False,
             }
         )
 
@@ -279,6 +280,7 @@ class CarlaEpisode:
             partners=[r["_partners"] for r in self.records],
             red_light=[r["_red"] for r in self.records],
             outside_distance=self.outside_distance,
+            blocked_s=DT_SIM * sum(r["_blocking"] for r in self.records),
         )
         n = len(log)
         dt = np.full(n, DT_SIM)

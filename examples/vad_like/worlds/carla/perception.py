@@ -36,7 +36,13 @@ GOAL_DISTANCE = 40.0
 LANE_WIDTH = 3.5
 """The lane width where the ego is on no lanelet, and the spurious lanes' unit, metres."""
 
-COMMAND: dict[str, int] = {"merge": 0, "overtake": 0, "cut_in": 0, "traffic_light": 3}
+COMMAND: dict[str, int] = {
+    "merge": 0,
+    "overtake": 0,
+    "cut_in": 0,
+    "give_way": 0,
+    "traffic_light": 3,
+}
 """Each scenario's route command (index into :data:`examples.vad_like.samples.COMMANDS`):
 follow the lane, or straight on through the junction."""
 

@@ -18,12 +18,17 @@ id    name           ability          the episode
                                       beside; the ego passes when the gap allows and returns
 2     cut_in         Emergency_Brake  a faster vehicle in the lane beside overtakes the ego
                                       and cuts in 6-12 m ahead of it, then brakes
-3     traffic_light  Traffic_Signs    the ego drives straight through a signalised junction;
+3     give_way       Give_Way         an emergency vehicle (6-9 m/s faster, it runs lights)
+                                      comes up behind in the ego's lane; the ego makes way to
+                                      the lane on its left and returns once it has passed
+                                      (Bench2Drive's YieldToEmergencyVehicle)
+4     traffic_light  Traffic_Signs    the ego drives straight through a signalised junction;
                                       its light's phase is drawn from the seed
 ====  =============  ===============  =========================================================
 
-Not here (yet): give way at unsignalised junctions and unprotected turns (the driver
-does not resolve crossing conflicts inside junctions, only merges), two-way roads with
+Not here (yet): give way at unsignalised junctions and unprotected turns, Bench2Drive's
+other Give_Way scenario (InvadingTurn; the driver does not resolve crossing conflicts
+inside junctions, only merges), two-way roads with
 oncoming traffic for overtaking, pedestrians, stop signs (their sites are left out).
 """
 
@@ -93,6 +98,7 @@ SCENARIOS: tuple[CarlaScenario, ...] = (
     CarlaScenario("merge", "Merging", "Town06", 24.0, 120.0, (9.0, 11.0), 5),
     CarlaScenario("overtake", "Overtaking", "Town06", 20.0, 170.0, (11.0, 13.0), 4),
     CarlaScenario("cut_in", "Emergency_Brake", "Town06", 16.0, 150.0, (11.0, 13.0), 3),
+    CarlaScenario("give_way", "Give_Way", "Town06", 20.0, 170.0, (10.0, 12.0), 3),
     CarlaScenario("traffic_light", "Traffic_Signs", "Town06", 28.0, 110.0, (8.0, 10.0), 4),
 )
 """The scenario list; ``sample["scenario"]`` indexes it."""
@@ -215,6 +221,7 @@ _FINDERS: dict[str, Callable[[Town], list[Site]]] = {
     "merge": _merge_sites,
     "overtake": _lane_sites,
     "cut_in": _lane_sites,
+    "give_way": _lane_sites,
     "traffic_light": _light_sites,
 }
 
@@ -302,7 +309,7 @@ def build_world(
     sc = scenario_by_name(scenario) if isinstance(scenario, str) else scenario
     town = load_town(sc.town)
     rng = np.random.default_rng([int(seed), 0xCA71A])
-    found = sites(sc.town, "overtake" if sc.name == "cut_in" else sc.name)
+    found = sites(sc.town, sc.name)
     site = found[int(rng.integers(len(found)))]
     lay = _Layout(town)
     v0 = float(rng.uniform(*sc.speed))
@@ -382,6 +389,14 @@ def build_world(
         # the lane beside is clear far enough ahead for the cut-in vehicle to pass the ego
         lay.traffic(side_lanes, sc.traffic, rng, ego_xy, v0 * 1.3, (110.0, 200.0))
         lay.traffic(lanes, 1, rng, ego_xy, v0 * 1.1, (80.0, 130.0))
+    elif sc.name == "give_way":
+        back = Path(town, back_from(town, lanes[0], 80.0) + lanes[1:])
+        s_back, _, _ = back.project(ego_xy)
+        fast = v0 + float(rng.uniform(6.0, 9.0))
+        rescue = Driver(back, fast, lane_changes=False, emergency=True)
+        lay.add(back, s_back - float(rng.uniform(35.0, 50.0)), fast, rescue, (5.5, 2.1))
+        left = town.neighbour(route_path.lanelet_at(start), ego_xy, +1)
+        lay.traffic(straight_on(town, left, 400.0), sc.traffic, rng, ego_xy, v0, (60.0, 200.0))
     elif sc.name == "traffic_light":
         lay.traffic(lanes, 2, rng, ego_xy, v0, (20.0, 60.0))
         left = town.neighbour(route_path.lanelet_at(start), ego_xy, +1)

@@ -14,15 +14,17 @@ in Bench2Drive). A route is *successful* (Bench2Drive's ``merge_route_json.py``)
 end is reached and it has no infraction other than the minimum-speed one.
 
 What this world can produce: collisions with vehicles (moving or parked: both are
-vehicles in CARLA), red lights, driving outside the lanes. It has no pedestrians, no
-static layout to hit, no stop signs on its routes, no emergency vehicles and no scenario
-timeouts, so those factors never apply here (they are listed for completeness).
+vehicles in CARLA), red lights, not yielding to an emergency vehicle, driving outside the
+lanes. It has no pedestrians, no static layout to hit, no stop signs on its routes and no
+scenario timeouts, so those factors never apply here (they are listed for completeness).
 
 Counting (:func:`route_score`): a collision event is a step where the ego touches a
 vehicle it did not touch in the step before (each new partner counts, as CARLA's
 collision test does per other actor); a red light is a step in which the ego's centre
 crosses a stop line whose light is red; the outside percentage is the distance the ego
-travelled while outside its lanes over the route's length.
+travelled while outside its lanes over the route's length; not yielding is one event
+when the ego held an emergency vehicle up (it followed the ego at under 80 % of its
+desired speed) for :data:`BLOCKING_LIMIT` seconds or more in all.
 """
 
 from __future__ import annotations
@@ -30,7 +32,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["PENALTIES", "RouteScore", "route_score"]
+__all__ = ["BLOCKING_LIMIT", "PENALTIES", "RouteScore", "route_score"]
+
+BLOCKING_LIMIT = 2.0
+"""Seconds of holding up an emergency vehicle that make a yield infraction."""
 
 PENALTIES: dict[str, float] = {
     "collisions_pedestrian": 0.50,
@@ -75,6 +80,7 @@ def route_score(
     partners: Sequence[frozenset[int]],
     red_light: Sequence[bool],
     outside_distance: float,
+    blocked_s: float = 0.0,
 ) -> RouteScore:
     """Score one route (see the module docstring).
 
@@ -85,6 +91,7 @@ def route_score(
         partners: per step, the vehicles the ego's box overlaps.
         red_light: per step, the ego crossed a red light's stop line.
         outside_distance: metres travelled while outside the lanes.
+        blocked_s: seconds the ego held up an emergency vehicle.
 
     Returns:
         :class:`RouteScore`.
@@ -99,13 +106,17 @@ def route_score(
     reds = int(sum(bool(r) for r in red_light))
     outside = min(100.0, 100.0 * max(0.0, outside_distance) / route_length)
     rc = 100.0 if completed else min(100.0, max(0.0, 100.0 * progress / route_length))
+    yields = int(blocked_s >= BLOCKING_LIMIT)
     penalty = PENALTIES["collisions_vehicle"] ** collisions * PENALTIES["red_light"] ** reds
+    penalty *= PENALTIES["yield_emergency_vehicle_infractions"] ** yields
     penalty *= 1.0 - outside / 100.0
     infractions: dict[str, float] = {}
     if collisions:
         infractions["collisions_vehicle"] = collisions
     if reds:
         infractions["red_light"] = reds
+    if yields:
+        infractions["yield_emergency_vehicle_infractions"] = yields
     if outside > 0:
         infractions["outside_route_lanes"] = outside
     return RouteScore(

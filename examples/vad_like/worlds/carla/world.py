@@ -62,6 +62,8 @@ class StepRecord:
         red_light: the ego crossed a stop line whose light was red in this step.
         outside: the ego's centre is outside the driving lanes (more than 0.5 m from
             every lanelet) or in a lane running the other way.
+        blocking: the ego holds up an emergency vehicle (it follows the ego at under 80 %
+            of its desired speed).
     """
 
     collision: bool = False
@@ -69,6 +71,7 @@ class StepRecord:
     red_light: bool = False
     outside: bool = False
     partners: tuple[int, ...] = ()
+    blocking: bool = False
 
 
 @dataclass
@@ -228,9 +231,17 @@ class CarlaWorld:
             return
         v = float(self.v[i])
         if d.home is not None:
-            passed = d.passing < 0 or self._behind(i, d.passing, 8.0)
+            if d.yielding:  # back once the emergency vehicle is well ahead
+                passed = d.passing < 0 or self._behind(d.passing, i, 8.0)
+            else:
+                passed = d.passing < 0 or self._behind(i, d.passing, 8.0)
             if passed:
                 self._try_change(i, d, -1, home=True)
+            return
+        rescue = self._emergency_behind(i, d)
+        if rescue >= 0:  # make way: to the left (the sites have a lane there)
+            if self._try_change(i, d, +1, home=False, passing=rescue, need_gain=False):
+                d.yielding = True
             return
         # a parked vehicle, or one that wants to drive slowly (not one held up by a light
         # or a queue: its own desired speed says which)
@@ -243,6 +254,19 @@ class CarlaWorld:
         if slow and v < d.v0:  # pass on the left only (right-hand traffic)
             self._try_change(i, d, +1, home=False, passing=lead)
 
+    def _emergency_behind(self, i: int, d: Driver) -> int:
+        """An emergency vehicle coming up behind in this driver's lane within 60 m, or -1."""
+        for j, other in enumerate(self.drivers):
+            if j == i or not other.emergency or float(self.v[j]) <= float(self.v[i]):
+                continue
+            if np.linalg.norm(self.xy[j] - self.xy[i]) > SENSING_RANGE:
+                continue
+            sj, latj, _ = d.path.project_many(self.xy[j : j + 1], max(d.s - 60.0, 0.0), 60.0)
+            half = 0.5 * self.town.width_at(d.path.lanelet_at(d.s), self.xy[i])
+            if float(sj[0]) < d.s and abs(float(latj[0])) < half:
+                return j
+        return -1
+
     def _behind(self, i: int, j: int, margin: float) -> bool:
         """Whether vehicle ``j`` is more than ``margin`` metres behind ``i``."""
         fwd = np.array([math.cos(self.yaw[i]), math.sin(self.yaw[i])])
@@ -250,7 +274,21 @@ class CarlaWorld:
             margin + 0.5 * (self.size[i, 0] + self.size[j, 0])
         )
 
-    def _try_change(self, i: int, d: Driver, side: int, *, home: bool, passing: int = -1) -> bool:
+    def _try_change(
+        self,
+        i: int,
+        d: Driver,
+        side: int,
+        *,
+        home: bool,
+        passing: int = -1,
+        need_gain: bool = True,
+    ) -> bool:
+        """Change lanes to ``side`` if the gaps allow it (MOBIL); True when it does.
+
+        ``home``: back to the lane it left (no incentive needed); ``need_gain``: the new
+        leader must let it accelerate by ``gain`` (passing), not when making way.
+        """
         lanelet = d.path.lanelet_at(d.s)
         target = self.town.neighbour(lanelet, self.xy[i], side)
         if target < 0 or self.town.junction[target] != self.town.junction[lanelet]:
@@ -272,7 +310,8 @@ class CarlaWorld:
                 if sjj >= s_new:  # ahead: a safe gap, and a gain unless going home
                     if gap < max(p.s0, 0.6 * v):
                         return False
-                    if not home and idm_accel(v, d.v0, gap, v - float(self.v[j]), p) < p.gain:
+                    gain = idm_accel(v, d.v0, gap, v - float(self.v[j]), p)
+                    if not home and need_gain and gain < p.gain:
                         return False
                 else:  # behind: it must not have to brake harder than b_safe
                     rear = s_new - sjj - 0.5 * (self.size[i, 0] + self.size[j, 0])
@@ -282,6 +321,7 @@ class CarlaWorld:
                         return False
         d.home = None if home else d.path
         d.passing = passing
+        d.yielding = False
         d.path = path
         d.s, d.lat, d.hint = path.project(self.xy[i])
         d.changed_at = self.time
@@ -306,7 +346,8 @@ class CarlaWorld:
             gap, lead_v, lead = self._leader(i, d.path, d.s)
             d.leader = lead
             a = idm_accel(v, d.v0, gap, v - lead_v, d.params)
-            a = min(a, self._stop_accel(i, d, v), self._merge_accel(i, d, v))
+            if not d.emergency:  # an emergency vehicle runs lights
+                a = min(a, self._stop_accel(i, d, v), self._merge_accel(i, d, v))
             if d.hard_brake and v > d.v0:  # a cut-in driver braking down to its speed
                 a = min(a, -d.params.b_comf * 1.5)
             accel[i] = float(np.clip(a, -d.params.b_max, d.params.a_max))
@@ -360,6 +401,10 @@ class CarlaWorld:
                 red_light=self._ran_red(prev, self.route_s),
                 outside=self._outside(),
                 partners=partners,
+                blocking=any(
+                    d.emergency and d.leader == 0 and float(self.v[j]) < 0.8 * d.v0
+                    for j, d in enumerate(self.drivers)
+                ),
             )
         )
 
