@@ -17,9 +17,10 @@ On a fresh machine (two CPU cores, no GPU)::
 5. with ``--closed-loop N``: drives every trained variant, and the world's clean expert,
    in closed loop on ``N`` held-out (``test`` split) episodes per scenario (the variants
    in lockstep, one batched forward pass per frame) and prints the per-scenario table
-   (Bench2Drive-style success, Driving Score, route completion, collisions); the
-   closed loop's throughput (simulated steps/s and episodes/s of the variants' and of the
-   expert's episodes, measured) goes into ``timings`` of ``demo_summary.json``.
+   with each scenario's Bench2Drive ability (Bench2Drive-style success, Driving Score,
+   route completion, collisions); the closed loop's throughput (simulated steps/s and
+   episodes/s of the variants' and of the expert's episodes, measured) goes into
+   ``timings`` of ``demo_summary.json``.
 """
 
 from __future__ import annotations
@@ -136,8 +137,9 @@ def _closed_loop(
         "expert_episodes_per_s": round(len(expert) / max(expert_s, 1e-9), 3),
     }
     lines = [
-        "| policy | scenario | episodes | success % | DS | route completion % | collision % |",
-        "|---|---|---|---|---|---|---|",
+        "| policy | scenario | ability | episodes | success % | DS | route completion % "
+        "| collision % |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     rows = []
     for name, results in by_policy.items():
@@ -145,7 +147,8 @@ def _closed_loop(
         for sc, cells in table.items():
             b2d = [r.b2d_success for r in results if r.metrics.scenario == sc]
             lines.append(
-                f"| {name} | {sc} | {len(b2d)} | {100 * np.mean(b2d):.0f} "
+                f"| {name} | {sc} | {world.ABILITY.get(str(sc)) or '-'} | {len(b2d)} "
+                f"| {100 * np.mean(b2d):.0f} "
                 f"| {cells['driving_score'].mean:.1f} | {cells['route_completion'].mean:.1f} "
                 f"| {100 * cells['collision'].mean:.0f} |"
             )

@@ -23,7 +23,7 @@ Worlds:
 * ``highway`` (:mod:`.highway`): highway-env's roads (highway, overtake, merge,
   roundabout, intersection) and its IDM/MOBIL expert.
 * ``carla`` (:mod:`.carla`): CARLA's Town06 from the Lanelet2 maps shipped with
-  torchdrivesim (merge, overtake, cut-in, traffic light), an IDM/MOBIL expert with
+  torchdrivesim (merge, overtake, cut-in, give way, traffic light), an IDM/MOBIL expert with
   merges and lights, torchdrivesim's batched bicycle model, Bench2Drive's scoring.
 
 A world may also supply ``apply_batch(episodes, plans)``: drive several of its episodes'

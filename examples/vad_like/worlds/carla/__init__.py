@@ -13,7 +13,8 @@ expert/traffic driver of this package. Modules, one concern each:
 * :mod:`.world` -- one episode's state and :func:`.world.step_worlds`, which steps many
   episodes in one batched bicycle-model call, with collisions
   (:func:`pgs_supervision.sat.box_overlap`), red lights and leaving the lanes;
-* :mod:`.scenarios` -- the scenarios (merge, overtake, cut-in, traffic light on Town06),
+* :mod:`.scenarios` -- the scenarios (merge, overtake, cut-in, give way, traffic light
+  on Town06),
   their sites in the lanelet graph and their layout per seed;
 * :mod:`.perception` -- the planner's inputs in the library's ego frame (through
   :func:`pgs_supervision.adapters.carla_map_centerlines`);
