@@ -15,7 +15,9 @@ pytest.importorskip("lanelet2")
 
 import torch
 from examples.vad_like.closed_loop import run_episodes
+from examples.vad_like.demo import closed_loop
 from examples.vad_like.episodes import EpisodeConfig, split_seeds
+from examples.vad_like.model import PlannerConfig, VADLikePlanner
 from examples.vad_like.noise import DEFAULT_NOISE, ExpertNoise
 from examples.vad_like.samples import SHAPES, keys
 from examples.vad_like.worlds import WORLDS, World, get_world
@@ -314,3 +316,19 @@ def test_expert_episode_samples() -> None:
     assert 0.1 < np.abs(lateral).max() <= 0.6
     # the cut-in vehicle is perceived and its future is known
     assert data["agent_future_mask"][data["agent_mask"]].all()
+
+
+def test_demo_closed_loop_measures_throughput() -> None:
+    torch.manual_seed(0)
+    model = VADLikePlanner(PlannerConfig(d_model=16, num_heads=2, num_layers=1))
+    table, timings, rows = closed_loop("carla", {"tiny": model}, 1)
+    names = get_world("carla").SCENARIO_NAMES
+    assert len(rows) == 2 * len(names)  # the expert and the model on every scenario
+    assert table.count("\n") == 1 + 2 * len(names)
+    assert "| expert | give_way | Give_Way | 1 |" in table
+    assert timings["closed_loop_episodes"] == len(names)
+    # the steps counted are those the model's episodes logged (a log: start + each step)
+    model_rows = [r for r in rows if r["policy"] == "tiny"]
+    assert timings["closed_loop_steps"] == round(sum(10 * r["duration"] for r in model_rows))
+    assert timings["closed_loop_steps_per_s"] > 0 and timings["closed_loop_episodes_per_s"] > 0
+    assert timings["expert_steps_per_s"] > 0 and timings["expert_episodes_per_s"] > 0
