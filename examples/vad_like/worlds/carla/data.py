@@ -7,13 +7,17 @@ ExpertNoise`, and simulated once; every 0.5 s (five 0.1 s steps) the frame is pe
 the log afterwards. Frames whose future would include an ego collision are dropped.
 
 ``ego_future_clean`` takes the commanded noise offset out of the logged future (along the
-left normal at each future point), as in highway-env. ``decision`` marks frames with a
-lane change under way or started within the horizon (the driver's last lane change less
-than 3 s before a frame of the window), or the ego's lane (a chain of lanelets) changing
-within it (merging, junctions). ``relabel=True`` adds ``ego_future_expert``: at every
-sample frame the world is copied (:meth:`.world.CarlaWorld.branch`), the copy's ego
-drives without noise for ``T`` frames and its positions are the labels; frames whose
-branch collides are dropped.
+left normal at each future point), as in highway-env; while the ego stands (at a light,
+in a queue, giving way) the offset taken out is the one it stopped with, since the
+commanded wobble cannot move a standing vehicle (taking it out would give the clean
+label sideways jumps of up to the wobble's amplitude while standing).
+
+``decision`` marks frames with a lane change under way or started within the horizon
+(the driver's last lane change less than 3 s before a frame of the window), or the ego's
+lane (a chain of lanelets) changing within it (merging, junctions). ``relabel=True`` adds
+``ego_future_expert``: at every sample frame the world is copied
+(:meth:`.world.CarlaWorld.branch`), the copy's ego drives without noise for ``T`` frames
+and its positions are the labels; frames whose branch collides are dropped.
 """
 
 from __future__ import annotations
@@ -34,13 +38,16 @@ from .scenarios import SCENARIO_NAMES, CarlaScenario, build_world, scenario_by_n
 from .town import wrap
 from .world import DT_SIM, CarlaWorld, step_worlds
 
-__all__ = ["STEPS_PER_FRAME", "VERSION", "data_file", "generate_episode"]
+__all__ = ["STANDING", "STEPS_PER_FRAME", "VERSION", "data_file", "generate_episode"]
 
-VERSION = "vad_like-carla-data-1"
+VERSION = "vad_like-carla-data-2"
 """Bump whenever the generator's output changes: it keys the cache."""
 
 STEPS_PER_FRAME = round(DT / DT_SIM)
 """Simulation steps per 2 Hz frame."""
+
+STANDING = 0.5
+"""Below this speed (m/s) the ego's noise offset is frozen for the clean labels."""
 
 
 def _scenario(scenario: CarlaScenario | str) -> CarlaScenario:
@@ -112,7 +119,10 @@ def generate_episode(
         ego = world.ego
         ego_xy[k], ego_yaw[k] = world.xy[0], world.yaw[0]
         crashed[k] = bool(world.records) and world.records[-1].collision
-        offset[k] = ego.offset(world.time, float(world.v[0]))
+        # a standing vehicle cannot move sideways: while the ego stands (under
+        # STANDING m/s) the offset it drives with is the one it stopped with
+        standing = k > 0 and float(world.v[0]) < STANDING
+        offset[k] = offset[k - 1] if standing else ego.offset(world.time, float(world.v[0]))
         lane[k] = int(town.lane_of[ego.path.lanelet_at(ego.s)])
         changing[k] = world.time - ego.changed_at < 3.0
         positions.append(world.xy.copy())
