@@ -100,3 +100,18 @@ def test_expert_makes_way_for_an_emergency_vehicle() -> None:
     assert result.infractions == {"yield_emergency_vehicle_infractions": 1}
     assert result.metrics.driving_score == pytest.approx(70.0)
     assert not result.b2d_success
+
+
+def test_clean_labels_stand_still_while_the_ego_stands() -> None:
+    # val seed 100001: the ego waits at a red light for several frames
+    data = get_world("carla").generate_episode(
+        "traffic_light", split_seeds("val", 2)[1], noise=DEFAULT_NOISE
+    )
+    standing = data["ego_state"][:, 0] < 0.5
+    assert standing.sum() >= 4
+    # sideways, the logged future stands still, and so does the clean one (no wobble taken
+    # out of a vehicle that cannot follow it; before: steps of up to 0.37 m)
+    lateral = data["ego_future"][standing][..., 1]
+    clean = data["ego_future_clean"][standing][..., 1]
+    assert np.abs(np.diff(lateral, axis=1)).max() < 0.05
+    assert np.abs(np.diff(clean, axis=1)).max() < 0.05
