@@ -690,3 +690,22 @@ def test_the_committed_report_and_readme_paragraph_re_derive_from_the_committed_
     readme = (root / "README.md").read_text()
     inside = readme.split(README_START, 1)[1].split(README_END, 1)[0]
     assert inside == f"\n{readme_paragraph(bundle, res)}\n"
+
+
+def test_the_readme_class_weight_note_quotes_only_numbers_of_results_md() -> None:
+    """Every number of the README's class-weight note is found in RESULTS.md."""
+    import re
+
+    root = Path(__file__).resolve().parents[2]
+    results = root / "examples" / "vad_like" / "RESULTS.md"
+    if not results.exists():
+        pytest.skip("no study results committed yet")
+    readme = (root / "README.md").read_text()
+    head = "**Class weights and a class-balanced sampler: choose one.**"
+    assert head in readme
+    note = readme.split(head, 1)[1].split("\n\n", 1)[0]
+    text = results.read_text()
+    numbers = re.findall(r"[+-]?\d+\.\d+", note)
+    assert len(numbers) >= 6
+    for number in numbers:
+        assert number in text, number
