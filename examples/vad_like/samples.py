@@ -73,6 +73,7 @@ __all__ = [
     "collate",
     "concat_episodes",
     "keys",
+    "labelled",
     "load_data",
     "save_data",
     "stack",
@@ -135,6 +136,39 @@ SHAPES: dict[str, tuple[tuple[int, ...], Any]] = {
 def keys(relabel: bool = False) -> tuple[str, ...]:
     """The sample keys: :data:`KEYS`, plus ``ego_future_expert`` with ``relabel``."""
     return (*KEYS, "ego_future_expert") if relabel else KEYS
+
+
+def labelled(
+    observation: dict[str, Any],
+    *,
+    agent_future: np.ndarray,
+    agent_future_mask: np.ndarray,
+    ego_future: np.ndarray,
+    ego_future_clean: np.ndarray,
+    ego_future_expert: np.ndarray | None,
+    decision: bool,
+    scenario: int,
+    seed: int,
+    frame: int,
+) -> dict[str, Any]:
+    """One sample: a world's perceived ``observation`` and the frame's labels.
+
+    Every world builds its samples here, so the label keys and their dtypes are declared
+    once (``ego_future_expert`` is None unless the data are relabelled).
+    """
+    return {
+        **observation,
+        "agent_future": agent_future,
+        "agent_future_mask": agent_future_mask,
+        "ego_future": ego_future,
+        "ego_future_clean": ego_future_clean,
+        "ego_future_expert": ego_future_expert,
+        "ego_future_mask": np.ones((T,), dtype=bool),
+        "decision": np.array(decision),
+        "scenario": np.array(scenario, dtype=np.int64),
+        "seed": np.array(seed, dtype=np.int64),
+        "frame": np.array(frame, dtype=np.int64),
+    }
 
 
 def stack(key: str, values: list[np.ndarray]) -> np.ndarray:

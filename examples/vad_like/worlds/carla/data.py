@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from ...noise import DEFAULT_NOISE, ExpertNoise, StartPerturbation
-from ...samples import COMMANDS, DT, MAX_AGENTS, MAX_LANES, POINTS, T, keys, stack
+from ...samples import COMMANDS, DT, MAX_AGENTS, MAX_LANES, POINTS, T, keys, labelled, stack
 from .driving import to_vehicle_frame
 from .perception import Perception, observe
 from .scenarios import SCENARIO_NAMES, CarlaScenario, build_world, scenario_by_name
@@ -160,23 +160,22 @@ def generate_episode(
             track = np.stack([positions[f][vid] for f in fut])
             a_future[slot] = to_vehicle_frame(track, ego_xy[k], ego_yaw[k])
             a_mask[slot] = True
-        full: dict[str, Any] = {
-            **obs[k],
-            "agent_future": a_future,
-            "agent_future_mask": a_mask,
-            "ego_future": noisy,
-            "ego_future_clean": clean,
-            "ego_future_expert": (
+        full = labelled(
+            obs[k],
+            agent_future=a_future,
+            agent_future_mask=a_mask,
+            ego_future=noisy,
+            ego_future_clean=clean,
+            ego_future_expert=(
                 to_vehicle_frame(branch_xy[k], ego_xy[k], ego_yaw[k]).astype(np.float32)
                 if relabel
                 else None
             ),
-            "ego_future_mask": np.ones((T,), dtype=bool),
-            "decision": np.array(decision),
-            "scenario": np.array(sid, dtype=np.int64),
-            "seed": np.array(seed, dtype=np.int64),
-            "frame": np.array(k, dtype=np.int64),
-        }
+            decision=decision,
+            scenario=sid,
+            seed=seed,
+            frame=k,
+        )
         for key in names:
             out[key].append(full[key])
     return {key: stack(key, vals) for key, vals in out.items()}

@@ -41,7 +41,7 @@ import numpy as np
 from ...closed_loop import run_episode
 from ...episodes import EpisodeConfig
 from ...noise import DEFAULT_NOISE, ExpertNoise, StartPerturbation
-from ...samples import COMMANDS, DT, MAX_AGENTS, MAX_LANES, POINTS, T, keys, stack
+from ...samples import COMMANDS, DT, MAX_AGENTS, MAX_LANES, POINTS, T, keys, labelled, stack
 from . import perception as perc
 from . import sim
 from .frames import heading_to_ego, world_to_ego
@@ -143,23 +143,22 @@ def generate_episode(
         a_future, a_mask = _agent_futures(
             agent_ids[k], [world[f] for f in fut], ego_xy[k], ego_h[k]
         )
-        full = {
-            **sample,
-            "agent_future": a_future,
-            "agent_future_mask": a_mask,
-            "ego_future": noisy,
-            "ego_future_clean": clean,
-            "ego_future_expert": (
+        full = labelled(
+            sample,
+            agent_future=a_future,
+            agent_future_mask=a_mask,
+            ego_future=noisy,
+            ego_future_clean=clean,
+            ego_future_expert=(
                 world_to_ego(branch_xy[k], ego_xy[k], ego_h[k]).astype(np.float32)
                 if relabel
                 else None
             ),
-            "ego_future_mask": np.ones((T,), dtype=bool),
-            "decision": np.array(decision),
-            "scenario": np.array(sid, dtype=np.int64),
-            "seed": np.array(seed, dtype=np.int64),
-            "frame": np.array(k, dtype=np.int64),
-        }
+            decision=decision,
+            scenario=sid,
+            seed=seed,
+            frame=k,
+        )
         for key in names:
             out[key].append(full[key])
     return {key: stack(key, vals) for key, vals in out.items()}
