@@ -46,6 +46,8 @@ def _worker(rank: int, world: int, init: str, out_dir: str) -> None:
             assert model.weight.grad is not None
             out[normalize] = (value.detach(), model.weight.grad.clone())
         torch.save(out, f"{out_dir}/rank{rank}.pt")
+        del ddp  # its reducer's hooks go before the group does
+        dist.barrier()  # neither rank tears gloo down while the other still uses it
     finally:
         dist.destroy_process_group()
 
