@@ -5,6 +5,7 @@ r"""The causal-confusion study in closed loop: does PGS stop a planner from copy
     python -m examples.vad_like.study --quick         # smoke run, a few minutes on 2 cores
     python -m examples.vad_like.study                 # the full study (resumable)
     python -m examples.vad_like.study --report-only   # tables, figures, RESULTS.md
+    python -m examples.vad_like.study --world carla   # the CARLA-town study (Town06)
 
 The design (:mod:`.config`) is a 2 x 2: {PGS_Base, PGS_All} x {the ego's executed yaw
 rate and acceleration masked, unmasked}, 10 training seeds per arm, every model driving
@@ -22,7 +23,15 @@ Modules, one concern each:
 * :mod:`.analysis` -- the compact bundle and every number from it;
 * :mod:`.diagnosis` -- why PGS_All collides (lane-slot confusion, STPS targets, NTPS);
 * :mod:`.figures` -- the pictures;
-* :mod:`.report` -- tables, the generated discussion, RESULTS.md.
+* :mod:`.report` -- tables, the generated discussion, RESULTS.md;
+* :mod:`.carla_report` -- the CARLA-town study's RESULTS.md and figures.
+
+``--world carla`` runs the CARLA-town study instead (:data:`.config.CARLA_FULL`): PGS_Base,
+PGS_All and the best control of the highway studies, 5 training seeds each, on the CARLA
+world's Town06 (:mod:`examples.vad_like.worlds.carla`), every model driving one shared
+held-out test set per Bench2Drive ability; its primary contrast, declared before it ran,
+is All - Base on the mean success over the five abilities
+(:data:`.config.CARLA_PRIMARY`). Its report goes to ``examples/vad_like/carla_study/``.
 """
 
 from __future__ import annotations
@@ -35,11 +44,25 @@ from typing import Any
 
 import torch
 
-from .config import CONTRASTS, FULL, PRIMARY, QUICK, RUNS, Contrast, RunSpec, StudyConfig
+from . import carla_report
+from .config import (
+    CARLA_FULL,
+    CARLA_QUICK,
+    CONTRASTS,
+    FULL,
+    PRIMARY,
+    QUICK,
+    RUNS,
+    Contrast,
+    RunSpec,
+    StudyConfig,
+)
 from .report import report
 from .runner import jobs, log, run_study
 
 __all__ = [
+    "CARLA_FULL",
+    "CARLA_QUICK",
     "CONTRASTS",
     "FULL",
     "PRIMARY",
@@ -58,28 +81,38 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Command-line entry point (see the module docstring)."""
     p = argparse.ArgumentParser(description="The causal-confusion study (closed loop)")
     p.add_argument("--quick", action="store_true", help="smoke-sized study (a few minutes)")
-    p.add_argument("--out", default=None, help="output dir (outputs/study[_quick])")
+    p.add_argument(
+        "--world",
+        choices=("highway", "carla"),
+        default="highway",
+        help="highway: the causal-confusion study; carla: the CARLA-town study (Town06)",
+    )
+    p.add_argument("--out", default=None, help="output dir (outputs/study[_carla][_quick])")
     p.add_argument("--workers", type=int, default=2, help="processes for runs and episodes")
     p.add_argument("--report-only", action="store_true", help="report what is finished")
     p.add_argument(
         "--results",
         default=None,
         help="directory of RESULTS.md, results/ and figures/ to write (default: "
-        "examples/vad_like for the full study, none for --quick)",
+        "examples/vad_like, or examples/vad_like/carla_study with --world carla, for the "
+        "full study; none for --quick)",
     )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = QUICK if args.quick else FULL
-    out = Path(args.out or ("outputs/study_quick" if args.quick else "outputs/study"))
-    results = (
-        Path(args.results)
-        if args.results
-        else (None if args.quick else Path(__file__).resolve().parents[1])
-    )
+    carla = args.world == "carla"
+    configs = {(False, False): FULL, (False, True): QUICK}
+    configs |= {(True, False): CARLA_FULL, (True, True): CARLA_QUICK}
+    cfg = configs[(carla, args.quick)]
+    name = "outputs/study" + ("_carla" if carla else "") + ("_quick" if args.quick else "")
+    out = Path(args.out or name)
+    here = Path(__file__).resolve().parents[1]
+    default_results = here / "carla_study" if carla else here
+    results = Path(args.results) if args.results else (None if args.quick else default_results)
     t0 = time.perf_counter()
     if not args.report_only:
         run_study(cfg, out, workers=args.workers)
-    res = report(cfg, out, results=results, workers=args.workers)
+    write = carla_report.report if carla else report
+    res = write(cfg, out, results=results, workers=args.workers)
     log(f"report written ({time.perf_counter() - t0:.0f} s this call)")
     print(res["summary"])
     return res

@@ -21,7 +21,7 @@ from ..stats import (
     sign_test,
     t_interval,
 )
-from .config import ABILITY, OUTCOMES, StudyConfig
+from .config import ABILITY, StudyConfig, outcomes_of
 from .runner import ROW_KEYS, eval_path, run_dir
 
 __all__ = ["analyse", "collect", "contrast", "matrix", "outcome", "verdict"]
@@ -179,18 +179,21 @@ def verdict(c: dict[str, Any] | None) -> str:
 def analyse(bundle: dict[str, Any]) -> dict[str, Any]:
     """Per-policy outcomes and every declared contrast; a pure function of the bundle.
 
-    Outcomes: every metric of :data:`OUTCOMES` per scenario and on the Merging+Overtaking
-    episodes.
+    Outcomes: every metric of the world's outcome set (:func:`.config.outcomes_of`) per
+    scenario and on the pooled group ``ability`` (the configuration's ``ability``:
+    Merging+Overtaking in highway-env; bundles written before it existed are highway's).
     """
     cfg = bundle["config"]
     scenarios = [s for s, _ in cfg["test_episodes"]]
     groups = {sc: [sc] for sc in scenarios}
-    if all(s in scenarios for s in ABILITY):
-        groups["ability"] = list(ABILITY)
+    ability = list(cfg.get("ability") or ABILITY)
+    if all(s in scenarios for s in ability):
+        groups["ability"] = ability
+    metrics = outcomes_of(cfg.get("world", "highway"))
     outcomes: dict[str, Any] = {}
     for policy in bundle["episodes"]:
         outcomes[policy] = {
-            g: {m: outcome(bundle, policy, scs, m) for m in OUTCOMES} for g, scs in groups.items()
+            g: {m: outcome(bundle, policy, scs, m) for m in metrics} for g, scs in groups.items()
         }
     contrasts = {}
     for spec in cfg["contrasts"]:

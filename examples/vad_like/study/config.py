@@ -18,12 +18,20 @@ from ..noise import DEFAULT_NOISE, ExpertNoise
 
 __all__ = [
     "ABILITY",
+    "CARLA_ABILITY",
+    "CARLA_CONTRASTS",
+    "CARLA_FULL",
+    "CARLA_OUTCOMES",
+    "CARLA_PRIMARY",
+    "CARLA_QUICK",
+    "CARLA_RUNS",
     "CONTRASTS",
     "FULL",
     "METRICS",
     "NAMES",
     "NOISE_LEVELS",
     "OUTCOMES",
+    "PERCENT_METRICS",
     "PRIMARY",
     "QUICK",
     "ROLES",
@@ -31,6 +39,7 @@ __all__ = [
     "Contrast",
     "RunSpec",
     "StudyConfig",
+    "outcomes_of",
 ]
 
 NOISE_LEVELS: dict[str, ExpertNoise] = {
@@ -54,6 +63,9 @@ METRICS = (
     "mean_speed",
 )
 """Per-episode metrics kept in the compact results."""
+
+PERCENT_METRICS = ("route_completion", "driving_score")
+"""Metrics that are percentages per episode (the others are 0/1 or seconds)."""
 
 OUTCOMES: dict[str, str] = {
     "b2d_success": "success (Bench2Drive-style: no collision, never off-road, not ended "
@@ -279,6 +291,8 @@ class StudyConfig:
         runs: the models (:data:`RUNS`); seeds: a cap on each run's seeds (None: its own).
         contrasts: the declared contrasts (:data:`CONTRASTS`).
         bootstrap: bootstrap replicates.
+        ability: the scenarios of the report's pooled group (the primary's episodes):
+            Merging+Overtaking in highway-env, the five abilities on the CARLA towns.
     """
 
     world: str = "highway"
@@ -313,6 +327,7 @@ class StudyConfig:
     seeds: int | None = None
     contrasts: tuple[Contrast, ...] = CONTRASTS
     bootstrap: int = 4000
+    ability: tuple[str, ...] = ABILITY
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly copy."""
@@ -321,6 +336,11 @@ class StudyConfig:
     def seeds_of(self, spec: RunSpec) -> int:
         """How many training seeds ``spec`` gets under this configuration."""
         return min(spec.seeds, self.seeds or spec.seeds)
+
+    @property
+    def primary(self) -> Contrast:
+        """The one contrast of role ``primary``."""
+        return next(c for c in self.contrasts if c.role == "primary")
 
 
 FULL = StudyConfig()
@@ -337,3 +357,112 @@ QUICK = StudyConfig(
     seeds=2,
     bootstrap=500,
 )
+
+
+# ----------------------------------------------------------------------------- CARLA towns
+CARLA_OUTCOMES: dict[str, str] = {
+    "b2d_success": "success (Bench2Drive: the route's end reached with no infraction)",
+    "driving_score": "Driving Score (Bench2Drive: route completion x infraction penalties)",
+    "success": "success without infraction penalties (no collision, never off the lanes, "
+    "not ended early)",
+    "collision": "collision rate",
+    "off_road": "off-road rate (outside the lanes or against their direction)",
+    "route_completion": "route completion (% of the route's length, Bench2Drive)",
+}
+"""The outcome set of the CARLA study (Bench2Drive's definitions); the primary outcome,
+declared before it ran, is ``b2d_success``, the others are declared secondaries."""
+
+
+def outcomes_of(world: str) -> dict[str, str]:
+    """The outcome set reported for a study in ``world``."""
+    return CARLA_OUTCOMES if world == "carla" else OUTCOMES
+
+
+CARLA_ABILITY = ("merge", "overtake", "cut_in", "give_way", "traffic_light")
+"""The CARLA world's scenarios, one per Bench2Drive ability (Merging, Overtaking,
+Emergency_Brake, Give_Way, Traffic_Signs): the pooled group of the CARLA study."""
+
+CARLA_RUNS: tuple[RunSpec, ...] = (
+    RunSpec("base", "base", seeds=5),
+    RunSpec("all", "all", seeds=5),
+    # the best-performing variant of the highway-env studies, as the control
+    RunSpec("unw", "stps_mtps_unw", seeds=5),
+)
+"""The CARLA study's models: PGS_Base, PGS_All and the best control, ego dynamics masked."""
+
+CARLA_PRIMARY = Contrast(
+    "all_base",
+    "All - Base on the mean success over the five abilities (> 0: PGS helps)",
+    (("all", 1.0), ("base", -1.0)),
+    scenarios=CARLA_ABILITY,
+    role="primary",
+)
+"""The CARLA study's primary contrast, declared before it ran."""
+
+CARLA_CONTRASTS: tuple[Contrast, ...] = (
+    CARLA_PRIMARY,
+    Contrast(
+        "unw_base",
+        "+STPS+MTPS unweighted CE - Base, the five abilities",
+        (("unw", 1.0), ("base", -1.0)),
+        scenarios=CARLA_ABILITY,
+    ),
+    Contrast(
+        "all_unw",
+        "All - +STPS+MTPS unweighted CE, the five abilities",
+        (("all", 1.0), ("unw", -1.0)),
+        scenarios=CARLA_ABILITY,
+    ),
+    Contrast(
+        "all_base_collision",
+        "All - Base, collision rate, the five abilities",
+        (("all", 1.0), ("base", -1.0)),
+        metric="collision",
+        scenarios=CARLA_ABILITY,
+    ),
+    Contrast(
+        "all_base_driving_score",
+        "All - Base, Driving Score, the five abilities",
+        (("all", 1.0), ("base", -1.0)),
+        metric="driving_score",
+        scenarios=CARLA_ABILITY,
+    ),
+    *(
+        Contrast(
+            f"all_base_{sc}",
+            f"All - Base on {sc}",
+            (("all", 1.0), ("base", -1.0)),
+            scenarios=(sc,),
+        )
+        for sc in CARLA_ABILITY
+    ),
+)
+"""Every contrast of the CARLA study (declared before it ran)."""
+
+CARLA_FULL = StudyConfig(
+    world="carla",
+    train_episodes=tuple((sc, 40) for sc in CARLA_ABILITY),
+    val_episodes=6,
+    test_episodes=tuple((sc, 60) for sc in CARLA_ABILITY),
+    duration=10.0,  # below every scenario's own time limit (16-28 s), which applies
+    runs=CARLA_RUNS,
+    contrasts=CARLA_CONTRASTS,
+    ability=CARLA_ABILITY,
+)
+"""The CARLA study: Base, All and the best control on Town06, 5 seeds each, one shared
+held-out test set of 60 episodes per ability."""
+
+CARLA_QUICK = dataclasses.replace(
+    CARLA_FULL,
+    train_episodes=tuple((sc, 2) for sc in CARLA_ABILITY),
+    val_episodes=1,
+    test_episodes=tuple((sc, 2) for sc in CARLA_ABILITY),
+    epochs=2,
+    patience=1,
+    max_steps=8,
+    d_model=32,
+    seeds=2,
+    bootstrap=500,
+    runs=CARLA_RUNS[:2],
+)
+"""A smoke-sized CARLA study (a few minutes)."""

@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -22,10 +23,17 @@ import numpy as np
 from ..closed_loop import ModelPolicy, run_episode
 from ..episodes import EpisodeConfig
 from ..model import load_checkpoint
-from .config import NAMES, StudyConfig
+from .config import NAMES, PERCENT_METRICS, StudyConfig
 from .runner import eval_path, run_dir, write_json
 
-__all__ = ["EPISODE_POLICIES", "draw_all", "draw_contrasts", "draw_episode", "draw_per_seed"]
+__all__ = [
+    "EPISODE_POLICIES",
+    "draw_all",
+    "draw_contrasts",
+    "draw_episode",
+    "draw_per_seed",
+    "record_episode",
+]
 
 EPISODE_POLICIES = ("base", "all", "all_ego")
 _ROLE_COLOUR = {"primary": "#c0392b", "secondary": "#2c3e50", "post-hoc": "#8e44ad"}
@@ -48,7 +56,7 @@ def draw_contrasts(res: dict[str, Any], path: Path) -> None:
         return
     fig, ax = plt.subplots(figsize=(9, 0.42 * len(cs) + 1.4))
     for i, c in enumerate(reversed(cs)):
-        scale = 1.0 if c["metric"] == "route_completion" else 100.0
+        scale = 1.0 if c["metric"] in PERCENT_METRICS else 100.0
         col = _ROLE_COLOUR[c["role"]]
         ax.plot([scale * c["boot"]["low"], scale * c["boot"]["high"]], [i, i], color=col, lw=1)
         ax.plot(
@@ -72,8 +80,13 @@ def draw_contrasts(res: dict[str, Any], path: Path) -> None:
     plt.close(fig)
 
 
-def draw_per_seed(bundle: dict[str, Any], res: dict[str, Any], path: Path) -> None:
-    """Each model's M+O success per training seed, with its mean and t-interval."""
+def draw_per_seed(
+    bundle: dict[str, Any],
+    res: dict[str, Any],
+    path: Path,
+    ylabel: str = "Merging+Overtaking success, %",
+) -> None:
+    """Each model's pooled success per training seed, with its mean and t-interval."""
     plt = _plt()
     names = [r["name"] for r in bundle["config"]["runs"] if r["name"] in res["outcomes"]]
     names = [n for n in names if res["outcomes"][n].get("ability", {}).get("b2d_success")]
@@ -95,7 +108,7 @@ def draw_per_seed(bundle: dict[str, Any], res: dict[str, Any], path: Path) -> No
         )
     ax.set_xticks(range(len(names)))
     ax.set_xticklabels([NAMES.get(n, n).replace(" + ", "\n+ ") for n in names], fontsize=7)
-    ax.set_ylabel("Merging+Overtaking success, %")
+    ax.set_ylabel(ylabel)
     ax.set_title("Per training seed (dots), mean and 95 % t-interval (squares)")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -103,36 +116,51 @@ def draw_per_seed(bundle: dict[str, Any], res: dict[str, Any], path: Path) -> No
     plt.close(fig)
 
 
-def _pick_episode(bundle: dict[str, Any]) -> int | None:
-    """The first merge test seed on which the three policies' seed-0 models end differently."""
+def _pick_episode(
+    bundle: dict[str, Any],
+    policies: Sequence[str] = EPISODE_POLICIES,
+    scenario: str = "merge",
+) -> int | None:
+    """The first ``scenario`` test seed on which the policies' seed-0 models end differently."""
     cols = bundle["columns"]
     i_sc, i_seed, i_ts = cols.index("scenario"), cols.index("seed"), cols.index("train_seed")
     i_ok, i_col = cols.index("b2d_success"), cols.index("collision")
     outcome: dict[str, dict[int, tuple[bool, bool]]] = {}
-    for p in EPISODE_POLICIES:
+    for p in policies:
         for r in bundle["episodes"].get(p, []):
-            if r[i_sc] == "merge" and r[i_ts] == 0:
+            if r[i_sc] == scenario and r[i_ts] == 0:
                 outcome.setdefault(p, {})[int(r[i_seed])] = (bool(r[i_ok]), bool(r[i_col]))
-    if len(outcome) < len(EPISODE_POLICIES):
+    if len(outcome) < len(policies):
         return None
     seeds = sorted(set.intersection(*(set(v) for v in outcome.values())))
     for s in seeds:
-        if len({outcome[p][s] for p in EPISODE_POLICIES}) > 1:
+        if len({outcome[p][s] for p in policies}) > 1:
             return s
     return seeds[0] if seeds else None
 
 
-def record_episode(cfg: StudyConfig, out: Path, bundle: dict[str, Any]) -> dict[str, Any] | None:
-    """Drive the picked merge episode with each policy's seed-0 model, recorded."""
-    seed = _pick_episode(bundle)
+def record_episode(
+    cfg: StudyConfig,
+    out: Path,
+    bundle: dict[str, Any],
+    policies: Sequence[str] = EPISODE_POLICIES,
+    scenario: str = "merge",
+) -> dict[str, Any] | None:
+    """Drive the picked ``scenario`` episode with each policy's seed-0 model, recorded.
+
+    Returns ``{"scenario", "seed", "lanes", "drives"}`` (``lanes``: the world's lane
+    polylines, in its own frame; ``drives[policy]``: the ego's and the others' (x, y,
+    heading) every 0.5 s and how the episode ended), or None when a model is missing.
+    """
+    seed = _pick_episode(bundle, policies, scenario)
     specs = {r.name: r for r in cfg.runs}
-    if seed is None or any(p not in specs for p in EPISODE_POLICIES):
+    if seed is None or any(p not in specs for p in policies):
         return None
     ref = next(
         (
             r
             for r in json.loads((out / "eval" / "expert.json").read_text())["rows"]
-            if r["scenario"] == "merge" and int(r["seed"]) == seed
+            if r["scenario"] == scenario and int(r["seed"]) == seed
         ),
         None,
     )
@@ -142,14 +170,14 @@ def record_episode(cfg: StudyConfig, out: Path, bundle: dict[str, Any]) -> dict[
         duration=cfg.duration, controller=cfg.controller, record=True, world=cfg.world
     )
     drives = {}
-    for p in EPISODE_POLICIES:
+    for p in policies:
         ckpt = run_dir(out, specs[p], 0) / "checkpoint.pt"
         if not ckpt.exists() or not eval_path(out, specs[p], 0).exists():
             return None
         model, _ = load_checkpoint(ckpt)
         r = run_episode(
             ModelPolicy(model, p),
-            "merge",
+            scenario,
             seed,
             episode_cfg,
             reference_distance=max(ref["progress"], 1.0),
@@ -162,7 +190,7 @@ def record_episode(cfg: StudyConfig, out: Path, bundle: dict[str, Any]) -> dict[
             "crash_with": r.crash_with,
         }
         lanes = [ln.tolist() for ln in r.lanes]
-    return {"seed": seed, "lanes": lanes, "drives": drives}
+    return {"scenario": scenario, "seed": seed, "lanes": lanes, "drives": drives}
 
 
 def draw_episode(ep: dict[str, Any], path: Path) -> None:

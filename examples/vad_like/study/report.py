@@ -17,18 +17,35 @@ import numpy as np
 
 from . import diagnosis, figures
 from .analysis import analyse, collect
-from .config import NAMES, OUTCOMES, PRIMARY, StudyConfig
+from .config import NAMES, OUTCOMES, PERCENT_METRICS, PRIMARY, StudyConfig, outcomes_of
 from .runner import jobs, log, missing, write_json
 
-__all__ = ["discussion", "fmt", "readme_paragraph", "report", "results_md", "tables"]
+__all__ = [
+    "discussion",
+    "fmt",
+    "group_names",
+    "missing_pairs",
+    "readme_paragraph",
+    "report",
+    "results_md",
+    "tables",
+    "timing_table",
+    "total_pairs",
+]
 
 COMMAND = "python -m examples.vad_like.study"
-SCALE = {"route_completion": 1.0}  # already a percentage; the 0/1 outcomes are x 100
-UNIT = {"route_completion": "%"}
 
 
 def _scale(metric: str) -> float:
-    return SCALE.get(metric, 100.0)
+    return 1.0 if metric in PERCENT_METRICS else 100.0  # the 0/1 outcomes are x 100
+
+
+def group_names(bundle: dict[str, Any]) -> tuple[str, str]:
+    """The pooled group's title and short label: Merging+Overtaking (M+O) in highway-env."""
+    ability = bundle["config"].get("ability")
+    if not ability or list(ability) == ["merge", "overtake"]:
+        return "Merging+Overtaking", "M+O"
+    return f"the {len(ability)} abilities ({', '.join(ability)})", "pooled"
 
 
 def fmt(x: float | None, metric: str = "b2d_success", sign: bool = False) -> str:
@@ -72,16 +89,18 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
     out = res["outcomes"]
     scenarios = [s for s, _ in bundle["config"]["test_episodes"]]
     policies = _policies(bundle)
+    title, short = group_names(bundle)
+    metrics = outcomes_of(bundle["config"].get("world", "highway"))
     lines = [
-        "### Success (Bench2Drive-style) per scenario and on Merging+Overtaking",
+        f"### Success (Bench2Drive-style) per scenario and on {title}",
         "",
         "Mean over training seeds with the 95 % t-interval over the per-seed means; for the "
-        "M+O mean also the crossed bootstrap (seeds and the shared episodes resampled) and "
-        "the per-seed values. The references (one policy, no training seeds) show the "
+        f"{short} mean also the crossed bootstrap (seeds and the shared episodes resampled) "
+        "and the per-seed values. The references (one policy, no training seeds) show the "
         "episode bootstrap.",
         "",
-        "| policy | seeds | " + " | ".join(scenarios) + " | **M+O** t-interval | M+O bootstrap "
-        "| M+O per seed |",
+        "| policy | seeds | " + " | ".join(scenarios) + f" | **{short}** t-interval | {short} "
+        f"bootstrap | {short} per seed |",
         "|---|---|" + "---|" * len(scenarios) + "---|---|---|",
     ]
     for p in policies:
@@ -96,23 +115,23 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
             + f" | **{_cell(ab, 'b2d_success', boot=ref)}** | {_cell(ab, 'b2d_success', True)} "
             f"| {per_seed} |"
         )
-    for group, title in (("ability", "Merging+Overtaking"), ("highway", "highway")):
+    for group, gtitle in (("ability", title), ("highway", "highway")):
         if not any(group in out[p] for p in policies):
             continue
         lines += [
             "",
-            f"### The outcome set on {title} (t-interval over seeds; references: episode "
+            f"### The outcome set on {gtitle} (t-interval over seeds; references: episode "
             "bootstrap)",
             "",
-            "| policy | " + " | ".join(OUTCOMES[m].split(" (")[0] for m in OUTCOMES) + " |",
-            "|---|" + "---|" * len(OUTCOMES),
+            "| policy | " + " | ".join(metrics[m].split(" (")[0] for m in metrics) + " |",
+            "|---|" + "---|" * len(metrics),
         ]
         for p in policies:
             ref = p in ("expert", "lane_keep_pure_pursuit")
             o = out[p].get(group, {})
             lines.append(
                 f"| {_name(p)} | "
-                + " | ".join(_cell(o.get(m), m, boot=ref) for m in OUTCOMES)
+                + " | ".join(_cell(o.get(m), m, boot=ref) for m in metrics)
                 + " |"
             )
     lines += [
@@ -197,7 +216,7 @@ def tables(bundle: dict[str, Any], res: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _timing_table(bundle: dict[str, Any]) -> str:
+def timing_table(bundle: dict[str, Any]) -> str:
     t = bundle.get("timings", {})
     if not t:
         return "No timings recorded."
@@ -445,7 +464,7 @@ def results_md(bundle: dict[str, Any], res: dict[str, Any], diag: dict[str, Any]
         "`runs_wall_s`, `data_s`, `references_s` and `study_wall_s` are wall time, summed "
         "over resumed calls.",
         "",
-        _timing_table(bundle),
+        timing_table(bundle),
         "",
     ]
     return "\n".join(parts)

@@ -304,7 +304,7 @@ def _result_fields(cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]
     contrasts, bootstrap, lockstep group size), and per run name what that run trains
     (less its ``tier`` and ``seeds``).
     """
-    schedule = ("runs", "seeds", "contrasts", "bootstrap", "lockstep")
+    schedule = ("runs", "seeds", "contrasts", "bootstrap", "lockstep", "ability")
     shared = {k: v for k, v in cfg.items() if k not in schedule}
     # Studies written before there were worlds have no `world`: they drove highway-env.
     shared.setdefault("world", "highway")
@@ -320,9 +320,9 @@ def _result_fields(cfg: dict[str, Any]) -> tuple[dict[str, Any], dict[str, str]]
 def compatible(old: dict[str, Any], new: dict[str, Any]) -> str | None:
     """Why a study written with ``old`` cannot resume under ``new`` (None: it can).
 
-    A resumed study may reorder runs, change seed counts, contrasts, the bootstrap or the
-    lockstep group size, add runs and leave runs out, but not change the data, the
-    training rule, the evaluation or what a run name trains.
+    A resumed study may reorder runs, change seed counts, contrasts, the bootstrap, the
+    lockstep group size or the pooled group, add runs and leave runs out, but not change
+    the data, the training rule, the evaluation or what a run name trains.
     """
     (shared_a, runs_a), (shared_b, runs_b) = _result_fields(old), _result_fields(new)
     changed = sorted(
