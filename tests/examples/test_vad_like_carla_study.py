@@ -229,6 +229,10 @@ def test_a_tiny_carla_study_runs_and_reports(tmp_path) -> None:
     assert set(res["bundle"]["runs"]) >= {"base", "all", "expert", "lane_keep_pure_pursuit"}
     md = (tmp_path / "carla_study" / "RESULTS.md").read_text()
     assert "Town06" in md and "Driving Score" in md
+    ep = json.loads((tmp_path / "carla_study" / "results" / "town_episode.json").read_text())
+    assert set(ep["drives"]) == {"base", "all"} and ep["scenario"] == "merge"
+    assert len(ep["town_lanes"]) > 50 and ep["lanes"]  # Town06 has 68 lanes
+    assert (tmp_path / "carla_study" / "figures" / "town_route.png").stat().st_size > 5000
 
 
 def test_the_committed_carla_report_re_derives_from_its_bundle() -> None:

@@ -369,8 +369,14 @@ def _near(lanes: list[Any], box: tuple[float, float, float, float]) -> list[list
 def record_town_episode(
     cfg: StudyConfig, out: Path, bundle: dict[str, Any]
 ) -> dict[str, Any] | None:
-    """The picked held-out episode driven by each seed-0 model, with the town's lanes."""
-    ep = figures.record_episode(cfg, out, bundle, EPISODE_POLICIES, EPISODE_SCENARIO)
+    """The picked held-out episode driven by each seed-0 model, with the town's lanes.
+
+    The models are those of :data:`EPISODE_POLICIES` the configuration trains.
+    """
+    policies = [p for p in EPISODE_POLICIES if p in {r.name for r in cfg.runs}]
+    if not policies:
+        return None
+    ep = figures.record_episode(cfg, out, bundle, policies, EPISODE_SCENARIO)
     if ep is None:
         return None
     egos = np.concatenate([np.asarray(d["ego"])[:, :2] for d in ep["drives"].values()])
@@ -441,12 +447,20 @@ def draw_town_episode(ep: dict[str, Any], path: Path) -> None:
     ax.legend(fontsize=7, loc="best")
     ax.set_title(
         f"Held-out {ep.get('scenario', 'merge')} episode {ep['seed']}, training seed 0 of each "
-        "model (the first test seed on which they end differently; traffic of the first "
-        "model's run every 2 s, darker = later)",
+        "model",
+        fontsize=9,
+    )
+    fig.text(
+        0.5,
+        0.01,
+        "The episode is the first test seed on which the models end differently (a selection "
+        "by outcome). Grey squares: the traffic of the first model's run every 2 s, darker = "
+        "later.",
+        ha="center",
         fontsize=8,
     )
     ax.set_xlabel("x, m")
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, 0.04, 1.0, 1.0))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
