@@ -79,15 +79,8 @@ RELEASED_SCHEMAS = {
 
 #: Where a kernel's NaN results differ from the reference's. Strict: each turns into a
 #: failure when its kernel is fixed, and its mark goes.
-GRAD_AT_NONFINITE = (
-    "the Triton box gradient kernel gives 0 or a finite value for some fields of a pair "
-    "with a NaN/inf box where the reference's autograd gives NaN (the C kernels follow the "
-    "reference since the NaN-rule fix, tests/test_kernel_nan_rule.py; Triton does not yet)"
-)
-KNOWN_NAN_DIFFERENCES = {
-    ("box_separation_grads", "triton", "float32", "nonfinite"): GRAD_AT_NONFINITE,
-    ("box_separation_grads", "triton", "float64", "nonfinite"): GRAD_AT_NONFINITE,
-}
+KNOWN_NAN_DIFFERENCES: dict[tuple[str, str, str, str], str] = {}
+"""(op, backend, dtype, layout) cases whose NaN results differ from the reference (none)."""
 
 
 def overload(name: str) -> Any:

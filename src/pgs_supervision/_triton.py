@@ -93,8 +93,8 @@ def _sep_dirs(dx, dy, la, wa, ca, sa, lb, wb, cb, sb):
 
 @triton.jit
 def _sign(x):
-    """``torch.sign`` for floats: -1, 0 or 1 (NaN stays NaN)."""
-    return tl.where(x > 0, 1.0, tl.where(x < 0, -1.0, x * 0.0)).to(x.dtype)
+    """``torch.sign`` for floats: -1, 0 or 1, and 0 at NaN (``abs``' gradient: ``g * sign``)."""
+    return tl.where(x > 0, 1.0, tl.where(x < 0, -1.0, 0.0)).to(x.dtype)
 
 
 @triton.jit
@@ -232,15 +232,21 @@ def _box_grad_kernel(
     e2 = tl.abs(p2) - wa - lb * s - wb * c
     e3 = tl.abs(p3) - lb - la * c - wa * s
     e4 = tl.abs(p4) - wb - la * s - wa * c
-    # The first axis attaining the maximum carries the gradient.
+    # The first axis attaining the maximum carries the gradient. Where a gap is NaN (the
+    # separation is NaN) the reference's autograd flows through max(max(e1, e2), max(e3,
+    # e4)) instead, each node as torch.maximum's backward: the larger side g, both g / 2 on
+    # a tie, both g where a side is NaN (no comparison holds; the C kernels' max_grads).
     t1 = (e1 >= e2) & (e1 >= e3) & (e1 >= e4)
     t2 = ~t1 & (e2 >= e3) & (e2 >= e4)
     t3 = ~t1 & ~t2 & (e3 >= e4)
     t4 = ~t1 & ~t2 & ~t3
-    w1 = tl.where(t1, grad, 0.0)
-    w2 = tl.where(t2, grad, 0.0)
-    w3 = tl.where(t3, grad, 0.0)
-    w4 = tl.where(t4, grad, 0.0)
+    nan = (e1 != e1) | (e2 != e2) | (e3 != e3) | (e4 != e4)
+    tie12 = tl.where(e1 == e2, 0.5 * grad, grad)
+    tie34 = tl.where(e3 == e4, 0.5 * grad, grad)
+    w1 = tl.where(nan, tl.where(e1 < e2, 0.0, tie12), tl.where(t1, grad, 0.0))
+    w2 = tl.where(nan, tl.where(e1 > e2, 0.0, tie12), tl.where(t2, grad, 0.0))
+    w3 = tl.where(nan, tl.where(e3 < e4, 0.0, tie34), tl.where(t3, grad, 0.0))
+    w4 = tl.where(nan, tl.where(e3 > e4, 0.0, tie34), tl.where(t4, grad, 0.0))
     q1 = w1 * _sign(p1)
     q2 = w2 * _sign(p2)
     q3 = w3 * _sign(p3)
@@ -249,9 +255,21 @@ def _box_grad_kernel(
     gdy = q1 * sa + q2 * ca + q3 * sb + q4 * cb
     g_c = -(w1 * lb + w2 * wb + w3 * la + w4 * wa)
     g_s = -(w1 * wb + w2 * lb + w3 * wa + w4 * la)
-    g_phi = -g_c * _sign(cs) * ss + g_s * _sign(ss) * cs  # d/d(hb - ha)
+    g_cs = g_c * _sign(cs)
+    g_ss = g_s * _sign(ss)
+    g_phi = -g_cs * ss + g_ss * cs  # d/d(hb - ha)
     gha = q1 * p2 - q2 * p1 - g_phi
     ghb = q3 * p4 - q4 * p3 + g_phi
+    # Where a gap is NaN or grad is not finite, the reference's chain through cos and sin
+    # of each heading (its products with zero signs and weights are NaN there; the
+    # simplified form above is the same value for finite ones).
+    exact = nan | ((grad - grad) != 0.0)
+    g_ca = q1 * dx + q2 * dy + g_cs * cb + g_ss * sb
+    g_sa = q1 * dy - q2 * dx + g_cs * sb - g_ss * cb
+    g_cb = q3 * dx + q4 * dy + g_cs * ca - g_ss * sa
+    g_sb = q3 * dy - q4 * dx + g_cs * sa + g_ss * ca
+    gha = tl.where(exact, g_ca * -sa + g_sa * ca, gha)
+    ghb = tl.where(exact, g_cb * -sb + g_sb * cb, ghb)
     gla = -0.5 * (w1 + w3 * c + w4 * s)
     gwa = -0.5 * (w2 + w3 * s + w4 * c)
     glb = -0.5 * (w1 * c + w2 * s + w3)
