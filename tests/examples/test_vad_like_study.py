@@ -709,3 +709,34 @@ def test_the_readme_class_weight_note_quotes_only_numbers_of_results_md() -> Non
     assert len(numbers) >= 6
     for number in numbers:
         assert number in text, number
+
+
+def test_restore_writes_back_what_collect_reads(tmp_path) -> None:
+    """``--restore``: a committed bundle written back as a study directory collects to itself.
+
+    So a study whose directory is lost resumes from its committed bundle with every
+    finished (run, seed) skipped and nothing of it changed.
+    """
+    from examples.vad_like.study.analysis import collect
+    from examples.vad_like.study.config import FULL
+    from examples.vad_like.study.runner import jobs, missing, restore
+
+    root = Path(__file__).resolve().parents[2]
+    bundle_path = root / "examples" / "vad_like" / "results" / "study.json"
+    if not bundle_path.exists():
+        pytest.skip("no study results committed yet")
+    bundle = json.loads(bundle_path.read_text())
+    done = restore(bundle, tmp_path)
+    again = collect(FULL, tmp_path)
+    # Bundles written before the pooled group was configurable have no ``ability``.
+    assert {k: v for k, v in again["config"].items() if k != "ability"} == bundle["config"]
+    assert again["timings"] == bundle["timings"]
+    assert again["episodes"] == bundle["episodes"]
+    assert again["runs"] == bundle["runs"]
+    n_runs = sum(
+        len(v) for k, v in bundle["runs"].items() if k not in ("expert", "lane_keep_pure_pursuit")
+    )
+    assert len(done) == n_runs
+    assert len(missing(FULL, tmp_path)) == len(jobs(FULL)) - n_runs
+    with pytest.raises(SystemExit, match="holds results"):
+        restore(bundle, tmp_path)

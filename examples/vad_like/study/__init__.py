@@ -5,6 +5,8 @@ r"""The causal-confusion study in closed loop: does PGS stop a planner from copy
     python -m examples.vad_like.study --quick         # smoke run, a few minutes on 2 cores
     python -m examples.vad_like.study                 # the full study (resumable)
     python -m examples.vad_like.study --report-only   # tables, figures, RESULTS.md
+    python -m examples.vad_like.study --restore examples/vad_like/results/study.json
+                                                      # resume from the committed bundle
     python -m examples.vad_like.study --world carla   # the CARLA-town study (Town06)
 
 The design (:mod:`.config`) is a 2 x 2: {PGS_Base, PGS_All} x {the ego's executed yaw
@@ -37,6 +39,7 @@ is All - Base on the mean success over the five abilities
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -58,7 +61,7 @@ from .config import (
     StudyConfig,
 )
 from .report import report
-from .runner import jobs, log, run_study
+from .runner import jobs, log, restore, run_study
 
 __all__ = [
     "CARLA_FULL",
@@ -97,6 +100,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "examples/vad_like, or examples/vad_like/carla_study with --world carla, for the "
         "full study; none for --quick)",
     )
+    p.add_argument(
+        "--restore",
+        default=None,
+        metavar="BUNDLE",
+        help="first write a committed results/study.json back into --out (an empty "
+        "directory), so that only the (run, seed) pairs it lacks train and drive",
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     carla = args.world == "carla"
@@ -109,6 +119,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     default_results = here / "carla_study" if carla else here
     results = Path(args.results) if args.results else (None if args.quick else default_results)
     t0 = time.perf_counter()
+    if args.restore:
+        done = restore(json.loads(Path(args.restore).read_text()), out)
+        log(f"restored {len(done)} (run, seed) pairs from {args.restore} into {out}")
     if not args.report_only:
         run_study(cfg, out, workers=args.workers)
     write = carla_report.report if carla else report

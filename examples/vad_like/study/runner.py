@@ -34,6 +34,7 @@ __all__ = [
     "jobs",
     "load_data",
     "log",
+    "restore",
     "run_dir",
     "run_study",
     "write_json",
@@ -402,6 +403,46 @@ def _run_pool(
 def missing(cfg: StudyConfig, out: Path) -> list[str]:
     """The (run, seed) pairs not evaluated yet."""
     return [f"{s.name}/s{k}" for s, k in jobs(cfg) if not eval_path(out, s, k).exists()]
+
+
+def restore(bundle: dict[str, Any], out: Path) -> list[str]:
+    """Write a committed bundle's finished results back as a study directory ``out``.
+
+    The inverse of :func:`.analysis.collect` for what a bundle keeps: every reference
+    policy's and every (run, seed)'s closed-loop rows, each run's training summary, the
+    configuration and the timings, so that a study whose directory is lost (checkpoints
+    and data included) resumes from its committed ``results/study.json``: the finished
+    pairs are skipped and only the missing ones train and drive. The checkpoints are not
+    in a bundle, so the diagnosis of a resumed study covers only the models trained after
+    it. Returns the (run, seed) pairs restored; refuses a directory that holds results.
+    """
+    if (out / "eval").exists() and any((out / "eval").iterdir()):
+        raise SystemExit(f"{out}/eval holds results already; restore into an empty --out")
+    cols = bundle["columns"]
+    i_ts = cols.index("train_seed")
+    write_json(out / "config.json", bundle["config"])
+    write_json(out / "timings.json", bundle.get("timings", {}))
+    restored = []
+    for name, rows in bundle["episodes"].items():
+        dicts = [dict(zip(cols, r, strict=True)) for r in rows]
+        info = bundle["runs"].get(name, {})
+        if name in ("expert", "lane_keep_pure_pursuit"):
+            write_json(out / "eval" / f"{name}.json", {"eval_s": info.get("eval_s"), "rows": dicts})
+            continue
+        for seed_s, keep in info.items():
+            seed = int(seed_s)
+            mine = [d for d, r in zip(dicts, rows, strict=True) if r[i_ts] == seed]
+            summary = {
+                k: v for k, v in keep.items() if k not in ("eval_s", "eval_cpu_s", "stage_s")
+            }
+            write_json(
+                out / "runs" / f"{name}_seed{seed}" / "summary.json",
+                {"name": name, "seed": seed, **summary},
+            )
+            data = {k: keep.get(k) for k in ("eval_s", "eval_cpu_s", "stage_s")}
+            write_json(out / "eval" / f"{name}_seed{seed}.json", {**data, "rows": mine})
+            restored.append(f"{name}/s{seed}")
+    return restored
 
 
 def done_rows(out: Path, names: Sequence[str]) -> dict[str, list[dict[str, Any]]]:
