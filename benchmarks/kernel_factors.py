@@ -91,6 +91,8 @@ FACTORS: dict[str, tuple[list[tuple[str, str]], list[str]]] = {
         [],
     ),
     "multiply-add contraction (-ffp-contract=fast)": ([], ["-ffp-contract=fast"]),
+    # d2687d3 compiled at first use for the CPU it ran on: its ISA and its tuning.
+    "native ISA and tuning (-march=native -mtune=native)": ([], ["-march=native", "-mtune=native"]),
 }
 
 _P, _I32 = ctypes.c_void_p, ctypes.c_int32

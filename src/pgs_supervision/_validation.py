@@ -66,9 +66,8 @@ class Dims:
         shape = tuple(x.shape)
         leading = bool(tokens) and tokens[0] == "..."
         fixed = tokens[1:] if leading else tokens
-        expected = _fmt(tokens)
         if (leading and len(shape) < len(fixed)) or (not leading and len(shape) != len(fixed)):
-            raise ValueError(f"`{name}` must have shape {expected}, got {_fmt(shape)}")
+            raise ValueError(f"`{name}` must have shape {_fmt(tokens)}, got {_fmt(shape)}")
         actual = shape[len(shape) - len(fixed) :]
         bound: list[object] = []
         ok = True
@@ -81,7 +80,8 @@ class Dims:
                 bound.append(self.sizes[token])
             else:
                 bound.append(token)
-        if not ok:
+        if not ok:  # the messages are formatted only here, never on the passing path
+            expected = _fmt(tokens)
             prefix = ["..."] if leading else []
             bound_fmt = _fmt(prefix + bound)
             sizes = "" if bound_fmt == expected else f" = {bound_fmt}"
