@@ -726,7 +726,14 @@ def test_restore_writes_back_what_collect_reads(tmp_path) -> None:
     if not bundle_path.exists():
         pytest.skip("no study results committed yet")
     bundle = json.loads(bundle_path.read_text())
-    done = restore(bundle, tmp_path)
+    diag_path = bundle_path.with_name("diagnosis.json")
+    diag = json.loads(diag_path.read_text()) if diag_path.exists() else None
+    done = restore(bundle, tmp_path, diag)
+    if diag is not None:
+        kept = json.loads((tmp_path / "diagnosis_restored.json").read_text())
+        assert kept["confusion"] == diag["confusion"]
+        for name, seeds in kept["seeds"].items():
+            assert seeds == sorted(int(k) for k in bundle["runs"][name])
     again = collect(FULL, tmp_path)
     # Bundles written before the pooled group was configurable have no ``ability``.
     assert {k: v for k, v in again["config"].items() if k != "ability"} == bundle["config"]
@@ -740,3 +747,29 @@ def test_restore_writes_back_what_collect_reads(tmp_path) -> None:
     assert len(missing(FULL, tmp_path)) == len(jobs(FULL)) - n_runs
     with pytest.raises(SystemExit, match="holds results"):
         restore(bundle, tmp_path)
+
+
+def test_a_restored_diagnosis_pools_with_the_new_models() -> None:
+    """Confusions add, NTPS entries concatenate, seeds unite; recomputed parts stay new."""
+    from examples.vad_like.study.diagnosis import _add_restored
+
+    prev = {
+        "confusion": {"all": [[3, 1], [0, 2]], "old_only": [[1, 1], [1, 1]]},
+        "ntps": {"all": [{"seed": 0}]},
+        "class_counts": {"all": [5, 1], "old_only": [2, 2]},
+        "seeds": {"all": [0, 1], "old_only": [0]},
+        "stps": {"stale": True},
+    }
+    res = {
+        "confusion": {"all": [[1, 0], [1, 1]]},
+        "ntps": {"all": [{"seed": 2}]},
+        "class_counts": {"all": [5, 1]},
+        "seeds": {"all": [2]},
+        "stps": {"fresh": True},
+    }
+    _add_restored(res, prev)
+    assert res["confusion"] == {"all": [[4, 1], [1, 3]], "old_only": [[1, 1], [1, 1]]}
+    assert res["ntps"] == {"all": [{"seed": 0}, {"seed": 2}]}
+    assert res["class_counts"] == {"all": [5, 1], "old_only": [2, 2]}
+    assert res["seeds"] == {"all": [0, 1, 2], "old_only": [0]}
+    assert res["stps"] == {"fresh": True}

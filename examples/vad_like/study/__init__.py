@@ -104,8 +104,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "--restore",
         default=None,
         metavar="BUNDLE",
-        help="first write a committed results/study.json back into --out (an empty "
-        "directory), so that only the (run, seed) pairs it lacks train and drive",
+        help="first write a committed results/study.json (and the diagnosis.json beside "
+        "it) back into --out (an empty directory), so that only the (run, seed) pairs it "
+        "lacks train and drive",
     )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -120,7 +121,10 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     results = Path(args.results) if args.results else (None if args.quick else default_results)
     t0 = time.perf_counter()
     if args.restore:
-        done = restore(json.loads(Path(args.restore).read_text()), out)
+        bundle_path = Path(args.restore)
+        diag_path = bundle_path.with_name("diagnosis.json")
+        diag = json.loads(diag_path.read_text()) if diag_path.exists() else None
+        done = restore(json.loads(bundle_path.read_text()), out, diag)
         log(f"restored {len(done)} (run, seed) pairs from {args.restore} into {out}")
     if not args.report_only:
         run_study(cfg, out, workers=args.workers)

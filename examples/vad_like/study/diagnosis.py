@@ -203,7 +203,9 @@ def diagnose(cfg: StudyConfig, out: Path, *, workers: int = 1) -> dict[str, Any]
         for seed in range(cfg.seeds_of(spec))
         if (run_dir(out, spec, seed) / "checkpoint.pt").exists()
     ]
-    if not runs:
+    prev_path = out / RESTORED
+    prev = json.loads(prev_path.read_text()) if prev_path.exists() else None
+    if not runs and prev is None:
         return None
     torch.set_num_threads(max(1, workers))
     _, val = load_data(cfg, out)
@@ -217,8 +219,10 @@ def diagnose(cfg: StudyConfig, out: Path, *, workers: int = 1) -> dict[str, Any]
         "stps": _stps(val, labels, cfg_train.stps_radius, names),
         "closed_loop_slots": _closed_loop_slots(cfg, out),
         "class_counts": {},
+        "seeds": {},
     }
     for spec, seed in runs:
+        res["seeds"].setdefault(spec.name, []).append(seed)
         model, _ = load_checkpoint(run_dir(out, spec, seed) / "checkpoint.pt")
         conf = _confusion(model, val, labels)
         prev = res["confusion"].get(spec.name)
@@ -233,7 +237,33 @@ def diagnose(cfg: StudyConfig, out: Path, *, workers: int = 1) -> dict[str, Any]
             counts = json.loads(summary.read_text()).get("class_counts")
             if counts is not None:
                 res["class_counts"][spec.name] = [int(c) for c in counts]
+    if prev is not None:
+        _add_restored(res, prev)
     return res
+
+
+RESTORED = "diagnosis_restored.json"
+"""A restored study's committed diagnosis (:func:`.runner.restore`), under the study dir."""
+
+
+def _add_restored(res: dict[str, Any], prev: dict[str, Any]) -> None:
+    """Pool the diagnosis of the models a study was restored with (their checkpoints gone).
+
+    Confusion counts add, the per-model NTPS entries concatenate and the seeds unite, so
+    the result is the diagnosis over every model; the STPS targets and closed-loop slots
+    are recomputed from the data and every model's rows, so they are not taken from it.
+    """
+    for name, conf in prev["confusion"].items():
+        mine = res["confusion"].get(name)
+        res["confusion"][name] = (
+            np.asarray(conf) + (0 if mine is None else np.asarray(mine))
+        ).tolist()
+    for name, entries in prev["ntps"].items():
+        res["ntps"][name] = list(entries) + res["ntps"].get(name, [])
+    for name, counts in prev.get("class_counts", {}).items():
+        res["class_counts"].setdefault(name, counts)
+    for name, seeds in prev["seeds"].items():
+        res["seeds"][name] = sorted(set(seeds) | set(res["seeds"].get(name, [])))
 
 
 # ----------------------------------------------------------------------------- text

@@ -405,7 +405,9 @@ def missing(cfg: StudyConfig, out: Path) -> list[str]:
     return [f"{s.name}/s{k}" for s, k in jobs(cfg) if not eval_path(out, s, k).exists()]
 
 
-def restore(bundle: dict[str, Any], out: Path) -> list[str]:
+def restore(
+    bundle: dict[str, Any], out: Path, diagnosis: dict[str, Any] | None = None
+) -> list[str]:
     """Write a committed bundle's finished results back as a study directory ``out``.
 
     The inverse of :func:`.analysis.collect` for what a bundle keeps: every reference
@@ -414,7 +416,10 @@ def restore(bundle: dict[str, Any], out: Path) -> list[str]:
     and data included) resumes from its committed ``results/study.json``: the finished
     pairs are skipped and only the missing ones train and drive. The checkpoints are not
     in a bundle, so the diagnosis of a resumed study covers only the models trained after
-    it. Returns the (run, seed) pairs restored; refuses a directory that holds results.
+    it, unless the bundle's committed ``diagnosis`` is given: it is kept beside the rows
+    (``diagnosis_restored.json``, with the seeds it covers) and pooled with the new models'
+    by :func:`.diagnosis.diagnose`. Returns the (run, seed) pairs restored; refuses a
+    directory that holds results.
     """
     if (out / "eval").exists() and any((out / "eval").iterdir()):
         raise SystemExit(f"{out}/eval holds results already; restore into an empty --out")
@@ -442,6 +447,12 @@ def restore(bundle: dict[str, Any], out: Path) -> list[str]:
             data = {k: keep.get(k) for k in ("eval_s", "eval_cpu_s", "stage_s")}
             write_json(out / "eval" / f"{name}_seed{seed}.json", {**data, "rows": mine})
             restored.append(f"{name}/s{seed}")
+    if diagnosis is not None:
+        # The committed diagnosis was written with the bundle, from every model in it.
+        seeds = {
+            n: sorted(int(k) for k in bundle["runs"].get(n, {})) for n in diagnosis["confusion"]
+        }
+        write_json(out / "diagnosis_restored.json", {**diagnosis, "seeds": seeds})
     return restored
 
 
