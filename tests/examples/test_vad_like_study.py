@@ -735,8 +735,12 @@ def test_restore_writes_back_what_collect_reads(tmp_path) -> None:
         for name, seeds in kept["seeds"].items():
             assert seeds == sorted(int(k) for k in bundle["runs"][name])
     again = collect(FULL, tmp_path)
+
     # Bundles written before the pooled group was configurable have no ``ability``.
-    assert {k: v for k, v in again["config"].items() if k != "ability"} == bundle["config"]
+    def shared(c: dict) -> dict:
+        return {k: v for k, v in c.items() if k != "ability"}
+
+    assert shared(again["config"]) == shared(bundle["config"])
     assert again["timings"] == bundle["timings"]
     assert again["episodes"] == bundle["episodes"]
     assert again["runs"] == bundle["runs"]

@@ -204,8 +204,8 @@ def diagnose(cfg: StudyConfig, out: Path, *, workers: int = 1) -> dict[str, Any]
         if (run_dir(out, spec, seed) / "checkpoint.pt").exists()
     ]
     prev_path = out / RESTORED
-    prev = json.loads(prev_path.read_text()) if prev_path.exists() else None
-    if not runs and prev is None:
+    restored = json.loads(prev_path.read_text()) if prev_path.exists() else None
+    if not runs and restored is None:
         return None
     torch.set_num_threads(max(1, workers))
     _, val = load_data(cfg, out)
@@ -237,8 +237,8 @@ def diagnose(cfg: StudyConfig, out: Path, *, workers: int = 1) -> dict[str, Any]
             counts = json.loads(summary.read_text()).get("class_counts")
             if counts is not None:
                 res["class_counts"][spec.name] = [int(c) for c in counts]
-    if prev is not None:
-        _add_restored(res, prev)
+    if restored is not None:
+        _add_restored(res, restored)
     return res
 
 
