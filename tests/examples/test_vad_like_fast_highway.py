@@ -49,7 +49,20 @@ def _installed() -> Any:
     fast_highway.install()
 
 
+#: Whether numpy's 2-element dot fuses multiply-add on this CPU (its BLAS kernel on AVX-512
+#: machines does: [0.1, -0.1] . [0.3, 0.3] leaves the rounding residual instead of 0).
+#: Stock highway-env's lane coordinates (np.dot) then differ in the last bits from CPU to
+#: CPU, while the fast path's plain IEEE arithmetic is the same on every CPU; bit-identity
+#: to stock is a property of the CPUs whose numpy does not fuse.
+NUMPY_DOT_FUSES = float(np.dot(np.array([0.1, -0.1]), np.array([0.3, 0.3]))) != 0.0
+plain_numpy_dot = pytest.mark.skipif(
+    NUMPY_DOT_FUSES,
+    reason="numpy's dot fuses multiply-add on this CPU: stock highway-env is not bit-stable here",
+)
+
+
 @pytest.mark.slow
+@plain_numpy_dot
 @pytest.mark.parametrize("scenario", SCENARIO_NAMES)
 def test_expert_episodes_are_bit_identical_to_stock_highway_env(scenario: str) -> None:
     cfg = EpisodeConfig(duration=8.0, controller="pure_pursuit")
@@ -102,10 +115,16 @@ def test_local_coordinates_equal_numpys(
         return
     lane = StraightLane([x0, y0], [x1, y1])
     fast = lane.local_coordinates(np.array([px, py]))
-    with fast_highway.disabled():
-        stock = lane.local_coordinates(np.array([px, py]))
-    assert fast == stock  # bit for bit (== on floats), both coordinates
+    # numpy's elementwise product and 2-term sum round each step (never fused): the
+    # CPU-independent value of stock's np.dot, which the fast path reproduces everywhere.
+    delta = np.array([px, py]) - lane.start
+    plain = (float((delta * lane.direction).sum()), float((delta * lane.direction_lateral).sum()))
+    assert fast == plain  # bit for bit (== on floats), both coordinates
     assert all(type(v) is float for v in fast)
+    if not NUMPY_DOT_FUSES:
+        with fast_highway.disabled():
+            stock = lane.local_coordinates(np.array([px, py]))
+        assert fast == stock
 
 
 def _road_with_vehicles(xs: list[float], lanes: list[int]) -> tuple[Any, list[Any]]:
