@@ -109,7 +109,10 @@ def discussion(bundle: dict[str, Any], res: dict[str, Any]) -> str:
             p,
             "**Yes: PGS_All succeeds detectably more often than PGS_Base.**",
             "**No: PGS_All succeeds detectably less often than PGS_Base.**",
-            "**Not detectably: this study finds no difference between PGS_All and PGS_Base.**",
+            "**Not detectably: its two intervals disagree (one excludes 0, the other does "
+            "not), so this study claims no direction.**"
+            if p["verdict"].startswith("inconclusive")
+            else "**Not detectably: this study finds no difference between PGS_All and PGS_Base.**",
         )
         hw = max(_half_width(p, "welch"), _half_width(p, "boot"))
         lines += [
@@ -316,7 +319,11 @@ def draw_per_ability(bundle: dict[str, Any], res: dict[str, Any], path: Path) ->
             ax.errorbar(
                 x,
                 100 * o["mean"],
-                yerr=[[100 * (o["mean"] - iv["low"])], [100 * (iv["high"] - o["mean"])]],
+                # clamped: a collapsed interval (every seed alike) leaves rounding residue
+                yerr=[
+                    [max(0.0, 100 * (o["mean"] - iv["low"]))],
+                    [max(0.0, 100 * (iv["high"] - o["mean"]))],
+                ],
                 fmt="none",
                 color="k",
                 capsize=2,
