@@ -20,14 +20,13 @@ chosen by its contrast's verdict.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from . import figures
-from .analysis import analyse, collect
+from .analysis import analyse
 from .config import NAMES, StudyConfig, outcomes_of
 from .report import (
     _cell,
@@ -35,10 +34,12 @@ from .report import (
     _half_width,
     _name,
     _says,
+    bundle_of,
     missing_pairs,
     tables,
     timing_table,
     total_pairs,
+    update_readme,
 )
 from .runner import jobs, log, missing, write_json
 
@@ -279,15 +280,6 @@ def readme_paragraph(bundle: dict[str, Any], res: dict[str, Any]) -> str:
     )
 
 
-def _update_readme(readme: Path, paragraph: str) -> None:
-    text = readme.read_text()
-    if README_START not in text or README_END not in text:
-        return
-    head, rest = text.split(README_START, 1)
-    _, tail = rest.split(README_END, 1)
-    readme.write_text(f"{head}{README_START}\n{paragraph}\n{README_END}{tail}")
-
-
 # ----------------------------------------------------------------------------- figures
 def draw_per_ability(bundle: dict[str, Any], res: dict[str, Any], path: Path) -> None:
     """Success per ability and policy, mean and 95 % interval (refs: episode bootstrap)."""
@@ -487,14 +479,9 @@ def draw_all(
     figures.draw_per_seed(
         bundle, res, figure_dir / "per_seed.png", ylabel="success over the abilities, %"
     )
-    ep_path = results / "town_episode.json"
-    ep = None
-    if (out / "eval" / "expert.json").exists():
-        ep = record_town_episode(cfg, out, bundle)
-        if ep is not None:
-            write_json(ep_path, ep, indent=None)
-    if ep is None and ep_path.exists():
-        ep = json.loads(ep_path.read_text())
+    ep = figures.recorded_or_committed(
+        out, results / "town_episode.json", lambda: record_town_episode(cfg, out, bundle)
+    )
     if ep is not None:
         draw_town_episode(ep, figure_dir / "town_route.png")
 
@@ -510,14 +497,7 @@ def report(
     read. ``workers`` is accepted for the highway report's signature.
     """
     del workers
-    bundle_path = results / "results" / "study.json" if results else None
-    has_runs = (out / "eval").exists() and any((out / "eval").glob("*_seed*.json"))
-    if has_runs or bundle_path is None or not bundle_path.exists():
-        bundle = collect(cfg, out)
-        if bundle_path is not None and has_runs:
-            write_json(bundle_path, bundle, indent=None)
-    else:
-        bundle = json.loads(bundle_path.read_text())
+    bundle, has_runs = bundle_of(cfg, out, results)
     res = analyse(bundle)
     text = tables(bundle, res)
     out.mkdir(parents=True, exist_ok=True)
@@ -529,7 +509,7 @@ def report(
         log(f"wrote {results / 'RESULTS.md'}")
         readme = results.parent / "README.md"
         if readme.exists() and results.name == "carla_study":
-            _update_readme(readme, readme_paragraph(bundle, res))
+            update_readme(readme, readme_paragraph(bundle, res), README_START, README_END)
     p = _primary(bundle, res)
     todo = missing(cfg, out) if has_runs else missing_pairs(bundle)
     head = f"primary ({cfg.primary.name}): {_says(p)}; {p['verdict']}" if p else "primary: -"

@@ -14,7 +14,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,7 @@ __all__ = [
     "draw_episode",
     "draw_per_seed",
     "record_episode",
+    "recorded_or_committed",
 ]
 
 EPISODE_POLICIES = ("base", "all", "all_ego")
@@ -252,13 +253,26 @@ def draw_all(
     """
     draw_contrasts(res, figures / "contrasts.png")
     draw_per_seed(bundle, res, figures / "per_seed.png")
-    ep_path = results / "merge_episode.json"
-    ep = None
-    if (out / "eval" / "expert.json").exists():
-        ep = record_episode(cfg, out, bundle)
-        if ep is not None:
-            write_json(ep_path, ep, indent=None)
-    if ep is None and ep_path.exists():
-        ep = json.loads(ep_path.read_text())
+    ep = recorded_or_committed(
+        out, results / "merge_episode.json", lambda: record_episode(cfg, out, bundle)
+    )
     if ep is not None:
         draw_episode(ep, figures / "merge_episode.png")
+
+
+def recorded_or_committed(
+    out: Path, path: Path, record: Callable[[], dict[str, Any] | None]
+) -> dict[str, Any] | None:
+    """An episode figure's data, re-recorded when the study's runs are there.
+
+    ``record()`` (and written to ``path``) when ``out`` holds the study's runs, else the
+    committed ``path``, else None.
+    """
+    ep = None
+    if (out / "eval" / "expert.json").exists():
+        ep = record()
+        if ep is not None:
+            write_json(path, ep, indent=None)
+    if ep is None and path.exists():
+        ep = json.loads(path.read_text())
+    return ep

@@ -21,6 +21,7 @@ from .config import NAMES, OUTCOMES, PERCENT_METRICS, PRIMARY, StudyConfig, outc
 from .runner import jobs, log, missing, write_json
 
 __all__ = [
+    "bundle_of",
     "discussion",
     "fmt",
     "group_names",
@@ -31,6 +32,7 @@ __all__ = [
     "tables",
     "timing_table",
     "total_pairs",
+    "update_readme",
 ]
 
 COMMAND = "python -m examples.vad_like.study"
@@ -508,13 +510,35 @@ def readme_paragraph(bundle: dict[str, Any], res: dict[str, Any]) -> str:
     )
 
 
-def _update_readme(readme: Path, paragraph: str) -> None:
+def update_readme(
+    readme: Path, paragraph: str, start: str = README_START, end: str = README_END
+) -> None:
+    """Replace what lies between the ``start`` and ``end`` markers of ``readme``.
+
+    A README without both markers is left as it is.
+    """
     text = readme.read_text()
-    if README_START not in text or README_END not in text:
+    if start not in text or end not in text:
         return
-    head, rest = text.split(README_START, 1)
-    _, tail = rest.split(README_END, 1)
-    readme.write_text(f"{head}{README_START}\n{paragraph}\n{README_END}{tail}")
+    head, rest = text.split(start, 1)
+    _, tail = rest.split(end, 1)
+    readme.write_text(f"{head}{start}\n{paragraph}\n{end}{tail}")
+
+
+def bundle_of(cfg: StudyConfig, out: Path, results: Path | None) -> tuple[dict[str, Any], bool]:
+    """The study's bundle and whether ``out`` holds finished runs.
+
+    Collected from ``out`` when it holds runs (and then written to
+    ``results/results/study.json`` when ``results`` is given), else the committed bundle.
+    """
+    bundle_path = results / "results" / "study.json" if results else None
+    has_runs = (out / "eval").exists() and any((out / "eval").glob("*_seed*.json"))
+    if has_runs or bundle_path is None or not bundle_path.exists():
+        bundle = collect(cfg, out)
+        if bundle_path is not None and has_runs:
+            write_json(bundle_path, bundle, indent=None)
+        return bundle, has_runs
+    return json.loads(bundle_path.read_text()), has_runs
 
 
 def report(
@@ -527,15 +551,8 @@ def report(
     read. The diagnosis needs the checkpoints and the data: it is recomputed when they
     are there, else read from ``results/diagnosis.json``.
     """
-    bundle_path = results / "results" / "study.json" if results else None
     diag_path = results / "results" / "diagnosis.json" if results else None
-    has_runs = any((out / "eval").glob("*_seed*.json")) if (out / "eval").exists() else False
-    if has_runs or bundle_path is None or not bundle_path.exists():
-        bundle = collect(cfg, out)
-        if bundle_path is not None and has_runs:
-            write_json(bundle_path, bundle, indent=None)
-    else:
-        bundle = json.loads(bundle_path.read_text())
+    bundle, has_runs = bundle_of(cfg, out, results)
     res = analyse(bundle)
     diag = None
     if has_runs:
@@ -554,7 +571,7 @@ def report(
         log(f"wrote {results / 'RESULTS.md'}")
         readme = results.parents[1] / "README.md"
         if readme.exists() and results.name == "vad_like":
-            _update_readme(readme, readme_paragraph(bundle, res))
+            update_readme(readme, readme_paragraph(bundle, res))
     p = res["contrasts"].get(PRIMARY.name)
     todo = missing(cfg, out) if has_runs else missing_pairs(bundle)
     summary = (
