@@ -203,6 +203,23 @@ def test_probabilities_passed_as_logits_warn_once(form: str) -> None:
             s, probs, "logits"))  # fmt: skip
 
 
+def test_an_untrained_heads_clustered_logits_in_unit_interval_do_not_warn() -> None:
+    """An untrained mode head's logits, clustered inside [0, 1], are not a finding.
+
+    The reference planner's first step: all within 0.33-0.76, nearly the same per mode for
+    every agent.
+    """
+    s = scene()
+    g = torch.Generator().manual_seed(1)
+    logits = torch.tensor([0.40, 0.55, 0.68]) + 0.07 * torch.randn(4, 4, 3, generator=g)
+    assert bool(((logits >= 0) & (logits <= 1)).all())
+    diag.reset()
+    assert "agent_scores" not in _score_codes(_modal_agents(s, logits, "logits"))
+    diag.reset()  # sigmoid probabilities of a trained head spread over [0, 1]: a finding
+    spread = torch.rand(4, 4, 3, generator=g) * 0.1 + torch.tensor([0.02, 0.45, 0.88])
+    assert "agent_scores" in _score_codes(_modal_agents(s, spread, "logits"))
+
+
 def test_the_score_check_reads_nothing_when_diagnostics_are_off(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

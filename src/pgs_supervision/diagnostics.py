@@ -224,6 +224,12 @@ def _score_stats(agents: object, real: Tensor) -> dict[str, Tensor]:
     stats = {}
     stats["scores_softmax"], stats["scores_n"] = _frac(normalised, eligible)
     stats["scores_unit"] = _frac(unit, eligible)[0]
+    # How much of [0, 1] the scores cover: an untrained head's logits cluster (within
+    # 0.33-0.76 in the reference planner's first step), sigmoid probabilities spread.
+    picked = eligible[..., None].expand_as(s)
+    low = torch.where(picked, s, torch.full_like(s, math.inf)).amin() if s.numel() else s.sum()
+    high = torch.where(picked, s, torch.full_like(s, -math.inf)).amax() if s.numel() else s.sum()
+    stats["scores_span"] = torch.nan_to_num(high - low, nan=0.0, posinf=0.0, neginf=0.0)
     return stats
 
 
@@ -269,10 +275,13 @@ def _agent_findings(v: dict[str, float]) -> list[Finding]:
             f"{v['agent_padding']:.0f} agents have all-zero trajectories and sizes but count as "
             "real: this looks like unmasked padding; pass agent_mask (True = real agent)"
         )))  # fmt: skip
-    # Logits of a real head are rarely all in [0, 1]; probabilities always are. Summing to
-    # 1 over the modes is a softmax's output; all in [0, 1] over many agents, sigmoids'.
+    # Logits of a trained head are rarely all in [0, 1]; probabilities always are. Summing
+    # to 1 over the modes is a softmax's output; all in [0, 1] over many agents while
+    # spanning most of it, sigmoids' (an untrained head's logits cluster in a narrow band,
+    # which may lie in [0, 1]: not a finding).
     n = v.get("scores_n", 0)
-    if n >= 1 and (v["scores_softmax"] > 0.5 or (n >= 4 and v["scores_unit"] == 1.0)):
+    sigmoid_like = n >= 4 and v["scores_unit"] == 1.0 and v.get("scores_span", 1.0) >= 0.75
+    if n >= 1 and (v["scores_softmax"] > 0.5 or sigmoid_like):
         what = "sum to 1 over the K modes" if v["scores_softmax"] > 0.5 else "lie in [0, 1]"
         out.append(Finding("agent_scores", (
             f"the agents' mode scores {what} (as probabilities do) but agent_score_type is "
