@@ -711,18 +711,20 @@ def test_the_readme_class_weight_note_quotes_only_numbers_of_results_md() -> Non
         assert number in text, number
 
 
-def test_restore_writes_back_what_collect_reads(tmp_path) -> None:
+@pytest.mark.parametrize("world", ["highway", "carla"])
+def test_restore_writes_back_what_collect_reads(tmp_path, world: str) -> None:
     """``--restore``: a committed bundle written back as a study directory collects to itself.
 
     So a study whose directory is lost resumes from its committed bundle with every
-    finished (run, seed) skipped and nothing of it changed.
+    finished (run, seed) skipped and nothing of it changed; in both worlds.
     """
     from examples.vad_like.study.analysis import collect
-    from examples.vad_like.study.config import FULL
+    from examples.vad_like.study.config import CARLA_FULL, FULL
     from examples.vad_like.study.runner import jobs, missing, restore
 
-    root = Path(__file__).resolve().parents[2]
-    bundle_path = root / "examples" / "vad_like" / "results" / "study.json"
+    cfg = FULL if world == "highway" else CARLA_FULL
+    root = Path(__file__).resolve().parents[2] / "examples" / "vad_like"
+    bundle_path = (root if world == "highway" else root / "carla_study") / "results" / "study.json"
     if not bundle_path.exists():
         pytest.skip("no study results committed yet")
     bundle = json.loads(bundle_path.read_text())
@@ -734,7 +736,7 @@ def test_restore_writes_back_what_collect_reads(tmp_path) -> None:
         assert kept["confusion"] == diag["confusion"]
         for name, seeds in kept["seeds"].items():
             assert seeds == sorted(int(k) for k in bundle["runs"][name])
-    again = collect(FULL, tmp_path)
+    again = collect(cfg, tmp_path)
 
     # Bundles written before the pooled group was configurable have no ``ability``.
     def shared(c: dict) -> dict:
@@ -748,7 +750,7 @@ def test_restore_writes_back_what_collect_reads(tmp_path) -> None:
         len(v) for k, v in bundle["runs"].items() if k not in ("expert", "lane_keep_pure_pursuit")
     )
     assert len(done) == n_runs
-    assert len(missing(FULL, tmp_path)) == len(jobs(FULL)) - n_runs
+    assert len(missing(cfg, tmp_path)) == len(jobs(cfg)) - n_runs
     with pytest.raises(SystemExit, match="holds results"):
         restore(bundle, tmp_path)
 
