@@ -387,3 +387,18 @@ def test_benchmark_quick_smoke(tmp_path: Path) -> None:
     assert res.returncode == 0, res.stderr[-2000:]
     assert (tmp_path / "sat_throughput.json").exists()
     assert (tmp_path / "sat_throughput.md").read_text().count("|") > 10
+
+
+@given(st.lists(st.lists(st.sampled_from([0, 1, 2, 3]), max_size=4), min_size=1, max_size=3))
+def test_broadcast_shapes_is_torchs(shapes: list[list[int]]) -> None:
+    """The plain-Python broadcast of the box paths gives torch's result, or torch's error."""
+    from pgs_supervision._validation import broadcast_shapes
+
+    try:
+        want = torch.broadcast_shapes(*shapes)
+    except RuntimeError as e:
+        with pytest.raises(RuntimeError, match=str(e).split(":")[0][:30]):
+            broadcast_shapes(*shapes)
+        return
+    got = broadcast_shapes(*shapes)
+    assert type(got) is torch.Size and got == want

@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 
 from . import _reference
+from ._validation import broadcast_shapes
 
 #: The calling convention this module speaks (``PGS_ABI_VERSION`` of the C source).
 _ABI_VERSION = 8
@@ -203,7 +204,7 @@ def _operands(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, tuple[int, ...]] | 
         return None
     if a.device.type != "cpu" or b.device.type != "cpu":
         return None  # the kernels take raw host pointers
-    batch = tuple(torch.broadcast_shapes(a.shape[:-1], b.shape[:-1]))
+    batch = tuple(broadcast_shapes(a.shape[:-1], b.shape[:-1]))
     # A strided field dim is copied before broadcasting, so a copy never grows to the batch.
     a = a if a.stride(-1) == 1 else a.contiguous()
     b = b if b.stride(-1) == 1 else b.contiguous()
@@ -599,7 +600,7 @@ def poly_pairs(a: Tensor, b: Tensor, *, mask: bool) -> Tensor | None:
     if a.dim() == 2 and b.dim() == 2:  # one pair: as a batch of one (the fix-up indexes it)
         one = poly_pairs(a[None], b[None], mask=mask)
         return None if one is None else one[0]
-    batch = tuple(torch.broadcast_shapes(a.shape[:-2], b.shape[:-2]))
+    batch = tuple(broadcast_shapes(a.shape[:-2], b.shape[:-2]))
     # Each polygon's vertices contiguous; copied before broadcasting (never to the batch).
     a = a if a.stride()[-2:] == (2, 1) else a.contiguous()
     b = b if b.stride()[-2:] == (2, 1) else b.contiguous()

@@ -22,6 +22,7 @@ __all__ = [
     "NUMBERS",
     "REDUCTIONS",
     "Dims",
+    "broadcast_shapes",
     "check_bool",
     "check_choice",
     "check_floating",
@@ -42,6 +43,27 @@ REDUCTIONS = ("none", "mean", "sum")
 def _fmt(shape: Sequence[object]) -> str:
     items = [str(s) for s in shape]
     return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
+
+
+def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
+    """``torch.broadcast_shapes`` of concrete shapes in plain Python.
+
+    torch's own goes through its symbolic-shape machinery (~10-20 us a call on CPU, twice
+    per box test); this loop takes ~1 us. Under ``torch.compile``, with symbolic sizes and
+    for shapes that do not broadcast it is ``torch.broadcast_shapes``, so results and errors
+    are torch's.
+    """
+    if torch.compiler.is_compiling() or not all(type(n) is int for s in shapes for n in s):
+        return torch.broadcast_shapes(*shapes)
+    rank = max((len(s) for s in shapes), default=0)
+    out = [1] * rank
+    for s in shapes:
+        for i, n in enumerate(s, rank - len(s)):
+            if n != 1:
+                if out[i] != 1 and out[i] != n:
+                    return torch.broadcast_shapes(*shapes)  # raises torch's RuntimeError
+                out[i] = n
+    return torch.Size(out)
 
 
 class Dims:

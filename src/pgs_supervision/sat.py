@@ -48,7 +48,14 @@ from torch import Tensor
 
 from . import _ops
 from ._reference import last_valid_step, step_offsets
-from ._validation import NUMBERS, Dims, check_floating, check_same_device, compute_dtype
+from ._validation import (
+    NUMBERS,
+    Dims,
+    broadcast_shapes,
+    check_floating,
+    check_same_device,
+    compute_dtype,
+)
 
 __all__ = [
     "FirstCollision",
@@ -74,7 +81,7 @@ def _check_boxes(dims: Dims, name: str, boxes: object) -> Tensor:
 
 def _broadcast(name_a: str, a_shape: torch.Size, name_b: str, b_shape: torch.Size) -> torch.Size:
     try:
-        return torch.broadcast_shapes(a_shape, b_shape)
+        return broadcast_shapes(a_shape, b_shape)
     except RuntimeError:
         raise ValueError(
             f"leading dimensions of `{name_a}` {tuple(a_shape)} and `{name_b}` "
