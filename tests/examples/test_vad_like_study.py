@@ -314,6 +314,36 @@ def test_the_discussion_claims_no_more_than_its_verdicts(tmp_path) -> None:
     assert "**No: PGS_All loses more" in discussion(bundle, res, None)
 
 
+def test_the_control_sentences_follow_their_verdicts() -> None:
+    """The collision question's controls are worded by their verdicts, never beyond them."""
+    from examples.vad_like.study.analysis import verdict
+    from examples.vad_like.study.report import _control_lines
+
+    def contrast(low: float, high: float, blow: float, bhigh: float) -> dict:
+        c = {
+            "metric": "collision",
+            "value": (low + high) / 2,
+            "welch": {"low": low, "high": high},
+            "boot": {"low": blow, "high": bhigh},
+            "seeds": [10, 3],
+        }
+        c["verdict"] = verdict(c)
+        return c
+
+    assert _control_lines({"contrasts": {}}) == []
+    res = {"contrasts": {"class_weights_all_collision": contrast(0.05, 0.27, 0.08, 0.23)}}
+    text = "\n".join(_control_lines(res))
+    assert "the weights add collisions, +16.0 points" in text and "10 / 3 seeds" in text
+    res["contrasts"]["class_weights_all_collision"] = contrast(-0.27, -0.05, -0.2, -0.1)
+    assert "the weights remove collisions" in "\n".join(_control_lines(res))
+    res["contrasts"]["class_weights_all_collision"] = contrast(-0.05, 0.27, 0.08, 0.23)
+    text = "\n".join(_control_lines(res))
+    assert "inconclusive" in text and "add" not in text
+    res["contrasts"]["class_weights_all_collision"] = contrast(-0.05, 0.27, -0.01, 0.23)
+    text = "\n".join(_control_lines(res))
+    assert "no detectable change" in text and "add" not in text
+
+
 @pytest.mark.slow
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_a_tiny_study_runs_resumes_and_reports(tmp_path, monkeypatch: pytest.MonkeyPatch) -> None:

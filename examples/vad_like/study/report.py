@@ -357,8 +357,45 @@ def discussion(bundle: dict[str, Any], res: dict[str, Any], diag: dict[str, Any]
         out.append("")
         out.append("### Why PGS_All collides more")
         out.append("")
+        out.extend(_control_lines(res))
         out.extend(diagnosis.summary_lines(diag, res))
     return "\n".join(out)
+
+
+#: The controls of the collision question: (contrast, what it measures, words for a
+#: positive / negative / undetected verdict).
+_CONTROLS = (
+    ("class_weights_all_collision", "the class weights in All, collision rate on M+O",
+     "the weights add collisions", "the weights remove collisions", "no detectable change"),
+    ("class_weights_all_highway", "the class weights in All, highway success",
+     "the weights help on highway", "the weights cost success on highway",
+     "no detectable change"),
+    ("class_weights_all", "the class weights in All, M+O success",
+     "the weights help", "the weights cost success", "no detectable change"),
+    ("ntps_weighted_collision", "NTPS on top of weighted +STPS+MTPS, collision rate on M+O",
+     "NTPS adds collisions", "NTPS removes collisions", "no detectable change"),
+    ("ntps_weighted", "NTPS on top of weighted +STPS+MTPS, M+O success",
+     "NTPS helps", "NTPS costs success", "no detectable change"),
+)  # fmt: skip
+
+
+def _control_lines(res: dict[str, Any]) -> list[str]:
+    """The declared controls of the collision question, each worded by its verdict."""
+    found = [(k, *words) for k, *words in _CONTROLS if k in res["contrasts"]]
+    if not found:
+        return []
+    lines = [
+        "**What the declared controls say** (secondaries, uncorrected: leads, not findings):",
+        "",
+    ]
+    for key, what, up, down, none in found:
+        c = res["contrasts"][key]
+        if c["verdict"].startswith("inconclusive"):
+            none = "inconclusive (the two intervals disagree)"
+        seeds = " / ".join(str(s) for s in c["seeds"])
+        lines.append(f"- {what}: {_direction(c, up, down, none)}, {_says(c)}, {seeds} seeds.")
+    lines.append("")
+    return lines
 
 
 def missing_pairs(bundle: dict[str, Any]) -> list[str]:
