@@ -74,7 +74,7 @@ class Timer:
 
     def add(self, stage: str, seconds: float) -> None:
         """Add ``seconds`` to ``stage`` and save."""
-        self.data[stage] = round(self.data.get(stage, 0.0) + seconds, 1)
+        self.data[stage] = round(self.data.get(stage, 0.0) + seconds, 3)
         write_json(self.path, self.data)
 
 
@@ -154,7 +154,7 @@ def _references(
             PolicySpec("expert", name="expert"), episodes, _episode_cfg(cfg), workers=workers
         )
         rows = _compact([r.as_dict() for r in res])
-        write_json(path, {"eval_s": round(time.perf_counter() - t0, 1), "rows": rows})
+        write_json(path, {"eval_s": round(time.perf_counter() - t0, 3), "rows": rows})
         timer.add("references_s", time.perf_counter() - t0)
         log(
             f"expert: {len(rows)} episodes, success {np.mean([r['b2d_success'] for r in rows]):.3f}"
@@ -174,7 +174,7 @@ def _references(
             workers=workers,
         )
         rows = _compact([r.as_dict() for r in res])
-        write_json(path, {"eval_s": round(time.perf_counter() - t0, 1), "rows": rows})
+        write_json(path, {"eval_s": round(time.perf_counter() - t0, 3), "rows": rows})
         timer.add("references_s", time.perf_counter() - t0)
     return refs
 
@@ -224,7 +224,7 @@ def _train_one(cfg: StudyConfig, out: Path, spec: RunSpec, seed: int) -> dict[st
         "variant": spec.variant,
         "seed": seed,
         "model": model_cfg,
-        "train_s": round(wall, 1),
+        "train_s": round(wall, 3),
         "train_cpu_s": round(cpu, 1),
         "epochs_run": len(hist),
         "best_epoch": summary["best_epoch"],
@@ -271,13 +271,13 @@ def _job(args: tuple[StudyConfig, str, RunSpec, int, dict[str, float]]) -> dict[
         write_json(
             path,
             {
-                "eval_s": round(eval_s, 1),
+                "eval_s": round(eval_s, 3),
                 "eval_cpu_s": round(eval_cpu, 1),
                 "stage_s": stage_s,
                 "rows": rows,
             },
         )
-        info["eval_s"], info["eval_cpu_s"] = round(eval_s, 1), round(eval_cpu, 1)
+        info["eval_s"], info["eval_cpu_s"] = round(eval_s, 3), round(eval_cpu, 1)
         info["evaluated_now"] = True
     rows = json.loads(path.read_text())["rows"]
     info["success"] = float(np.mean([r["b2d_success"] for r in rows]))
