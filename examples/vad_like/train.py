@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import gc
 import json
 import math
 import os
@@ -907,6 +908,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             )
         )
     if dist.is_available() and dist.is_initialized():
+        # Free the DDP wrapper (reference cycles) and its gloo work while the group and
+        # the interpreter are alive, and let every rank get here before the teardown:
+        # gloo work freed during interpreter finalisation aborts the process (SIGABRT,
+        # "terminate called without an active exception"; seen once in CI).
+        gc.collect()
+        dist.barrier()
         dist.destroy_process_group()
     return summary
 
