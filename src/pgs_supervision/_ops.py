@@ -63,6 +63,7 @@ from torch import Tensor
 
 from . import _cpu, _reference
 from ._validation import Dims
+from ._validation import broadcast_named as _broadcast
 
 __all__ = ["OP", "OPS", "Op", "check_args", "under_autodiff_transform"]
 
@@ -162,31 +163,6 @@ def _checked_fake(op: Op) -> Fn:
 
 
 # --------------------------------------------------------------------------- checks
-
-
-def _broadcast(shapes: Sequence[tuple[str, tuple[Any, ...]]]) -> tuple[Any, ...]:
-    """The broadcast of named leading shapes; ValueError naming two that do not broadcast."""
-    if any(not isinstance(n, int) for _, s in shapes for n in s):  # symbolic (tracing)
-        try:
-            return tuple(torch.broadcast_shapes(*(s for _, s in shapes)))
-        except RuntimeError:
-            named = ", ".join(f"`{name}` {shape}" for name, shape in shapes)
-            raise ValueError(f"leading dimensions of {named} do not broadcast") from None
-    out: list[int] = []
-    owner: list[tuple[str, tuple[Any, ...]]] = []  # the argument each size comes from
-    for name, shape in shapes:
-        for k, n in enumerate(reversed(shape)):
-            if k == len(out):
-                out.append(n)
-                owner.append((name, shape))
-            elif out[k] == 1 and n != 1:
-                out[k], owner[k] = n, (name, shape)
-            elif n not in (1, out[k]):
-                raise ValueError(
-                    f"leading dimensions of `{owner[k][0]}` {owner[k][1]} and `{name}` "
-                    f"{shape} do not broadcast"
-                )
-    return tuple(reversed(out))
 
 
 class _Rule(NamedTuple):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -22,6 +23,7 @@ __all__ = [
     "NUMBERS",
     "REDUCTIONS",
     "Dims",
+    "broadcast_named",
     "broadcast_shapes",
     "check_bool",
     "check_choice",
@@ -45,25 +47,45 @@ def _fmt(shape: Sequence[object]) -> str:
     return "(" + ", ".join(items) + ("," if len(items) == 1 else "") + ")"
 
 
+def broadcast_named(shapes: Sequence[tuple[str, tuple[Any, ...]]]) -> tuple[Any, ...]:
+    """The broadcast of named leading shapes; ValueError naming two that do not broadcast."""
+    if any(not isinstance(n, int) for _, s in shapes for n in s):  # symbolic (tracing)
+        try:
+            return tuple(torch.broadcast_shapes(*(s for _, s in shapes)))
+        except RuntimeError:
+            named = ", ".join(f"`{name}` {shape}" for name, shape in shapes)
+            raise ValueError(f"leading dimensions of {named} do not broadcast") from None
+    out: list[int] = []
+    owner: list[tuple[str, tuple[Any, ...]]] = []  # the argument each size comes from
+    for name, shape in shapes:
+        for k, n in enumerate(reversed(shape)):
+            if k == len(out):
+                out.append(n)
+                owner.append((name, shape))
+            elif out[k] == 1 and n != 1:
+                out[k], owner[k] = n, (name, shape)
+            elif n not in (1, out[k]):
+                raise ValueError(
+                    f"leading dimensions of `{owner[k][0]}` {owner[k][1]} and `{name}` "
+                    f"{shape} do not broadcast"
+                )
+    return tuple(reversed(out))
+
+
 def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
     """``torch.broadcast_shapes`` of concrete shapes in plain Python.
 
     torch's own goes through its symbolic-shape machinery (~10-20 us a call on CPU, twice
-    per box test); this loop takes ~1 us. Under ``torch.compile``, with symbolic sizes and
-    for shapes that do not broadcast it is ``torch.broadcast_shapes``, so results and errors
-    are torch's.
+    per box test); :func:`broadcast_named` takes ~1 us. Under ``torch.compile``, with
+    symbolic sizes and for shapes that do not broadcast it is ``torch.broadcast_shapes``,
+    so results and errors are torch's.
     """
     if torch.compiler.is_compiling() or not all(type(n) is int for s in shapes for n in s):
         return torch.broadcast_shapes(*shapes)
-    rank = max((len(s) for s in shapes), default=0)
-    out = [1] * rank
-    for s in shapes:
-        for i, n in enumerate(s, rank - len(s)):
-            if n != 1:
-                if out[i] != 1 and out[i] != n:
-                    return torch.broadcast_shapes(*shapes)  # raises torch's RuntimeError
-                out[i] = n
-    return torch.Size(out)
+    try:
+        return torch.Size(broadcast_named([("", tuple(s)) for s in shapes]))
+    except ValueError:
+        return torch.broadcast_shapes(*shapes)  # raises torch's RuntimeError
 
 
 class Dims:
