@@ -145,6 +145,20 @@ def test_the_design_is_the_declared_two_by_two() -> None:
     assert [s.tier for s, _ in order] == sorted(s.tier for s, _ in order)
 
 
+def test_tiers_select_the_runs_and_name_bad_input() -> None:
+    from examples.vad_like.study import FULL, jobs, with_tiers
+
+    one = with_tiers(FULL, "1")
+    assert {s.name for s, _ in jobs(one)} == {"base", "all", "base_ego", "all_ego"}
+    assert len(jobs(one)) == 40
+    both = with_tiers(FULL, "1, 3")
+    assert {s.tier for s, _ in jobs(both)} == {1, 3}
+    assert len(jobs(both)) == 40 + 6
+    for bad in ("4", "", "one"):
+        with pytest.raises(ValueError, match="--tiers"):
+            with_tiers(FULL, bad)
+
+
 def test_a_contrast_refuses_an_unknown_role_or_metric() -> None:
     from examples.vad_like.study import Contrast
 

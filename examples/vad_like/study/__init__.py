@@ -7,6 +7,7 @@ r"""The causal-confusion study in closed loop: does PGS stop a planner from copy
     python -m examples.vad_like.study --report-only   # tables, figures, RESULTS.md
     python -m examples.vad_like.study --restore examples/vad_like/results/study.json
                                                       # resume from the committed bundle
+    python -m examples.vad_like.study --tiers 1       # the 2 x 2 alone (the budgeted unit)
     python -m examples.vad_like.study --world carla   # the CARLA-town study (Town06)
 
 The design (:mod:`.config`) is a 2 x 2: {PGS_Base, PGS_All} x {the ego's executed yaw
@@ -39,6 +40,7 @@ is All - Base on the mean success over the five abilities
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from collections.abc import Sequence
@@ -77,7 +79,24 @@ __all__ = [
     "jobs",
     "main",
     "run_study",
+    "with_tiers",
 ]
+
+
+def with_tiers(cfg: StudyConfig, tiers: str) -> StudyConfig:
+    """``cfg`` with only the runs whose tier is in the comma-separated list ``tiers``.
+
+    Raises:
+        ValueError: ``tiers`` names no tier of ``cfg``'s runs, or is not a list of integers.
+    """
+    try:
+        wanted = {int(t) for t in tiers.split(",") if t.strip()}
+    except ValueError:
+        raise ValueError(f"`--tiers` must be comma-separated integers, got {tiers!r}") from None
+    have = sorted({r.tier for r in cfg.runs})
+    if not wanted or not wanted <= set(have):
+        raise ValueError(f"`--tiers` {tiers!r} must name tiers of this study's runs: {have}")
+    return dataclasses.replace(cfg, runs=tuple(r for r in cfg.runs if r.tier in wanted))
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -108,12 +127,21 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "it) back into --out (an empty directory), so that only the (run, seed) pairs it "
         "lacks train and drive",
     )
+    p.add_argument(
+        "--tiers",
+        default=None,
+        metavar="N[,N...]",
+        help="train and drive only the runs of these tiers (e.g. 1: the causal-confusion "
+        "2 x 2; the others stay pending for a later call without --tiers)",
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     carla = args.world == "carla"
     configs = {(False, False): FULL, (False, True): QUICK}
     configs |= {(True, False): CARLA_FULL, (True, True): CARLA_QUICK}
     cfg = configs[(carla, args.quick)]
+    if args.tiers is not None:
+        cfg = with_tiers(cfg, args.tiers)
     name = "outputs/study" + ("_carla" if carla else "") + ("_quick" if args.quick else "")
     out = Path(args.out or name)
     here = Path(__file__).resolve().parents[1]
