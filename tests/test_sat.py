@@ -12,6 +12,7 @@ import torch
 from hypothesis import assume, given
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Point, Polygon
+from torch import Tensor
 
 from pgs_supervision.sat import (
     box_corners,
@@ -402,3 +403,66 @@ def test_broadcast_shapes_is_torchs(shapes: list[list[int]]) -> None:
         return
     got = broadcast_shapes(*shapes)
     assert type(got) is torch.Size and got == want
+
+
+@pytest.mark.parametrize(
+    ("shape_a", "shape_b", "dtype_a", "dtype_b"),
+    [
+        ((7, 5), (7, 5), torch.float32, torch.float32),  # the fast path
+        ((2, 3, 5), (2, 3, 5), torch.float64, torch.float64),  # the fast path
+        ((5,), (5,), torch.float32, torch.float32),  # the fast path, no batch
+        ((0, 5), (0, 5), torch.float32, torch.float32),  # the fast path, empty
+        ((7, 5), (1, 5), torch.float32, torch.float32),  # broadcast
+        ((3, 1, 5), (4, 5), torch.float32, torch.float32),  # broadcast
+        ((7, 5), (7, 5), torch.float16, torch.float16),  # half: computed in float32
+        ((7, 5), (7, 5), torch.float32, torch.float64),  # mixed: float64
+    ],
+)
+def test_box_paths_agree_on_every_operand_layout(
+    shape_a: tuple[int, ...], shape_b: tuple[int, ...], dtype_a: torch.dtype, dtype_b: torch.dtype
+) -> None:
+    """The box entry's shortcut for one shape and one dtype matches the checked path.
+
+    Same tensors, batch and values (as the reference); every other call takes the checked
+    path, so half precision, mixed dtypes and broadcasting still convert.
+    """
+    from pgs_supervision import _reference
+    from pgs_supervision.sat import _prepare_boxes
+
+    g = torch.Generator().manual_seed(3)
+    a = (torch.rand(shape_a, generator=g, dtype=torch.float64) * 4).to(dtype_a)
+    b = (torch.rand(shape_b, generator=g, dtype=torch.float64) * 4).to(dtype_b)
+    pa, pb, batch = _prepare_boxes(a, b)
+    assert batch == torch.broadcast_shapes(shape_a[:-1], shape_b[:-1])
+    want_dtype = torch.float64 if torch.float64 in (dtype_a, dtype_b) else torch.float32
+    assert pa.dtype == pb.dtype == want_dtype
+    if shape_a == shape_b and dtype_a == dtype_b and dtype_a in (torch.float32, torch.float64):
+        assert pa is a and pb is b  # no copy, no view
+    ref = _reference.box_separation(pa, pb)
+    far = ref.abs() > NEAR
+    torch.testing.assert_close(box_separation(a, b), ref, atol=1e-5, rtol=1e-5)
+    assert torch.equal(box_overlap(a, b)[far], (ref <= 0)[far])
+    # an operand of the same shape but strided fields takes the checked path's copy
+    wide = torch.zeros(*pa.shape[:-1], 10, dtype=pa.dtype)
+    wide[..., ::2] = pa
+    strided = wide[..., ::2]
+    torch.testing.assert_close(box_separation(strided, pb), ref, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "err", "match"),
+    [
+        (torch.zeros(3, 4), torch.zeros(3, 4), ValueError, r"`boxes_a` must have shape"),
+        (torch.zeros(3, 5, dtype=torch.int64), torch.zeros(3, 5), TypeError, r"`boxes_a`"),
+        (torch.zeros(3, 5), torch.zeros(3, 5, dtype=torch.int32), TypeError, r"`boxes_b`"),
+        (torch.zeros(()), torch.zeros(()), ValueError, r"`boxes_a` must have shape"),
+        (torch.zeros(3, 5), torch.zeros(4, 5), ValueError, r"`boxes_a` \(3,\) and `boxes_b`"),
+    ],
+)
+def test_box_entry_names_bad_operands_of_one_shape(
+    a: Tensor, b: Tensor, err: type[Exception], match: str
+) -> None:
+    with pytest.raises(err, match=match):
+        box_overlap(a, b)
+    with pytest.raises(err, match=match):
+        box_separation(a, b)

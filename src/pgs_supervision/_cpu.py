@@ -204,6 +204,8 @@ def _operands(a: Tensor, b: Tensor) -> tuple[Tensor, Tensor, tuple[int, ...]] | 
         return None
     if a.device.type != "cpu" or b.device.type != "cpu":
         return None  # the kernels take raw host pointers
+    if a.shape == b.shape and a.is_contiguous() and b.is_contiguous():
+        return a, b, tuple(a.shape[:-1])  # nothing to broadcast or copy
     batch = tuple(broadcast_shapes(a.shape[:-1], b.shape[:-1]))
     # A strided field dim is copied before broadcasting, so a copy never grows to the batch.
     a = a if a.stride(-1) == 1 else a.contiguous()

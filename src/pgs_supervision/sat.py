@@ -120,7 +120,22 @@ def box_corners(boxes: Tensor) -> Tensor:
 # --------------------------------------------------------------------------- polygons
 
 
+_COMPUTE_DTYPES = (torch.float32, torch.float64)
+
+
 def _prepare_boxes(boxes_a: Tensor, boxes_b: Tensor) -> tuple[Tensor, Tensor, torch.Size]:
+    if (  # the common call, which passes every check below unchanged: one shape, one dtype
+        isinstance(boxes_a, Tensor)
+        and isinstance(boxes_b, Tensor)
+        and boxes_a.dtype in _COMPUTE_DTYPES
+        and boxes_b.dtype is boxes_a.dtype
+        and boxes_a.shape == boxes_b.shape
+        and boxes_a.ndim
+        and boxes_a.shape[-1] == 5
+        and boxes_a.device == boxes_b.device
+        and not torch.compiler.is_compiling()
+    ):
+        return boxes_a, boxes_b, boxes_a.shape[:-1]
     dims = Dims()
     _check_boxes(dims, "boxes_a", boxes_a)
     _check_boxes(dims, "boxes_b", boxes_b)
