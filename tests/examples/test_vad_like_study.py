@@ -788,6 +788,7 @@ def test_restore_writes_back_what_collect_reads(tmp_path, world: str) -> None:
 
     assert shared(again["config"]) == shared(bundle["config"])
     assert again["timings"] == bundle["timings"]
+    assert again["machines"] == bundle.get("machines", [])
     assert again["episodes"] == bundle["episodes"]
     assert again["runs"] == bundle["runs"]
     n_runs = sum(
@@ -823,3 +824,56 @@ def test_a_restored_diagnosis_pools_with_the_new_models() -> None:
     assert res["class_counts"] == {"all": [5, 1], "old_only": [2, 2]}
     assert res["seeds"] == {"all": [0, 1, 2], "old_only": [0]}
     assert res["stps"] == {"fresh": True}
+
+
+def test_the_replication_section_reads_both_bundles() -> None:
+    """The re-run's section is a function of the two bundles.
+
+    Its wall time against the budget, the rows it shares with the committed bundle, its
+    primary contrast beside the committed one.
+    """
+    from examples.vad_like.study.analysis import analyse
+    from examples.vad_like.study.report import replication
+
+    path = Path(__file__).resolve().parents[2] / "examples/vad_like/results/study.json"
+    if not path.exists():
+        pytest.skip("no study results committed yet")
+    bundle = json.loads(path.read_text())
+    res = analyse(bundle)
+    arms = ("base", "all", "base_ego", "all_ego")
+    runs = bundle["config"]["runs"]
+    rerun = {
+        **bundle,
+        "config": {**bundle["config"], "runs": [r for r in runs if r["tier"] == 1]},
+        "episodes": {k: v for k, v in bundle["episodes"].items() if k in (*arms, "expert")},
+        "runs": {k: v for k, v in bundle["runs"].items() if k in (*arms, "expert")},
+        "machines": [{"cpu": "CPU X", "isa": "avx2", "logical_cpus": 2, "torch": "2.13.0"}],
+        "timings": {"data_s": 50.0, "references_s": 200.0, "runs_wall_s": 7000.0,
+                    "study_wall_s": 7300.0},
+    }  # fmt: skip
+    text = replication(rerun, bundle, res)
+    assert "40 of 40 models" in text and "CPU X, 2 logical CPUs" in text
+    assert "Study wall 7300 s = 2.03 h" in text and "within the 3 h budget" in text
+    n = len(bundle["episodes"]["expert"])
+    assert f"{n} of {n} episode rows bit-identical" in text
+    assert "and the same models: all 28000 of their episode rows" in text
+    assert "the same verdict" in text
+    from examples.vad_like.study.config import PRIMARY
+
+    p = res["contrasts"][PRIMARY.name]
+    assert text.count(f"{p['value'] * 100:+.1f} points") == 2  # re-run and committed
+    slow = replication(
+        {**rerun, "timings": {**rerun["timings"], "study_wall_s": 11000.0}}, bundle, res
+    )
+    assert "over the 3 h budget" in slow
+    # another expert row and another base model: fewer identical rows, other numbers
+    other = json.loads(json.dumps(rerun))
+    other["episodes"]["expert"][0][3] += 1.0
+    other["episodes"]["base"] = [
+        [*r[:3], r[3] + 1.0, False, *r[5:]] for r in other["episodes"]["base"]
+    ]
+    text = replication(other, bundle, res)
+    assert f"{n - 1} of {n} episode rows bit-identical" in text
+    base_rows = len(bundle["episodes"]["base"])
+    assert f"but not the same models: {28000 - base_rows} of their 28000" in text
+    assert text.count(f"{p['value'] * 100:+.1f} points") == 1

@@ -44,12 +44,15 @@ def collect(cfg: StudyConfig, out: Path) -> dict[str, Any]:
 
     ``episodes[policy]`` holds one row per closed-loop episode (the values of
     ``columns``); ``runs[name][seed]`` each model's training summary and closed-loop
-    seconds; ``timings`` the study's own ``timings.json``.
+    seconds; ``timings`` the study's own ``timings.json``; ``machines`` the machines its
+    calls ran on (``machines.json``), where recorded.
     """
     timings = out / "timings.json"
+    machines = out / "machines.json"
     bundle: dict[str, Any] = {
         "config": cfg.to_dict(),
         "timings": json.loads(timings.read_text()) if timings.exists() else {},
+        "machines": json.loads(machines.read_text()) if machines.exists() else [],
         "columns": list(ROW_KEYS),
         "episodes": {},
         "runs": {},

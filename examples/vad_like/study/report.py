@@ -27,6 +27,7 @@ __all__ = [
     "group_names",
     "missing_pairs",
     "readme_paragraph",
+    "replication",
     "report",
     "results_md",
     "tables",
@@ -36,6 +37,11 @@ __all__ = [
 ]
 
 COMMAND = "python -m examples.vad_like.study"
+RERUN = "rerun_tier1.json"
+"""The 2 x 2 (tier 1) re-run from an empty directory, its own bundle beside ``study.json``."""
+BUDGET_S = 3 * 3600.0
+"""The study's wall-time budget on 2 cores (issue 23)."""
+_REFS = ("expert", "lane_keep_pure_pursuit")
 
 
 def _scale(metric: str) -> float:
@@ -461,8 +467,127 @@ def _setup(bundle: dict[str, Any]) -> str:
     )
 
 
-def results_md(bundle: dict[str, Any], res: dict[str, Any], diag: dict[str, Any] | None) -> str:
-    """The whole ``RESULTS.md``."""
+def _identical_rows(a: dict[str, Any], b: dict[str, Any], policy: str) -> tuple[int, int]:
+    """How many of ``policy``'s episode rows two bundles share exactly, and of how many."""
+    ra, rb = a["episodes"].get(policy, []), b["episodes"].get(policy, [])
+    key = {(r[0], r[1], r[2]): r for r in rb}
+    return sum(1 for r in ra if key.get((r[0], r[1], r[2])) == r), len(ra)
+
+
+def replication(rerun: dict[str, Any], bundle: dict[str, Any], res: dict[str, Any]) -> str:
+    """The re-run of the 2 x 2 from an empty directory: its wall time and its results.
+
+    ``rerun`` is the bundle of ``--tiers 1`` run into an empty ``--out``; ``bundle`` and
+    ``res`` the committed study. Every number comes from the two bundles.
+    """
+    rres = analyse(rerun)
+    t = rerun.get("timings", {})
+    arms = [r["name"] for r in rerun["config"]["runs"]]
+    models = sum(len(rerun["runs"].get(a, {})) for a in arms)
+    declared = sum(_seeds(rerun["config"], r) for r in rerun["config"]["runs"])
+    wall = float(t.get("study_wall_s", float("nan")))
+    machines = "; ".join(
+        f"{m['cpu']}, {m['logical_cpus']} logical CPUs, widest vector ISA {m['isa']}, "
+        f"torch {m['torch']}"
+        for m in rerun.get("machines", [])
+    )
+    fresh = all(t.get(k, 0.0) > 0 for k in ("data_s", "references_s", "runs_wall_s"))
+    within = "within" if wall <= BUDGET_S else "over"
+    per_model = [
+        (float(v["train_s"]), float(v["eval_s"]))
+        for a in arms
+        for v in rerun["runs"].get(a, {}).values()
+        if v.get("train_s") is not None and v.get("eval_s") is not None
+    ]
+    lines = [
+        f"The causal-confusion 2 x 2 alone (`{COMMAND} --tiers 1`) was run again into an "
+        f"empty directory; its bundle is [`results/{RERUN}`](results/{RERUN}). "
+        f"{models} of {declared} models"
+        + (
+            ", with the data and both reference policies computed in the same wall time"
+            if fresh
+            else ""
+        )
+        + (f", on {machines}" if machines else "")
+        + f". **Study wall {wall:.0f} s = {wall / 3600:.2f} h** (the study code's "
+        f"`timings.json`: data {t.get('data_s', 0):.0f} s, references "
+        f"{t.get('references_s', 0):.0f} s, training and closed loop "
+        f"{t.get('runs_wall_s', 0):.0f} s; the report after it not included): {within} the "
+        f"{BUDGET_S / 3600:.0f} h budget on 2 cores.",
+    ]
+    if per_model:
+        tr = np.median([a for a, _ in per_model])
+        ev = np.median([b for _, b in per_model])
+        lines[-1] += (
+            f" Per model, two side by side: training {tr:.0f} s, closed loop {ev:.0f} s (medians)."
+        )
+    same, n_expert = _identical_rows(rerun, bundle, "expert")
+    counts = [_identical_rows(rerun, bundle, a) for a in arms]
+    same_m, n_m = sum(k for k, _ in counts), sum(n for _, n in counts)
+    o_new = rres["outcomes"].get("expert", {}).get("ability", {}).get("b2d_success")
+    o_old = res["outcomes"].get("expert", {}).get("ability", {}).get("b2d_success")
+    v_new = rerun["runs"].get("base", {}).get("0", {}).get("val", {}).get("l2_avg_2s")
+    v_old = bundle["runs"].get("base", {}).get("0", {}).get("val", {}).get("l2_avg_2s")
+    if n_m and same_m == n_m:
+        models_line = (
+            f"The same data, training seeds and test set as the committed models, and the "
+            f"same models: all {n_m} of their episode rows are bit-identical to the "
+            "committed ones. The re-run checks the budget and the determinism, not the "
+            "training noise."
+        )
+    else:
+        l2 = ""
+        if v_new is not None and v_old is not None:
+            l2 = (
+                f"; PGS_Base seed 0 ends at validation L2 {v_new:.3f} m here, {v_old:.3f} m "
+                "in the committed run"
+            )
+        models_line = (
+            "The same data, training seeds and test set as the committed models, but not "
+            f"the same models: {same_m} of their {n_m} episode rows are bit-identical to "
+            f"the committed ones{l2}. So the re-run re-draws the training noise at fixed "
+            "seeds: a replication, not more seeds, and it is not pooled with the "
+            "committed runs."
+        )
+    if n_expert and o_new and o_old:
+        models_line += (
+            f" The clean expert (no training): {same} of {n_expert} episode rows "
+            f"bit-identical, Merging+Overtaking success {fmt(o_new['mean'])} % against "
+            f"{fmt(o_old['mean'])} % committed."
+        )
+    lines += ["", models_line]
+    p_new, p_old = rres["contrasts"].get(PRIMARY.name), res["contrasts"].get(PRIMARY.name)
+    if p_new is not None and p_old is not None:
+        agree = (
+            "the same verdict"
+            if p_new["verdict"] == p_old["verdict"]
+            else f"a different verdict from the committed one ({p_old['verdict']})"
+        )
+        lines += [
+            "",
+            f"The primary contrast on the re-run: {_says(p_new)}, "
+            f"{' / '.join(str(k) for k in p_new['seeds'])} seeds per arm; verdict: "
+            f"{p_new['verdict']}, {agree}. Committed: {_says(p_old)}.",
+            "",
+            "| arm | committed: M+O success, mean [t 95 %] | re-run |",
+            "|---|---|---|",
+        ]
+        for a in arms:
+            cells = [
+                _cell(r["outcomes"].get(a, {}).get("ability", {}).get("b2d_success"), "b2d_success")
+                for r in (res, rres)
+            ]
+            lines.append(f"| {_name(a)} | {cells[0]} | {cells[1]} |")
+    return "\n".join(lines)
+
+
+def results_md(
+    bundle: dict[str, Any],
+    res: dict[str, Any],
+    diag: dict[str, Any] | None,
+    rerun: dict[str, Any] | None = None,
+) -> str:
+    """The whole ``RESULTS.md`` (with the re-run's section where ``rerun`` is given)."""
     status = "complete" if not missing_pairs(bundle) else "incomplete"
     parts = [
         "# Does PGS stop a planner from copying? A causal-confusion test in closed loop "
@@ -495,6 +620,13 @@ def results_md(bundle: dict[str, Any], res: dict[str, Any], diag: dict[str, Any]
     ]
     if diag:
         parts += ["", "## Diagnosis tables", "", diagnosis.tables(diag)]
+    if rerun is not None:
+        parts += [
+            "",
+            "## The 2 x 2 re-run from an empty directory: budget and replication",
+            "",
+            replication(rerun, bundle, res),
+        ]
     parts += [
         "",
         "## Wall time (written by the study code, `timings.json`)",
@@ -604,7 +736,9 @@ def report(
     write_json(out / "results.json", res)
     if results is not None:
         figures.draw_all(bundle, res, cfg, out, results / "figures", results / "results")
-        (results / "RESULTS.md").write_text(results_md(bundle, res, diag))
+        rerun_path = results / "results" / RERUN
+        rerun = json.loads(rerun_path.read_text()) if rerun_path.exists() else None
+        (results / "RESULTS.md").write_text(results_md(bundle, res, diag, rerun))
         log(f"wrote {results / 'RESULTS.md'}")
         readme = results.parents[1] / "README.md"
         if readme.exists() and results.name == "vad_like":

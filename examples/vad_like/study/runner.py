@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import os
+import platform
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -34,6 +35,8 @@ __all__ = [
     "jobs",
     "load_data",
     "log",
+    "machine",
+    "record_machine",
     "restore",
     "run_dir",
     "run_study",
@@ -63,6 +66,44 @@ def _json_default(x: Any) -> Any:
 def log(msg: str) -> None:
     """One line of progress on stdout."""
     print(f"[study {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def machine() -> dict[str, Any]:
+    """The machine this process runs on: CPU model and level, logical CPUs, torch.
+
+    ``cpu`` is ``/proc/cpuinfo``'s model name with its family and model numbers (AMD Zen 3
+    and Zen 4 are family 25, Zen 5 family 26), ``isa`` the widest x86 vector extension
+    it reports (``avx512f``, ``avx2`` or ``sse2``); on other systems ``platform``'s words.
+    """
+    info: dict[str, str] = {}
+    flags: set[str] = set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            key = key.strip()
+            if key in ("model name", "cpu family", "model") and key not in info:
+                info[key] = value.strip()
+            elif key == "flags" and not flags:
+                flags = set(value.split())
+    except OSError:
+        pass
+    name = info.get("model name") or platform.processor() or platform.machine()
+    cpu = name
+    if "cpu family" in info:
+        cpu += f" (family {info['cpu family']} model {info.get('model', '?')})"
+    isa = next((f for f in ("avx512f", "avx2", "sse2") if f in flags), platform.machine())
+    return {"cpu": cpu, "isa": isa, "logical_cpus": os.cpu_count(), "torch": torch.__version__}
+
+
+def record_machine(out: Path) -> list[dict[str, Any]]:
+    """Add this machine to ``out/machines.json`` (each machine a study call ran on, once)."""
+    path = out / "machines.json"
+    seen: list[dict[str, Any]] = json.loads(path.read_text()) if path.exists() else []
+    here = machine()
+    if here not in seen:
+        seen.append(here)
+        write_json(path, seen)
+    return seen
 
 
 class Timer:
@@ -346,6 +387,7 @@ def run_study(cfg: StudyConfig, out: Path, *, workers: int = 2) -> None:
         if why is not None:
             raise SystemExit(f"{out} holds another study ({why}); use another --out")
     write_json(cfg_path, cfg.to_dict())
+    record_machine(out)
     timer = Timer(out / "timings.json")
     mark = [time.perf_counter()]
 
@@ -427,6 +469,8 @@ def restore(
     i_ts = cols.index("train_seed")
     write_json(out / "config.json", bundle["config"])
     write_json(out / "timings.json", bundle.get("timings", {}))
+    if bundle.get("machines"):
+        write_json(out / "machines.json", bundle["machines"])
     restored = []
     for name, rows in bundle["episodes"].items():
         dicts = [dict(zip(cols, r, strict=True)) for r in rows]
