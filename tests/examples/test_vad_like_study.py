@@ -717,6 +717,7 @@ def test_the_committed_report_and_readme_paragraph_re_derive_from_the_committed_
     from examples.vad_like.study.report import (
         README_END,
         README_START,
+        RERUN,
         readme_paragraph,
         results_md,
     )
@@ -730,7 +731,9 @@ def test_the_committed_report_and_readme_paragraph_re_derive_from_the_committed_
     res = analyse(bundle)
     diag_path = here / "results" / "diagnosis.json"
     diag = json.loads(diag_path.read_text()) if diag_path.exists() else None
-    assert (here / "RESULTS.md").read_text() == results_md(bundle, res, diag)
+    rerun_path = here / "results" / RERUN
+    rerun = json.loads(rerun_path.read_text()) if rerun_path.exists() else None
+    assert (here / "RESULTS.md").read_text() == results_md(bundle, res, diag, rerun)
     readme = (root / "README.md").read_text()
     inside = readme.split(README_START, 1)[1].split(README_END, 1)[0]
     assert inside == f"\n{readme_paragraph(bundle, res)}\n"
