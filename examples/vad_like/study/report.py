@@ -41,7 +41,6 @@ RERUN = "rerun_tier1.json"
 """The 2 x 2 (tier 1) re-run from an empty directory, its own bundle beside ``study.json``."""
 BUDGET_S = 3 * 3600.0
 """The study's wall-time budget on 2 cores (issue 23)."""
-_REFS = ("expert", "lane_keep_pure_pursuit")
 
 
 def _scale(metric: str) -> float:
